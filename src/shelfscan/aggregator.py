@@ -1,0 +1,108 @@
+"""SceneAggregator: one model per compartment, fed by depth frames + tf; what every shell drives."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shelfscan.config import AssistedParams, Compartment
+from shelfscan.errors import ConfigError, LookupFailed
+from shelfscan.io.images import DepthFrame
+from shelfscan.recon.assisted import AssistedModel
+from shelfscan.tf import TfBuffer
+
+# approach name -> (parameter record, model class). A new approach registers here and nowhere else.
+APPROACHES: dict[str, tuple[type, type]] = {
+    "assisted": (AssistedParams, AssistedModel),
+}
+
+
+def approach_types(name: str) -> tuple[type, type]:
+    try:
+        return APPROACHES[name]
+    except KeyError:
+        raise ConfigError(f"approach: unknown '{name}' (available: {', '.join(APPROACHES)})") from None
+
+
+@dataclass
+class CompartmentState:
+    compartment: Compartment
+    model: object
+    stamps_ns: list[int] = field(default_factory=list)
+    poses: list[np.ndarray] = field(default_factory=list)
+    skipped: Counter = field(default_factory=Counter)
+    skip_examples: dict[str, str] = field(default_factory=dict)
+    integrate_s: list[float] = field(default_factory=list)
+    diagnostics: list[dict] = field(default_factory=list)
+
+    @property
+    def frames_integrated(self) -> int:
+        return len(self.stamps_ns)
+
+    def skip(self, reason: str, message: str) -> None:
+        self.skipped[reason] += 1
+        self.skip_examples.setdefault(reason, message)
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(self.stamps_ns, np.int64), np.asarray(self.poses).reshape(-1, 4, 4)
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """A consistent view of one compartment, taken under the aggregator's lock."""
+
+    frame_id: str
+    projection: np.ndarray
+    frames_integrated: int
+    last_stamp_ns: int | None
+
+
+class SceneAggregator:
+    def __init__(self, compartments: list[Compartment], approach: str, params, tf: TfBuffer) -> None:
+        params_type, model_type = approach_types(approach)
+        if not isinstance(params, params_type):
+            raise ConfigError(f"approach '{approach}' takes {params_type.__name__}, got {type(params).__name__}")
+        self.approach = approach
+        self.params = params
+        self.tf = tf
+        self.lock = threading.Lock()
+        self.frames_seen = 0
+        self.states = {c.frame_id: CompartmentState(c, model_type(c, params)) for c in compartments}
+
+    def process(self, frame: DepthFrame) -> None:
+        """Integrate one frame into every compartment whose pose can be looked up."""
+        with self.lock:
+            self.frames_seen += 1
+            for frame_id, state in self.states.items():
+                try:
+                    T_C_S = self.tf.lookup(frame_id, frame.frame_id, frame.stamp_ns)
+                except LookupFailed as err:
+                    state.skip(err.reason, str(err))
+                    continue
+                start = time.perf_counter()
+                pose, diagnostics = state.model.integrate(frame, T_C_S)
+                state.integrate_s.append(time.perf_counter() - start)
+                state.stamps_ns.append(frame.stamp_ns)
+                state.poses.append(pose)
+                state.diagnostics.append(diagnostics)
+
+    def skip_frame(self, reason: str, message: str) -> None:
+        """A frame that could not be decoded counts as skipped for every compartment."""
+        with self.lock:
+            self.frames_seen += 1
+            for state in self.states.values():
+                state.skip(reason, message)
+
+    @property
+    def frames_integrated(self) -> int:
+        return max((s.frames_integrated for s in self.states.values()), default=0)
+
+    def snapshot(self, frame_id: str) -> Snapshot:
+        with self.lock:
+            state = self.states[frame_id]
+            return Snapshot(frame_id, state.model.projection(), state.frames_integrated,
+                            state.stamps_ns[-1] if state.stamps_ns else None)

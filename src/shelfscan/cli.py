@@ -1,0 +1,146 @@
+"""The `shelfscan` command: a thin shell over the library. Known errors -> one line, exit code 2."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+from shelfscan.config import AssistedParams, ReplayOptions, Topics, UpdateRule, load_compartments
+from shelfscan.errors import ShelfscanError
+
+EXIT_INPUT = 2
+
+
+def _fmt(value, digits=4) -> str:
+    if isinstance(value, float):
+        return f"{value:.{digits}f}" if abs(value) < 1e4 else f"{value:.3g}"
+    return str(value)
+
+
+def print_table(rows: list[dict], columns: list[str], out=sys.stdout) -> None:
+    cells = [[_fmt(r.get(c, "")) for c in columns] for r in rows]
+    widths = [max(len(c), *(len(row[n]) for row in cells)) for n, c in enumerate(columns)]
+    print("  ".join(c.ljust(w) for c, w in zip(columns, widths)), file=out)
+    print("  ".join("-" * w for w in widths), file=out)
+    for row in cells:
+        print("  ".join(v.ljust(w) for v, w in zip(row, widths)), file=out)
+
+
+def cmd_simulate(args) -> int:
+    from shelfscan.sim.datasets import simulate_dataset
+
+    paths = simulate_dataset(args.out_dir, args.dataset, seed=args.seed, fmt=args.format, only=args.only,
+                             progress=lambda name: print(f"wrote {name}", file=sys.stderr))
+    print(f"{len(paths)} recordings in {args.out_dir}")
+    return 0
+
+
+def _assisted_params(args) -> AssistedParams:
+    defaults = AssistedParams()
+    return AssistedParams(
+        voxel_size_m=args.voxel_size if args.voxel_size is not None else defaults.voxel_size_m,
+        update=UpdateRule(args.update) if args.update else defaults.update,
+        min_hits=args.min_hits if args.min_hits is not None else defaults.min_hits,
+    )
+
+
+def _replay_options(args) -> ReplayOptions:
+    topics = Topics(**{f.name: getattr(args, f"topic_{f.name}") or f.default for f in dataclasses.fields(Topics)})
+    return ReplayOptions(topics=topics, downsample=args.downsample or ReplayOptions().downsample)
+
+
+def cmd_reconstruct(args) -> int:
+    from shelfscan.pipeline import replay, write_outputs
+
+    compartments = load_compartments(args.compartments)
+    params = _assisted_params(args)
+    options = _replay_options(args)
+    result = replay(args.bag, compartments, args.approach, params, options)
+    summaries = write_outputs(result, args.out, options)
+    rows = []
+    for frame_id, s in summaries.items():
+        frames = s["frames"]
+        rows.append({"compartment": frame_id, "integrated": frames["integrated"], "read": frames["read"],
+                     "skipped": sum(frames["skipped"].values()),
+                     "why": ", ".join(f"{k}={v}" for k, v in frames["skipped"].items()) or "-",
+                     "ms/frame": s["timings_ms"]["integrate"].get("median", float("nan"))})
+    print_table(rows, ["compartment", "integrated", "read", "skipped", "why", "ms/frame"])
+    print(f"outputs in {args.out}")
+    if result.error is not None:
+        raise result.error  # outputs above hold everything read before the damage
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from shelfscan.evaluation.evaluate import evaluate_run
+
+    results = evaluate_run(args.run_dir, args.recording, args.reference)
+    rows = [{"compartment": k, **v} for k, v in results.items()]
+    columns = ["compartment", "frames_integrated", "ate_thesis_m", "ate_true_m", "mismatch_analytic",
+               "within_voxel_analytic_interior", "travel_estimated_m", "travel_true_m"]
+    if args.reference:
+        columns.append("mismatch_reference")
+    print_table(rows, columns)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from shelfscan.demo import run_demo
+
+    run_demo(Path(args.out_dir))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="shelfscan", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("simulate", help="write the thesis's test scans (or the smoke set) as bags")
+    p.add_argument("out_dir", type=Path)
+    p.add_argument("--dataset", choices=["thesis", "smoke"], default="thesis")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--format", choices=["ros1", "ros2", "ros2-sqlite3"], default="ros1")
+    p.add_argument("--only", nargs="+", metavar="NAME", help="write only these recordings")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("reconstruct", help="replay a recording and build each compartment's projection")
+    p.add_argument("bag", type=Path, help="ROS 1 .bag file or ROS 2 bag folder")
+    p.add_argument("--compartments", type=Path, required=True, help="YAML with a 'compartments:' list")
+    p.add_argument("--approach", default="assisted", choices=["assisted"])
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--voxel-size", type=float, help=f"metres (default {AssistedParams().voxel_size_m})")
+    p.add_argument("--downsample", type=int, help="keep every N-th image (default 1)")
+    p.add_argument("--update", choices=[u.value for u in UpdateRule], help="Alg. 1 update (default binary)")
+    p.add_argument("--min-hits", type=int, help=f"points per voxel for --update hits (default {AssistedParams().min_hits})")
+    for f in dataclasses.fields(Topics):
+        p.add_argument(f"--topic-{f.name.replace('_', '-')}", dest=f"topic_{f.name}", help=f"default {f.default}")
+    p.set_defaults(func=cmd_reconstruct)
+
+    p = sub.add_parser("evaluate", help="score a run against a simulated recording's truth")
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--recording", type=Path, required=True, help="the recording's NAME.yaml")
+    p.add_argument("--reference", type=Path, help="a projection.npy to compare against (e.g. the ideal run's)")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("demo", help="simulate the smoke set, reconstruct and score it")
+    p.add_argument("out_dir", type=Path, nargs="?", default=Path("demo_out"))
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ShelfscanError as err:
+        print(f"shelfscan: error: {err}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print("shelfscan: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,42 @@
+"""`make demo`: simulate the smoke set, run the Assisted approach on every recording, score it."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from shelfscan.config import AssistedParams, ReplayOptions, UpdateRule, load_compartments
+from shelfscan.evaluation.evaluate import evaluate_run
+from shelfscan.sim.datasets import DATASETS, recording_name, simulate_dataset
+
+# The smoke sensor (160x120) sees the back panel at ~7 mm per pixel: 1 cm voxels keep every voxel row hit.
+DEMO_VOXEL_SIZE_M = 0.01
+
+
+def run_demo(out_dir: Path) -> list[dict]:
+    from shelfscan.cli import print_table
+    from shelfscan.pipeline import replay, write_outputs
+
+    data = out_dir / "data"
+    if not all((data / f"{recording_name(*r)}.yaml").exists() for r in DATASETS["smoke"].recordings):
+        simulate_dataset(data, "smoke")
+    rows = []
+    for mode, direction, arrangement in DATASETS["smoke"].recordings:
+        name = recording_name(mode, direction, arrangement)
+        yaml_path = data / f"{name}.yaml"
+        compartments = load_compartments(yaml_path)
+        update = UpdateRule.HITS if mode == "realistic" else UpdateRule.BINARY
+        params = AssistedParams(voxel_size_m=DEMO_VOXEL_SIZE_M, update=update)
+        options = ReplayOptions()
+        run_dir = out_dir / "runs" / name
+        write_outputs(replay(data / f"{name}.bag", compartments, "assisted", params, options), run_dir, options)
+        for frame_id, m in evaluate_run(run_dir, yaml_path).items():
+            rows.append({"recording": name, "update": update.value, "frames": m["frames_integrated"],
+                         "ATE_thesis_mm": 1e3 * m["ate_thesis_m"], "ATE_true_mm": 1e3 * m["ate_true_m"],
+                         "mismatch_%": 100 * m["mismatch_analytic"],
+                         "within_1_voxel_%": 100 * m["within_voxel_analytic_interior"]})
+    print(f"Assisted approach on the smoke set, {DEMO_VOXEL_SIZE_M * 1000:.0f} mm voxels "
+          f"(projections in {out_dir / 'runs'}):")
+    print_table(rows, ["recording", "update", "frames", "ATE_thesis_mm", "ATE_true_mm", "mismatch_%",
+                       "within_1_voxel_%"], out=sys.stdout)
+    return rows

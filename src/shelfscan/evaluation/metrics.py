@@ -1,0 +1,65 @@
+"""Trajectory and projection scores (thesis §3.4) plus the true-trajectory ATE."""
+
+from __future__ import annotations
+
+import numpy as np
+
+MISMATCH_THRESHOLD_M = 0.10  # thesis §3.4: pixels differing by more than ten centimetres diverge
+ASSOCIATION_MAX_DIFF_NS = 10_000_000  # 10 ms, evo's default for matching stamps
+
+
+def associate(est_stamps_ns: np.ndarray, ref_stamps_ns: np.ndarray,
+              max_diff_ns: int = ASSOCIATION_MAX_DIFF_NS) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (est, ref) of the nearest reference stamp within max_diff (each est at most once)."""
+    ref = np.asarray(ref_stamps_ns, np.int64)
+    est = np.asarray(est_stamps_ns, np.int64)
+    if len(ref) == 0 or len(est) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    right = np.clip(np.searchsorted(ref, est), 0, len(ref) - 1)
+    left = np.clip(right - 1, 0, len(ref) - 1)
+    nearest = np.where(np.abs(ref[left] - est) <= np.abs(ref[right] - est), left, right)
+    ok = np.abs(ref[nearest] - est) <= max_diff_ns
+    return np.nonzero(ok)[0], nearest[ok]
+
+
+def rmse(differences: np.ndarray) -> float:
+    if len(differences) == 0:
+        return float("nan")
+    return float(np.sqrt(np.mean(np.sum(np.asarray(differences) ** 2, axis=1))))
+
+
+def ate_true(est_stamps_ns, est_poses, ref_stamps_ns, ref_poses) -> float:
+    """RMSE of position differences against the true trajectory, no alignment (evo_ape's default)."""
+    i, j = associate(est_stamps_ns, ref_stamps_ns)
+    return rmse(est_poses[i, :3, 3] - ref_poses[j, :3, 3])
+
+
+def ate_thesis(est_stamps_ns, est_poses, start_stamp_ns: int, start_position, end_stamp_ns: int,
+               end_position) -> float:
+    """Thesis §3.4: ground truth is the straight line between the localisation's start and end
+    estimates, linear in time; RMSE of the position differences, no alignment."""
+    stamps = np.asarray(est_stamps_ns, np.int64)
+    alpha = ((stamps - start_stamp_ns) / (end_stamp_ns - start_stamp_ns))[:, None]
+    line = (1 - alpha) * np.asarray(start_position, float) + alpha * np.asarray(end_position, float)
+    return rmse(np.asarray(est_poses)[:, :3, 3] - line)
+
+
+def travel_length(poses: np.ndarray) -> float:
+    """Straight distance from the first to the last position: compression shows up here directly."""
+    if len(poses) < 2:
+        return 0.0
+    return float(np.linalg.norm(poses[-1, :3, 3] - poses[0, :3, 3]))
+
+
+def mismatch_ratio(D: np.ndarray, D_ref: np.ndarray, *, threshold_m: float = MISMATCH_THRESHOLD_M,
+                   exclude: np.ndarray | None = None) -> float:
+    """Share of cells whose values differ by more than threshold (thesis §3.4)."""
+    if D.shape != D_ref.shape:
+        raise ValueError(f"projection shapes differ: {D.shape} vs {D_ref.shape}")
+    keep = np.ones(D.shape, bool) if exclude is None else ~exclude
+    return float(np.mean(np.abs(D[keep] - D_ref[keep]) > threshold_m))
+
+
+def within_ratio(D: np.ndarray, D_ref: np.ndarray, tolerance_m: float, exclude: np.ndarray | None = None) -> float:
+    keep = np.ones(D.shape, bool) if exclude is None else ~exclude
+    return float(np.mean(np.abs(D[keep] - D_ref[keep]) <= tolerance_m + 1e-6))

@@ -1,0 +1,80 @@
+"""sensor_msgs/Image depth encodings <-> float32 metres (NaN = no return)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shelfscan.errors import FrameError
+from shelfscan.geometry import PinholeCamera
+
+# encoding -> (numpy scalar type, metres per unit)
+DEPTH_ENCODINGS: dict[str, tuple[str, float]] = {
+    "16UC1": ("u2", 1e-3),
+    "mono16": ("u2", 1e-3),
+    "32FC1": ("f4", 1.0),
+}
+
+
+@dataclass(frozen=True)
+class DepthFrame:
+    depth_m: np.ndarray  # (H, W) float32, NaN where there is no valid return
+    camera: PinholeCamera
+    stamp_ns: int
+    frame_id: str
+
+
+def decode_depth(*, encoding: str, height: int, width: int, step: int, is_bigendian: bool, data) -> np.ndarray:
+    """Decode an Image message's fields, honouring `step` (row padding) and `is_bigendian`."""
+    if encoding not in DEPTH_ENCODINGS:
+        raise FrameError(
+            f"image encoding '{encoding}' is not a depth encoding (supported: {', '.join(DEPTH_ENCODINGS)})",
+            reason="unsupported_encoding",
+        )
+    kind, scale = DEPTH_ENCODINGS[encoding]
+    bytes_per_px = int(kind[1])
+    if height <= 0 or width <= 0:
+        raise FrameError(f"image has no pixels ({width}x{height})", reason="broken_image")
+    if step < width * bytes_per_px:
+        raise FrameError(f"image step {step} is shorter than width*{bytes_per_px} = {width * bytes_per_px}",
+                         reason="broken_image")
+    raw = np.frombuffer(memoryview(data), dtype=np.uint8)
+    if raw.size < step * height:
+        raise FrameError(f"image data has {raw.size} bytes, step*height needs {step * height}", reason="broken_image")
+    rows = raw[: step * height].reshape(height, step)[:, : width * bytes_per_px]
+    dtype = np.dtype(kind).newbyteorder(">" if is_bigendian else "<")
+    values = np.ascontiguousarray(rows).view(dtype).reshape(height, width)
+    depth = values.astype(np.float32) * np.float32(scale)
+    depth[~(np.isfinite(depth) & (depth > 0))] = np.nan
+    return depth
+
+
+def encode_depth(depth_m: np.ndarray, encoding: str, *, is_bigendian: bool = False, row_padding: int = 0):
+    """(data bytes, step) for a depth image; NaN becomes 0 in 16UC1 and stays NaN in 32FC1."""
+    kind, scale = DEPTH_ENCODINGS[encoding]
+    dtype = np.dtype(kind).newbyteorder(">" if is_bigendian else "<")
+    if kind == "u2":
+        mm = np.where(np.isfinite(depth_m), np.round(depth_m / scale), 0)
+        values = np.clip(mm, 0, 65535).astype(dtype)
+    else:
+        values = depth_m.astype(dtype)
+    height, width = values.shape
+    step = width * dtype.itemsize + row_padding
+    buf = np.zeros((height, step), np.uint8)
+    buf[:, : width * dtype.itemsize] = values.view(np.uint8).reshape(height, -1)
+    return buf.reshape(-1), step
+
+
+def camera_from_info(*, width: int, height: int, K, P) -> PinholeCamera:
+    """Intrinsics of a rectified image: P's projection (what /image_rect is rectified to), else K."""
+    P = np.asarray(P, dtype=float).reshape(-1)
+    K = np.asarray(K, dtype=float).reshape(-1)
+    if P.size == 12 and P[0] > 0 and P[5] > 0:
+        fx, fy, cx, cy = P[0], P[5], P[2], P[6]
+    elif K.size == 9 and K[0] > 0 and K[4] > 0:
+        fx, fy, cx, cy = K[0], K[4], K[2], K[5]
+    else:
+        raise FrameError("camera_info has neither a valid P nor K matrix (focal lengths must be > 0)",
+                         reason="bad_camera_info")
+    return PinholeCamera(int(width), int(height), float(fx), float(fy), float(cx), float(cy))

@@ -1,0 +1,89 @@
+"""Run artefacts: projection (.npy + .png for people), point cloud (.ply), summary (.json)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from shelfscan.config import Compartment
+
+
+def front_view(D: np.ndarray) -> np.ndarray:
+    """D[i', j'] (eq. 2.13) as the robot sees the shelf: rows top (+z) to bottom, columns from the
+    robot's left (+x, the compartment frame's x points to the robot's left) to its right."""
+    return D.T[::-1, ::-1]
+
+
+def save_projection_png(path: Path | str, D: np.ndarray, compartment: Compartment, *, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x_end, y_end, z_end = compartment.half_extents_m
+    fig, ax = plt.subplots(figsize=(8, 8 * compartment.height_m / compartment.width_m + 1.2), dpi=100)
+    image = ax.imshow(front_view(D), cmap="viridis_r", vmin=0.0, vmax=compartment.depth_m,
+                      extent=(x_end, -x_end, -z_end, z_end), interpolation="nearest", aspect="equal")
+    ax.set_xlabel("x in the compartment frame [m] (robot's left → right)")
+    ax.set_ylabel("z [m]")
+    ax.set_title(title or f"{compartment.frame_id}: distance from the front side, as the robot sees it")
+    bar = fig.colorbar(image, ax=ax, orientation="horizontal", pad=0.2, fraction=0.08)
+    bar.set_label("distance from the front side to the first surface [m]")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_ply(path: Path | str, points: np.ndarray, *, normals: np.ndarray | None = None,
+              scalars: dict[str, np.ndarray] | None = None) -> None:
+    """Binary little-endian PLY with float32 x y z [nx ny nz] [named scalars]."""
+    points = np.asarray(points, np.float32).reshape(-1, 3)
+    fields = [("x", "f4"), ("y", "f4"), ("z", "f4")]
+    if normals is not None:
+        fields += [("nx", "f4"), ("ny", "f4"), ("nz", "f4")]
+    scalars = scalars or {}
+    fields += [(name, "f4") for name in scalars]
+    rows = np.empty(len(points), dtype=[(n, "<" + t) for n, t in fields])
+    rows["x"], rows["y"], rows["z"] = points.T
+    if normals is not None:
+        normals = np.asarray(normals, np.float32).reshape(-1, 3)
+        rows["nx"], rows["ny"], rows["nz"] = normals.T
+    for name, values in scalars.items():
+        rows[name] = values
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(points)}"]
+    header += [f"property float {n}" for n, _ in fields] + ["end_header"]
+    with open(path, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(rows.tobytes())
+
+
+def read_ply(path: Path | str) -> dict[str, np.ndarray]:
+    """Read back what write_ply writes (float properties, binary little endian)."""
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    lines = data[:end].decode("ascii").splitlines()
+    count = next(int(line.split()[-1]) for line in lines if line.startswith("element vertex"))
+    names = [line.split()[-1] for line in lines if line.startswith("property float")]
+    rows = np.frombuffer(data[end:], dtype=[(n, "<f4") for n in names], count=count)
+    return {n: rows[n] for n in names}
+
+
+def write_json(path: Path | str, payload: dict) -> None:
+    """Atomic: a reader never sees a half-written file."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=False, default=_json_default) + "\n")
+    os.replace(tmp, path)
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

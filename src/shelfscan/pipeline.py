@@ -1,0 +1,105 @@
+"""Offline replay: a recording -> SceneAggregator -> per-compartment outputs. The CLI and sweep call this."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from shelfscan import __version__
+from shelfscan.aggregator import SceneAggregator
+from shelfscan.config import Compartment, ReplayOptions, params_to_dict
+from shelfscan.errors import FrameError, InputError
+from shelfscan.io import outputs, tum
+from shelfscan.io.bag import BagRecording
+from shelfscan.tf import TfBuffer
+
+# Before anything was integrated these mean the recording itself is wrong (fatal, exit 2);
+# later they are one bad frame among good ones (skipped and counted).
+FATAL_IF_FIRST = {"unsupported_encoding", "size_mismatch", "bad_camera_info"}
+
+
+@dataclass
+class ReplayResult:
+    aggregator: SceneAggregator
+    recording: Path
+    images_in_recording: int
+    read_s: float
+    error: InputError | None = None  # a recording damaged part-way: outputs hold what came before
+
+
+def replay(path: Path | str, compartments: list[Compartment], approach: str, params,
+           options: ReplayOptions = ReplayOptions()) -> ReplayResult:
+    path = Path(path)
+    tf = TfBuffer()
+    start = time.perf_counter()
+    with BagRecording(path, options.topics) as bag:
+        cameras = bag.read_tf_and_camera_info(tf)
+        aggregator = SceneAggregator(compartments, approach, params, tf)
+        result = ReplayResult(aggregator, path, bag.image_count, 0.0)
+        try:
+            for item in bag.frames(cameras, downsample=options.downsample):
+                if isinstance(item, FrameError):
+                    if aggregator.frames_integrated == 0 and item.reason in FATAL_IF_FIRST:
+                        raise InputError(f"{path}: {options.topics.image}: {item}") from item
+                    aggregator.skip_frame(item.reason, str(item))
+                else:
+                    aggregator.process(item)
+        except InputError as err:
+            if aggregator.frames_integrated == 0:
+                raise
+            result.error = err
+    result.read_s = time.perf_counter() - start
+    return result
+
+
+def _stats_ms(seconds: list[float]) -> dict:
+    if not seconds:
+        return {"count": 0}
+    ms = np.asarray(seconds) * 1e3
+    return {"count": len(ms), "median": float(np.median(ms)), "mean": float(ms.mean()), "max": float(ms.max()),
+            "total": float(ms.sum())}
+
+
+def write_outputs(result: ReplayResult, out_dir: Path | str, options: ReplayOptions) -> dict[str, dict]:
+    """Per compartment: trajectory.tum, projection.npy/.png, cloud.ply, summary.json. Returns the summaries."""
+    out_dir = Path(out_dir)
+    summaries = {}
+    agg = result.aggregator
+    for frame_id, state in agg.states.items():
+        folder = out_dir / frame_id
+        folder.mkdir(parents=True, exist_ok=True)
+        stamps, poses = state.trajectory()
+        tum.write_tum(folder / "trajectory.tum", stamps, poses)
+        start = time.perf_counter()
+        D = state.model.projection()
+        projection_s = time.perf_counter() - start
+        np.save(folder / "projection.npy", D)
+        outputs.save_projection_png(folder / "projection.png", D, state.compartment,
+                                    title=f"{result.recording.name} · {frame_id} · {agg.approach}")
+        points, hits = state.model.surface_points()
+        outputs.write_ply(folder / "cloud.ply", points, scalars={"hits": hits})
+        summary = {
+            "recording": str(result.recording),
+            "compartment": state.compartment.to_yaml_entry(),
+            "approach": agg.approach,
+            "parameters": params_to_dict(agg.params),
+            "replay": params_to_dict(options),
+            "code_version": __version__,
+            "frames": {
+                "in_recording": result.images_in_recording,
+                "read": agg.frames_seen,
+                "integrated": state.frames_integrated,
+                "skipped": dict(state.skipped),
+                "skip_examples": state.skip_examples,
+            },
+            "grid": {"shape": list(state.model.grid.shape), "projection_shape": list(D.shape)},
+            "timings_ms": {"integrate": _stats_ms(state.integrate_s), "projection": projection_s * 1e3,
+                           "replay_total": result.read_s * 1e3},
+            "error": str(result.error) if result.error else None,
+        }
+        outputs.write_json(folder / "summary.json", summary)
+        summaries[frame_id] = summary
+    return summaries

@@ -1,0 +1,144 @@
+"""The analytic shelf scene: every part is an axis-aligned cuboid in the compartment frame.
+
+The same description renders the depth images (sim/sensor.py) and yields the exact ground-truth
+projection (`analytic_projection`), so tests compare against geometry, not against a reconstruction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shelfscan.config import Compartment
+from shelfscan.recon.grid import VoxelGrid, cell_index
+
+ARRANGEMENTS = ("empty", "1-box", "1-stack", "2-boxes", "2-stacks", "4-boxes", "4-stacks")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SceneParams:
+    frame_id: str = "shelf_1_c2"
+    width_m: float = 1.40
+    depth_m: float = 0.50
+    height_m: float = 0.36
+    pillar_width_m: float = 0.05
+    board_thickness_m: float = 0.02
+    box_size_m: tuple[float, float, float] = (0.20, 0.32, 0.12)  # width (x), depth (y), height (z)
+    # Front faces of boxes sit this far behind the compartment's front side (seeded uniform draw).
+    box_front_offset_m: tuple[float, float] = (0.01, 0.15)
+    box_x_jitter_m: float = 0.02
+    neighbour_width_m: float = 0.60  # visible part of each neighbouring compartment
+
+    @property
+    def compartment(self) -> Compartment:
+        return Compartment(self.frame_id, self.width_m, self.depth_m, self.height_m)
+
+
+@dataclass(frozen=True)
+class Cuboid:
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+    kind: str  # "box" (in the compartment), "structure" (boards, pillars, back), "neighbour"
+
+    def to_yaml(self) -> dict:
+        return {"kind": self.kind, "min": [round(v, 6) for v in self.lo], "max": [round(v, 6) for v in self.hi]}
+
+
+@dataclass(frozen=True)
+class Scene:
+    params: SceneParams
+    arrangement: str
+    cuboids: tuple[Cuboid, ...]
+
+    @property
+    def boxes(self) -> list[Cuboid]:
+        return [c for c in self.cuboids if c.kind == "box"]
+
+    def as_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        lo = np.array([c.lo for c in self.cuboids], np.float64)
+        hi = np.array([c.hi for c in self.cuboids], np.float64)
+        kinds = np.array([{"box": 0, "structure": 1, "neighbour": 2}[c.kind] for c in self.cuboids], np.int64)
+        return lo, hi, kinds
+
+
+def _box_slots(arrangement: str) -> tuple[int, int]:
+    """(boxes side by side, boxes per stack)."""
+    if arrangement == "empty":
+        return 0, 0
+    count, _, kind = arrangement.partition("-")
+    return int(count), (2 if kind.startswith("stack") else 1)
+
+
+def build_scene(arrangement: str, params: SceneParams, rng: np.random.Generator) -> Scene:
+    if arrangement not in ARRANGEMENTS:
+        raise ValueError(f"arrangement must be one of {ARRANGEMENTS}, got {arrangement!r}")
+    x_end, y_end, z_end = params.width_m / 2, params.depth_m / 2, params.height_m / 2
+    t, pw, nw = params.board_thickness_m, params.pillar_width_m, params.neighbour_width_m
+    outer = x_end + pw + nw  # the shelf continues into the neighbouring compartments
+    parts = [
+        Cuboid((-outer, -y_end, -z_end - t), (outer, y_end, -z_end), "structure"),  # floor board
+        Cuboid((-outer, -y_end, z_end), (outer, y_end, z_end + t), "structure"),  # ceiling board
+        Cuboid((-outer, -y_end - t, -z_end - 3 * t), (outer, -y_end, z_end + 3 * t), "structure"),  # back panel
+        Cuboid((x_end, -y_end, -z_end - t), (x_end + pw, y_end, z_end + t), "structure"),  # pillar at +x
+        Cuboid((-x_end - pw, -y_end, -z_end - t), (-x_end, y_end, z_end + t), "structure"),  # pillar at -x
+    ]
+    bw, bd, bh = params.box_size_m
+    lo_off, hi_off = params.box_front_offset_m
+    side_by_side, per_stack = _box_slots(arrangement)
+    for n in range(side_by_side):
+        # "placed uniformly": slot centres split the width into equal parts
+        x_centre = -x_end + (n + 0.5) * params.width_m / side_by_side
+        for level in range(per_stack):
+            xc = x_centre + rng.uniform(-params.box_x_jitter_m, params.box_x_jitter_m)
+            front = y_end - rng.uniform(lo_off, hi_off)
+            z0 = -z_end + level * bh
+            parts.append(Cuboid((xc - bw / 2, front - bd, z0), (xc + bw / 2, front, z0 + bh), "box"))
+    # Neighbouring compartments hold a box each so the view beyond the pillars is not empty.
+    for side in (-1, 1):
+        xc = side * (x_end + pw + rng.uniform(0.15, nw - 0.15))
+        front = y_end - rng.uniform(lo_off, hi_off)
+        parts.append(Cuboid((xc - bw / 2, front - bd, -z_end), (xc + bw / 2, front, -z_end + bh), "neighbour"))
+    return Scene(params, arrangement, tuple(parts))
+
+
+def analytic_projection(scene: Scene, voxel_size_m: float) -> np.ndarray:
+    """Eq. 2.13 evaluated on the true solids: for each voxel row (i, k), the front-most voxel j that
+    any solid intersects (cells half-open [iv, (i+1)v), solids closed), as Alg. 2 would find it."""
+    grid = VoxelGrid.for_compartment(scene.params.compartment, voxel_size_m)
+    v = voxel_size_m
+    n_x, n_y, n_z = grid.shape
+    best_j = np.full((n_x, n_z), grid.j_min - 1, np.int64)
+    for c in scene.cuboids:
+        i0, i1 = max(cell_index(c.lo[0], v), grid.i_min), min(cell_index(c.hi[0], v), grid.i_max)
+        k0, k1 = max(cell_index(c.lo[2], v), grid.k_min), min(cell_index(c.hi[2], v), grid.k_max)
+        j_front = min(cell_index(c.hi[1], v), grid.j_max)
+        if i0 > i1 or k0 > k1 or j_front < grid.j_min or cell_index(c.lo[1], v) > grid.j_max:
+            continue
+        view = best_j[i0 - grid.i_min: i1 - grid.i_min + 1, k0 - grid.k_min: k1 - grid.k_min + 1]
+        np.maximum(view, j_front, out=view)
+    return (v * (grid.j_max - best_j)).astype(np.float32)
+
+
+def edge_mask(scene: Scene, voxel_size_m: float, margin_cells: int = 1) -> np.ndarray:
+    """True for projection cells within `margin_cells` of a solid's x or z edge or the grid border:
+    there the true answer flips between neighbouring voxels under sub-millimetre changes."""
+    grid = VoxelGrid.for_compartment(scene.params.compartment, voxel_size_m)
+    v = voxel_size_m
+    n_x, n_z = grid.projection_shape
+    mask = np.zeros((n_x, n_z), bool)
+    m = margin_cells
+    mask[:m + 1, :] = mask[-m - 1:, :] = True
+    mask[:, :m + 1] = mask[:, -m - 1:] = True
+    for c in scene.cuboids:
+        if cell_index(c.lo[1], v) > grid.j_max or cell_index(c.hi[1], v) < grid.j_min:
+            continue
+        k0, k1 = cell_index(c.lo[2], v) - grid.k_min, cell_index(c.hi[2], v) - grid.k_min
+        i0, i1 = cell_index(c.lo[0], v) - grid.i_min, cell_index(c.hi[0], v) - grid.i_min
+        ks = slice(max(k0 - m, 0), max(min(k1 + m + 1, n_z), 0))
+        is_ = slice(max(i0 - m, 0), max(min(i1 + m + 1, n_x), 0))
+        for edge in (i0, i1):
+            mask[max(edge - m, 0): max(min(edge + m + 1, n_x), 0), ks] = True
+        for edge in (k0, k1):
+            mask[is_, max(edge - m, 0): max(min(edge + m + 1, n_z), 0)] = True
+    return mask

@@ -1,0 +1,3 @@
+from shelfscan.tf.buffer import TfBuffer
+
+__all__ = ["TfBuffer"]
