@@ -28,6 +28,7 @@ class SceneParams:
     # Front faces of boxes sit this far behind the compartment's front side (seeded uniform draw).
     box_front_offset_m: tuple[float, float] = (0.01, 0.15)
     box_x_jitter_m: float = 0.02
+    stack_jitter_m: float = 0.01
     neighbour_width_m: float = 0.60  # visible part of each neighbouring compartment
 
     @property
@@ -88,10 +89,15 @@ def build_scene(arrangement: str, params: SceneParams, rng: np.random.Generator)
     side_by_side, per_stack = _box_slots(arrangement)
     for n in range(side_by_side):
         # "placed uniformly": slot centres split the width into equal parts
-        x_centre = -x_end + (n + 0.5) * params.width_m / side_by_side
+        xc = -x_end + (n + 0.5) * params.width_m / side_by_side
+        xc += rng.uniform(-params.box_x_jitter_m, params.box_x_jitter_m)
+        front = y_end - rng.uniform(lo_off, hi_off)
         for level in range(per_stack):
-            xc = x_centre + rng.uniform(-params.box_x_jitter_m, params.box_x_jitter_m)
-            front = y_end - rng.uniform(lo_off, hi_off)
+            if level:
+                # a stacked box sits a little askew and set back, never overhanging forwards: an
+                # overhang would hide a strip of the box below from any camera above it
+                xc += rng.uniform(-params.stack_jitter_m, params.stack_jitter_m)
+                front -= rng.uniform(0.0, params.stack_jitter_m)
             z0 = -z_end + level * bh
             parts.append(Cuboid((xc - bw / 2, front - bd, z0), (xc + bw / 2, front, z0 + bh), "box"))
     # Neighbouring compartments hold a box each so the view beyond the pillars is not empty.
