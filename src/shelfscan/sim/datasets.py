@@ -154,7 +154,7 @@ def _write_image(writer, run, scene, sensor, camera, noise, rng, lo, hi, rp, t_c
     T_C_S = run.T_comp_optical_true(t_capture)
     depth, cos_incidence = render_depth(camera, T_C_S, lo, hi, sensor.max_range_m)
     if noise is not None:
-        depth = apply_depth_noise(depth, cos_incidence, camera, noise, rng)
+        depth = apply_depth_noise(depth, cos_incidence, noise, rng)
     writer.write_depth(stamp_ns, rp.frame_optical, depth.astype(np.float32), encoding=sensor.encoding,
                        record_ns=stamp_ns + 10_000_000)  # the driver publishes ~10 ms after capture
     writer.write_camera_info(stamp_ns, rp.frame_optical, camera, record_ns=stamp_ns + 10_000_000)

@@ -34,7 +34,9 @@ class DepthNoiseParams:
     axial_a_m: float = 0.0012
     axial_b_per_m: float = 0.0019
     axial_c_m: float = 0.4
-    # Disparity quantisation: z = f b / d with d in 1/8 px  [Khoshelham & Elberink, Sensors 2012]
+    # Disparity quantisation: z = f b / d with d in 1/8 px  [Khoshelham & Elberink, Sensors 2012],
+    # at the sensor's native focal length whatever resolution the images are delivered in
+    native_focal_px: float = 525.0
     baseline_m: float = 0.075
     disparity_subpixel: float = 8.0
     # Missing returns: probability rises from 0 at `grazing_start_deg` to 1 at `grazing_full_deg`
@@ -111,8 +113,8 @@ def render_depth(camera: PinholeCamera, T_W_S: np.ndarray, lo: np.ndarray, hi: n
     return depth, cos_incidence
 
 
-def apply_depth_noise(depth: np.ndarray, cos_incidence: np.ndarray, camera: PinholeCamera,
-                      noise: DepthNoiseParams, rng: np.random.Generator) -> np.ndarray:
+def apply_depth_noise(depth: np.ndarray, cos_incidence: np.ndarray, noise: DepthNoiseParams,
+                      rng: np.random.Generator) -> np.ndarray:
     """The realistic sensor: mixed edge returns, grazing-angle dropouts, axial noise, quantisation."""
     out = depth.copy()
     valid = np.isfinite(out)
@@ -132,9 +134,9 @@ def apply_depth_noise(depth: np.ndarray, cos_incidence: np.ndarray, camera: Pinh
     # axial noise growing with distance, then disparity quantisation
     sigma = noise.axial_a_m + noise.axial_b_per_m * (out - noise.axial_c_m) ** 2
     out = out + rng.standard_normal(out.shape) * np.nan_to_num(sigma)
-    focal = 0.5 * (camera.fx + camera.fy)
+    fb = noise.native_focal_px * noise.baseline_m
     with np.errstate(divide="ignore", invalid="ignore"):
-        disparity = np.round(focal * noise.baseline_m / out * noise.disparity_subpixel) / noise.disparity_subpixel
-        out = focal * noise.baseline_m / disparity
+        disparity = np.round(fb / out * noise.disparity_subpixel) / noise.disparity_subpixel
+        out = fb / disparity
     out[~(out > 0)] = np.nan
     return out

@@ -1,0 +1,76 @@
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation, Slerp
+
+from shelfscan import geometry
+from shelfscan.errors import LookupFailed
+from shelfscan.tf import TfBuffer
+
+S = 1_000_000_000
+
+
+def _random_T(rng):
+    return geometry.transform(Rotation.random(random_state=rng.integers(1 << 30)).as_matrix(), rng.normal(size=3))
+
+
+def test_lookup_through_common_ancestor():
+    rng = np.random.default_rng(1)
+    T_map_odom, T_odom_base, T_base_cam, T_map_shelf, T_shelf_comp = (_random_T(rng) for _ in range(5))
+    tf = TfBuffer(max_gap_ns=3 * S)
+    tf.set_transform("map", "shelf", 0, T_map_shelf, static=True)
+    tf.set_transform("/shelf", "comp", 0, T_shelf_comp, static=True)  # leading slash is ignored, as in tf2
+    tf.set_transform("base", "cam", 0, T_base_cam, static=True)
+    for t in (0, 2 * S):
+        tf.set_transform("map", "odom", t, T_map_odom, static=False)
+        tf.set_transform("odom", "base", t, T_odom_base, static=False)
+    expected = geometry.inverse(T_map_shelf @ T_shelf_comp) @ T_map_odom @ T_odom_base @ T_base_cam
+    np.testing.assert_allclose(tf.lookup("comp", "cam", S), expected, atol=1e-12)
+    np.testing.assert_allclose(tf.lookup("cam", "comp", S), geometry.inverse(expected), atol=1e-12)
+    np.testing.assert_allclose(tf.lookup("cam", "cam", S), np.eye(4), atol=1e-12)
+
+
+def test_interpolation_is_linear_and_slerp():
+    rng = np.random.default_rng(2)
+    T0, T1 = _random_T(rng), _random_T(rng)
+    tf = TfBuffer(max_gap_ns=10 * S)
+    tf.set_transform("a", "b", 3 * S, T1, static=False)  # arrives out of order
+    tf.set_transform("a", "b", 1 * S, T0, static=False)
+    got = tf.lookup("a", "b", int(1.25 * S))
+    slerp = Slerp([0, 1], Rotation.from_matrix([T0[:3, :3], T1[:3, :3]]))
+    np.testing.assert_allclose(got[:3, :3], slerp([0.125]).as_matrix()[0], atol=1e-9)
+    np.testing.assert_allclose(got[:3, 3], 0.875 * T0[:3, 3] + 0.125 * T1[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(tf.lookup("a", "b", 3 * S), T1, atol=1e-12)  # exact sample, end of buffer
+
+
+@pytest.mark.parametrize("stamp, reason", [(0, "tf_outside_buffer"), (5 * S, "tf_outside_buffer"),
+                                           (int(2.5 * S), "tf_gap")])
+def test_lookup_refuses_to_guess(stamp, reason):
+    tf = TfBuffer(max_gap_ns=S // 2)
+    for t in (1 * S, 1.2 * S, 2 * S, 2.2 * S, 3 * S):  # 0.8 s holes after 1.2 s and 2.2 s: wider than 0.5 s
+        tf.set_transform("a", "b", int(t), np.eye(4), static=False)
+    with pytest.raises(LookupFailed) as info:
+        tf.lookup("a", "b", stamp)
+    assert info.value.reason == reason
+
+
+def test_unknown_and_disconnected_frames():
+    tf = TfBuffer()
+    tf.set_transform("a", "b", 0, np.eye(4), static=True)
+    tf.set_transform("c", "d", 0, np.eye(4), static=True)
+    with pytest.raises(LookupFailed) as info:
+        tf.lookup("a", "zz", 0)
+    assert info.value.reason == "tf_unknown_frame"
+    with pytest.raises(LookupFailed) as info:
+        tf.lookup("b", "d", 0)
+    assert info.value.reason == "tf_disconnected"
+
+
+def test_static_links_hold_at_any_time_and_clear_empties():
+    tf = TfBuffer()
+    T = geometry.from_euler((1, 2, 3), yaw=0.4)
+    tf.set_transform("a", "b", 5 * S, T, static=True)
+    np.testing.assert_allclose(tf.lookup("a", "b", 0), T)
+    np.testing.assert_allclose(tf.lookup("a", "b", 10**6 * S), T)
+    tf.clear()
+    with pytest.raises(LookupFailed):
+        tf.lookup("a", "b", 0)
