@@ -35,15 +35,25 @@ def test_integrate_matches_naive(seed):
     np.testing.assert_array_equal(a, b)
 
 
-def test_integrate_points_on_voxel_borders():
-    # depths that put points exactly on voxel faces: floor() must agree with the naive twin
-    depth = np.full((CAMERA.height, CAMERA.width), 0.5 - 0.02 * 3, np.float32)
-    a = np.zeros(GRID.shape, np.uint16)
-    b = np.zeros(GRID.shape, np.uint16)
-    T = T_C_S.copy()
-    T[:3, 3] = (0.0, 0.5, 0.0)
-    assert integrate_points(depth, CAMERA, T, GRID, a) == naive.integrate_points(depth, CAMERA, T, GRID, b)
-    np.testing.assert_array_equal(a, b)
+@pytest.mark.parametrize("seed", range(3))
+def test_integrate_points_on_voxel_borders(seed):
+    # Points exactly on voxel faces (in exact arithmetic): floating point may put such a point in either
+    # neighbouring voxel, but in no other. One pixel at a time, so the kernel's voxel is readable.
+    rng = np.random.default_rng(seed)
+    one_pixel = PinholeCamera(1, 1, 10.0, 10.0, 0.0, 0.0)  # the ray is the optical axis
+    for _ in range(40):
+        face = rng.integers(GRID.j_min + 1, GRID.j_max, endpoint=True) * GRID.voxel_size_m
+        T = T_C_S.copy()
+        T[:3, 3] = rng.integers(-5, 5, 3) * GRID.voxel_size_m
+        T[1, 3] = 0.5
+        depth = np.full((1, 1), 0.5 - face, np.float32)  # optical axis = -y_C: lands at y = face
+        counts = np.zeros(GRID.shape, np.uint16)
+        assert integrate_points(depth, one_pixel, T, GRID, counts) == 1
+        got = np.argwhere(counts)[0] + (GRID.i_min, GRID.j_min, GRID.k_min)
+        p = T[:3, :3] @ np.array([0.0, 0.0, float(depth[0, 0])]) + T[:3, 3]
+        q = p / GRID.voxel_size_m
+        for axis in range(3):
+            assert got[axis] in {np.floor(q[axis] - 1e-6), np.floor(q[axis] + 1e-6)}
 
 
 def test_integrate_invalid_only_and_empty_view():

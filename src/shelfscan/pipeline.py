@@ -48,9 +48,10 @@ def replay(path: Path | str, compartments: list[Compartment], approach: str, par
                 else:
                     aggregator.process(item)
         except InputError as err:
-            if aggregator.frames_integrated == 0:
-                raise
             result.error = err
+        result.error = result.error or bag.damage
+        if result.error is not None and aggregator.frames_integrated == 0:
+            raise result.error
     result.read_s = time.perf_counter() - start
     return result
 

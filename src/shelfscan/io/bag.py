@@ -93,6 +93,7 @@ class BagRecording:
         self.path = Path(path)
         self.topics = topics
         self._reader: AnyReader | None = None
+        self.damage: InputError | None = None  # set when the first pass met a damaged part
 
     def __enter__(self) -> "BagRecording":
         if not self.path.exists():
@@ -152,11 +153,15 @@ class BagRecording:
         info = self._connections(self.topics.camera_info, CAMERA_INFO_TYPE)
         static_ids = {c.id for c in tf_static}
         track = CameraInfoTrack()
-        for connection, msg in self._messages(tf + tf_static + info):
-            if connection.msgtype == CAMERA_INFO_TYPE:
-                track.add(msg)
-            else:
-                add_tf_message(buffer, msg, static=connection.id in static_ids)
+        try:
+            for connection, msg in self._messages(tf + tf_static + info):
+                if connection.msgtype == CAMERA_INFO_TYPE:
+                    track.add(msg)
+                else:
+                    add_tf_message(buffer, msg, static=connection.id in static_ids)
+        except InputError as err:
+            # Damage part-way: the images before it can still be integrated with the tf read so far.
+            self.damage = err
         return track
 
     def frames(self, cameras: CameraInfoTrack, *, downsample: int = 1) -> Iterator[DepthFrame | FrameError]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -13,33 +15,33 @@ COUNT_MAX = np.iinfo(np.uint16).max
 
 
 @njit(**NJIT_OPTIONS)
-def _integrate_points(depth, fx, fy, cx, cy, T, voxel, i_min, j_min, k_min, counts):
+def _integrate_points(depth, x_over_z, y_over_z, T, voxel, i_min, j_min, k_min, counts):
     # Alg. 1: back-project (eq. 2.2), transform to the compartment, floor(p / v), update the voxel.
+    # p / v - index_min = d * (R ray) / v + (t / v - index_min): scale and offset are folded into the
+    # transform once, and the row's part of R ray once per row, leaving 3 fused multiply-adds a pixel.
     height, width = depth.shape
     n_x, n_y, n_z = counts.shape
-    r00, r01, r02, tx = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
-    r10, r11, r12, ty = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
-    r20, r21, r22, tz = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
-    inv_voxel = 1.0 / voxel
+    s = 1.0 / voxel
+    a0, a1, a2 = T[0, 0] * s, T[1, 0] * s, T[2, 0] * s
+    c0, c1, c2 = T[0, 3] * s - i_min, T[1, 3] * s - j_min, T[2, 3] * s - k_min
     inside = 0
     for v in range(height):
-        y_over_z = (v - cy) / fy
+        yz = y_over_z[v]
+        b0 = (T[0, 1] * yz + T[0, 2]) * s
+        b1 = (T[1, 1] * yz + T[1, 2]) * s
+        b2 = (T[2, 1] * yz + T[2, 2]) * s
         for u in range(width):
-            d = depth[v, u]
-            if not (d > 0.0) or d == np.inf:  # NaN, zero, negative and inf are no return
+            d = np.float64(depth[v, u])
+            if not (d > 0.0 and d < np.inf):  # NaN, zero, negative and inf are no return
                 continue
-            x = d * (u - cx) / fx
-            y = d * y_over_z
-            z = np.float64(d)
-            px = r00 * x + r01 * y + r02 * z + tx
-            py = r10 * x + r11 * y + r12 * z + ty
-            pz = r20 * x + r21 * y + r22 * z + tz
-            i = int(np.floor(px * inv_voxel)) - i_min
-            j = int(np.floor(py * inv_voxel)) - j_min
-            k = int(np.floor(pz * inv_voxel)) - k_min
+            xz = x_over_z[u]
+            i = math.floor(d * (xz * a0 + b0) + c0)
+            j = math.floor(d * (xz * a1 + b1) + c1)
+            k = math.floor(d * (xz * a2 + b2) + c2)
             if 0 <= i < n_x and 0 <= j < n_y and 0 <= k < n_z:
-                if counts[i, j, k] < COUNT_MAX:
-                    counts[i, j, k] += 1
+                count = counts[i, j, k]
+                if count < COUNT_MAX:
+                    counts[i, j, k] = count + 1
                 inside += 1
     return inside
 
@@ -56,21 +58,30 @@ def integrate_points(depth_m: np.ndarray, camera: PinholeCamera, T_C_S: np.ndarr
     T = np.ascontiguousarray(T_C_S, dtype=np.float64)
     if T.shape != (4, 4):
         raise ValueError(f"T_C_S must be 4x4, got {T.shape}")
-    return _integrate_points(depth_m, camera.fx, camera.fy, camera.cx, camera.cy, T, grid.voxel_size_m,
-                             grid.i_min, grid.j_min, grid.k_min, counts)
+    x_over_z, y_over_z = camera.rays()
+    return _integrate_points(depth_m, x_over_z, y_over_z, T, grid.voxel_size_m, grid.i_min, grid.j_min, grid.k_min,
+                             counts)
 
 
 @njit(**NJIT_OPTIONS)
 def _project_first_hit(counts, min_hits, voxel):
-    # Alg. 2: from the front layer (j_max) walk back along y to the first occupied voxel.
+    # Alg. 2: from the front layer (j_max) walk back along y to the first occupied voxel. All rows k
+    # of one i walk together, so memory is read along its contiguous k axis.
     n_x, n_y, n_z = counts.shape
     D = np.empty((n_x, n_z), np.float32)
+    first = np.empty(n_z, np.int64)
     for i in range(n_x):
+        first[:] = -1
+        remaining = n_z
+        for j in range(n_y - 1, -1, -1):
+            for k in range(n_z):
+                if first[k] < 0 and counts[i, j, k] >= min_hits:
+                    first[k] = j
+                    remaining -= 1
+            if remaining == 0:
+                break
         for k in range(n_z):
-            j = n_y - 1
-            while j >= 0 and counts[i, j, k] < min_hits:
-                j -= 1
-            D[i, k] = voxel * (n_y - 1 - j)
+            D[i, k] = voxel * (n_y - 1 - first[k])
     return D
 
 
