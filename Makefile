@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench venv clean
+.PHONY: demo test bench bench-calibration venv clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON_SYS) -m venv --system-site-packages $(VENV)
@@ -23,6 +23,10 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/assisted.py
+
+# simulates the 28 thesis scans (~2.5 min, 2.5 GB in /tmp) and scores the Assisted approach on each
+bench-calibration: $(STAMP)
+	$(PY) bench/calibration.py --dataset thesis
 
 clean:
 	rm -rf $(VENV) demo_out bench/out

@@ -107,3 +107,26 @@ def test_projection_front_layer_is_zero_distance():
     counts[:, -1, :] = 1
     counts[:, 0, :] = 1
     np.testing.assert_array_equal(project_first_hit(counts, 1, 0.02), 0.0)
+
+
+def test_renderer_matches_naive():
+    from shelfscan.sim.scene import SceneParams, build_scene
+    from shelfscan.sim.sensor import render_depth
+
+    scene = build_scene("4-stacks", SceneParams(), np.random.default_rng(0))
+    lo, hi, _ = scene.as_arrays()
+    camera = PinholeCamera(16, 12, 13.0, 14.0, 7.5, 5.5)
+    rng = np.random.default_rng(4)
+    for x in (-0.7, -0.1, 0.45):
+        T = T_C_S.copy()
+        T[:3, 3] = (x, 0.7, 0.12 + rng.normal(0, 0.01))
+        depth, cos_incidence = render_depth(camera, T, lo, hi, 4.0)
+        np.testing.assert_allclose(depth, naive.render_depth(camera, T, lo, hi, 4.0), rtol=1e-12)
+        seen = np.isfinite(depth)
+        assert seen.mean() > 0.5 and (cos_incidence[seen] > 0).all() and (cos_incidence[seen] <= 1).all()
+    # an empty view: looking away from the shelf sees nothing within range
+    away = T_C_S.copy()
+    away[:3, :3] = -away[:3, :3] @ np.diag([1.0, -1, 1])
+    away[:3, 3] = (0, 0.7, 0.1)
+    depth, _ = render_depth(camera, away, lo, hi, 4.0)
+    assert np.isnan(depth).all() and np.isnan(naive.render_depth(camera, away, lo, hi, 4.0)).all()

@@ -7,6 +7,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from shelfscan.aggregator import APPROACHES
 from shelfscan.config import AssistedParams, ReplayOptions, Topics, UpdateRule, load_compartments
 from shelfscan.errors import ShelfscanError
 
@@ -108,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reconstruct", help="replay a recording and build each compartment's projection")
     p.add_argument("bag", type=Path, help="ROS 1 .bag file or ROS 2 bag folder")
     p.add_argument("--compartments", type=Path, required=True, help="YAML with a 'compartments:' list")
-    p.add_argument("--approach", default="assisted", choices=["assisted"])
+    p.add_argument("--approach", default="assisted", choices=sorted(APPROACHES))
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--voxel-size", type=float, help=f"metres (default {AssistedParams().voxel_size_m})")
     p.add_argument("--downsample", type=int, help="keep every N-th image (default 1)")

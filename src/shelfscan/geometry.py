@@ -73,18 +73,7 @@ class PinholeCamera:
         return (u - self.cx) / self.fx, (v - self.cy) / self.fy
 
     def backproject(self, depth_m: np.ndarray) -> np.ndarray:
-        """Thesis eq. 2.2/2.3: (H, W) depth -> (H, W, 3) points in the sensor frame (NaN stays NaN)."""
+        """Thesis eq. 2.2/2.3: (H, W) depth -> (H, W, 3) points in the sensor frame; no return -> NaN."""
         x_over_z, y_over_z = self.rays()
-        d = depth_m.astype(np.float64)
+        d = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, np.nan).astype(np.float64)
         return np.stack([d * x_over_z[None, :], d * y_over_z[:, None], d], axis=-1)
-
-    def scaled(self, factor: int) -> "PinholeCamera":
-        """Intrinsics of the image subsampled by an integer factor (pixel centres kept consistent)."""
-        return PinholeCamera(
-            self.width // factor,
-            self.height // factor,
-            self.fx / factor,
-            self.fy / factor,
-            (self.cx + 0.5) / factor - 0.5,
-            (self.cy + 0.5) / factor - 0.5,
-        )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,8 +50,9 @@ DATASETS = {
 
 
 def _seed(seed: int, *keys: str) -> np.random.Generator:
-    words = [int.from_bytes(k.encode()[:8].ljust(8, b"\0"), "little") for k in keys]
-    return np.random.default_rng(np.random.SeedSequence([seed, *words, len(keys)]))
+    """An independent stream per (seed, keys): every recording and scene draws its own errors."""
+    words = [int.from_bytes(hashlib.sha256(k.encode()).digest()[:8], "little") for k in keys]
+    return np.random.default_rng(np.random.SeedSequence([seed, *words]))
 
 
 def _pose_yaml(stamp_ns: int, T: np.ndarray) -> dict:

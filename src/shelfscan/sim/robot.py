@@ -48,10 +48,10 @@ class RobotParams:
 class RobotErrorParams:
     """Realistic-mode errors of localisation, tower and clock. Zero in ideal mode. Sources in README."""
 
-    odom_scale_sigma: float = 0.01  # wheel odometry distance error, 1 sigma (1 %)
+    odom_scale_sigma: float = 0.015  # wheel odometry distance error, 1 sigma (1.5 %)
     odom_yaw_bias_sigma_dps: float = 0.1  # gyro/wheel heading drift, deg/s
     correction_interval_s: tuple[float, float] = (0.7, 1.3)  # laser/marker localisation updates
-    correction_sigma_m: float = 0.0015  # per axis, of each refined position
+    correction_sigma_m: float = 0.0025  # per axis, of each refined position
     correction_yaw_sigma_deg: float = 0.05
     sway_freq_hz: float = 1.8
     sway_decay_s: float = 1.5  # after the acceleration phase that ended `lead_in_s` before recording
