@@ -42,7 +42,7 @@ def test_interpolation_is_linear_and_slerp():
     np.testing.assert_allclose(tf.lookup("a", "b", 3 * S), T1, atol=1e-12)  # exact sample, end of buffer
 
 
-@pytest.mark.parametrize("stamp, reason", [(0, "tf_outside_buffer"), (5 * S, "tf_outside_buffer"),
+@pytest.mark.parametrize("stamp, reason", [(0, "tf_before_buffer"), (5 * S, "tf_after_buffer"),
                                            (int(2.5 * S), "tf_gap")])
 def test_lookup_refuses_to_guess(stamp, reason):
     tf = TfBuffer(max_gap_ns=S // 2)
@@ -69,8 +69,23 @@ def test_static_links_hold_at_any_time_and_clear_empties():
     tf = TfBuffer()
     T = geometry.from_euler((1, 2, 3), yaw=0.4)
     tf.set_transform("a", "b", 5 * S, T, static=True)
+    tf.set_transform("b", "c", 5 * S, T, static=False)
     np.testing.assert_allclose(tf.lookup("a", "b", 0), T)
     np.testing.assert_allclose(tf.lookup("a", "b", 10**6 * S), T)
+    tf.clear(keep_static=True)  # a time jump: dynamic history goes, the static tree stays
+    np.testing.assert_allclose(tf.lookup("a", "b", 0), T)
+    with pytest.raises(LookupFailed):
+        tf.lookup("a", "c", 5 * S)
     tf.clear()
     with pytest.raises(LookupFailed):
         tf.lookup("a", "b", 0)
+
+
+def test_cache_keeps_only_recent_history():
+    tf = TfBuffer(cache_ns=2 * S)
+    for n in range(1000):  # 100 s at 10 Hz
+        tf.set_transform("a", "b", n * S // 10, geometry.transform(None, (n, 0, 0)), static=False)
+    np.testing.assert_allclose(tf.lookup("a", "b", int(99.85 * S))[0, 3], 998.5)
+    with pytest.raises(LookupFailed) as info:
+        tf.lookup("a", "b", 50 * S)
+    assert info.value.reason == "tf_before_buffer"

@@ -70,11 +70,37 @@ class SceneAggregator:
         self.params = params
         self.tf = tf
         self.lock = threading.Lock()
+        self._model_type = model_type
         self.frames_seen = 0
-        self.states = {c.frame_id: CompartmentState(c, model_type(c, params)) for c in compartments}
+        self.states: dict[str, CompartmentState] = {}
+        for compartment in compartments:
+            self.add_compartment(compartment)
 
-    def process(self, frame: DepthFrame) -> None:
-        """Integrate one frame into every compartment whose pose can be looked up."""
+    def add_compartment(self, compartment: Compartment) -> None:
+        with self.lock:
+            if compartment.frame_id in self.states:
+                raise ConfigError(f"compartment '{compartment.frame_id}' is already active")
+            self.states[compartment.frame_id] = CompartmentState(compartment,
+                                                                 self._model_type(compartment, self.params))
+
+    def remove_compartment(self, frame_id: str) -> None:
+        with self.lock:
+            if self.states.pop(frame_id, None) is None:
+                raise ConfigError(f"compartment '{frame_id}' is not active")
+
+    def reset(self, frame_id: str | None = None) -> None:
+        """Empty one compartment's model (or every one): a fresh start, same parameters."""
+        with self.lock:
+            if frame_id is not None and frame_id not in self.states:
+                raise ConfigError(f"compartment '{frame_id}' is not active")
+            for fid, state in self.states.items():
+                if frame_id is None or fid == frame_id:
+                    state.model.reset()
+                    self.states[fid] = CompartmentState(state.compartment, state.model)
+
+    def process(self, frame: DepthFrame) -> list[LookupFailed]:
+        """Integrate one frame into every compartment whose pose can be looked up; returns the failures."""
+        failures = []
         with self.lock:
             self.frames_seen += 1
             for frame_id, state in self.states.items():
@@ -82,6 +108,7 @@ class SceneAggregator:
                     T_C_S = self.tf.lookup(frame_id, frame.frame_id, frame.stamp_ns)
                 except LookupFailed as err:
                     state.skip(err.reason, str(err))
+                    failures.append(err)
                     continue
                 start = time.perf_counter()
                 pose, diagnostics = state.model.integrate(frame, T_C_S)
@@ -89,6 +116,7 @@ class SceneAggregator:
                 state.stamps_ns.append(frame.stamp_ns)
                 state.poses.append(pose)
                 state.diagnostics.append(diagnostics)
+        return failures
 
     def skip_frame(self, reason: str, message: str) -> None:
         """A frame that could not be decoded counts as skipped for every compartment."""
@@ -103,6 +131,8 @@ class SceneAggregator:
 
     def snapshot(self, frame_id: str) -> Snapshot:
         with self.lock:
-            state = self.states[frame_id]
+            state = self.states.get(frame_id)
+            if state is None:
+                raise ConfigError(f"compartment '{frame_id}' is not active (active: {', '.join(self.states)})")
             return Snapshot(frame_id, state.model.projection(), state.frames_integrated,
                             state.stamps_ns[-1] if state.stamps_ns else None)

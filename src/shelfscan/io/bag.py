@@ -5,15 +5,13 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from shelfscan import geometry
 from shelfscan.config import Topics
 from shelfscan.errors import FrameError, InputError
-from shelfscan.geometry import PinholeCamera
-from shelfscan.io.images import DepthFrame, camera_from_info, decode_depth
+from shelfscan.io.images import DepthFrame
+from shelfscan.io.messages import CameraInfoTrack, add_tf_message, frame_from_messages, stamp_ns
 from shelfscan.tf import TfBuffer
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
@@ -28,62 +26,6 @@ def typestore_for(*, ros1: bool):
     store = get_typestore(Stores.ROS1_NOETIC)
     store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", TF_TYPE))
     return store
-
-
-def stamp_ns(header) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-
-
-def transform_msg_to_matrix(tf) -> np.ndarray:
-    t, r = tf.translation, tf.rotation
-    return geometry.from_quat((t.x, t.y, t.z), (r.x, r.y, r.z, r.w))
-
-
-def add_tf_message(buffer: TfBuffer, msg, *, static: bool) -> int:
-    for ts in msg.transforms:
-        buffer.set_transform(ts.header.frame_id, ts.child_frame_id, stamp_ns(ts.header),
-                             transform_msg_to_matrix(ts.transform), static=static)
-    return len(msg.transforms)
-
-
-def frame_from_messages(image, camera: PinholeCamera) -> DepthFrame:
-    """An Image message + the matching intrinsics -> DepthFrame (raises FrameError)."""
-    if (image.width, image.height) != (camera.width, camera.height):
-        raise FrameError(
-            f"image is {image.width}x{image.height} but its camera_info says {camera.width}x{camera.height}",
-            reason="size_mismatch",
-        )
-    depth = decode_depth(encoding=image.encoding, height=image.height, width=image.width, step=image.step,
-                         is_bigendian=bool(image.is_bigendian), data=image.data)
-    return DepthFrame(depth, camera, stamp_ns(image.header), image.header.frame_id.lstrip("/"))
-
-
-class CameraInfoTrack:
-    """Intrinsics by stamp: the camera_info with the image's stamp, else the latest one before it."""
-
-    def __init__(self) -> None:
-        self._by_stamp: dict[int, PinholeCamera] = {}
-        self._stamps: np.ndarray | None = None
-
-    def add(self, msg) -> None:
-        # ROS 1 names the matrices K and P, ROS 2 k and p.
-        K = msg.k if hasattr(msg, "k") else msg.K
-        P = msg.p if hasattr(msg, "p") else msg.P
-        self._by_stamp[stamp_ns(msg.header)] = camera_from_info(width=msg.width, height=msg.height, K=K, P=P)
-        self._stamps = None
-
-    def __len__(self) -> int:
-        return len(self._by_stamp)
-
-    def at(self, stamp: int) -> PinholeCamera:
-        if stamp in self._by_stamp:
-            return self._by_stamp[stamp]
-        if self._stamps is None:
-            self._stamps = np.array(sorted(self._by_stamp), dtype=np.int64)
-        i = int(np.searchsorted(self._stamps, stamp, side="right")) - 1
-        if i < 0:
-            raise FrameError(f"no camera_info at or before image stamp {stamp / 1e9:.3f} s", reason="no_camera_info")
-        return self._by_stamp[int(self._stamps[i])]
 
 
 class BagRecording:

@@ -40,6 +40,13 @@ class _Link:
         self._quats.append(q)
         self._arrays = None
 
+    def prune_before(self, stamp_ns: int) -> None:
+        stamps, trans, quats = self.arrays()
+        keep = max(int(np.searchsorted(stamps, stamp_ns)) - 1, 0)  # one sample before, to interpolate from
+        if keep:
+            self._stamps, self._trans, self._quats = self._stamps[keep:], self._trans[keep:], self._quats[keep:]
+            self._arrays = (stamps[keep:], trans[keep:], quats[keep:])
+
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._arrays is None:
             stamps = np.asarray(self._stamps, dtype=np.int64)
@@ -60,9 +67,11 @@ class _Link:
         stamps, trans, quats = self.arrays()
         if len(stamps) == 0 or stamp_ns < stamps[0] or stamp_ns > stamps[-1]:
             span = f"[{stamps[0] / 1e9:.3f}, {stamps[-1] / 1e9:.3f}] s" if len(stamps) else "no samples"
+            # "after" may still arrive (live); "before" never will
+            late = len(stamps) == 0 or stamp_ns > stamps[-1]
             raise LookupFailed(
                 f"{self.parent} -> {child}: stamp {stamp_ns / 1e9:.3f} s outside the buffer {span}",
-                reason="tf_outside_buffer",
+                reason="tf_after_buffer" if late else "tf_before_buffer",
             )
         i = int(np.searchsorted(stamps, stamp_ns, side="left"))
         if stamps[i] == stamp_ns:
@@ -81,12 +90,19 @@ class _Link:
 class TfBuffer:
     """Holds the tf tree; `lookup(target, source, stamp_ns)` returns T_target_source."""
 
-    def __init__(self, *, max_gap_ns: int = DEFAULT_MAX_GAP_NS) -> None:
+    def __init__(self, *, max_gap_ns: int = DEFAULT_MAX_GAP_NS, cache_ns: int | None = None) -> None:
+        """cache_ns: keep this much dynamic history (live use); None keeps everything (offline replay)."""
         self.max_gap_ns = int(max_gap_ns)
+        self.cache_ns = cache_ns
         self._links: dict[str, _Link] = {}
+        self._added = 0
 
-    def clear(self) -> None:
-        self._links.clear()
+    def clear(self, *, keep_static: bool = False) -> None:
+        """Forget the history; a time jump keeps the static tree, which does not depend on time."""
+        if keep_static:
+            self._links = {child: link for child, link in self._links.items() if link.static}
+        else:
+            self._links.clear()
 
     @property
     def frames(self) -> set[str]:
@@ -99,6 +115,11 @@ class TfBuffer:
             # A new or re-parented link starts a fresh history: old samples belong to another tree.
             link = self._links[child] = _Link(parent, static)
         link.add(stamp_ns, np.asarray(T_parent_child, dtype=np.float64))
+        self._added += 1
+        if self.cache_ns is not None and not static and self._added % 256 == 0:
+            for other in self._links.values():
+                if not other.static:
+                    other.prune_before(int(stamp_ns) - self.cache_ns)
 
     def _chain_to_root(self, frame: str) -> list[str]:
         chain = [frame]

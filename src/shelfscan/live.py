@@ -1,0 +1,124 @@
+"""Live input without ROS: messages in arrival order -> SceneAggregator, as the ROS node receives them.
+
+Offline replay reads the whole tf first; live, the tf that covers an image's stamp arrives a little
+after the image. So an image waits here until tf has passed its stamp and its camera_info is known,
+or until it has waited long enough, and is then integrated (or skipped and counted). A stamp far
+behind the newest one seen (a bag played again) clears the tf history and the models.
+"""
+
+from __future__ import annotations
+
+import collections
+from collections import Counter
+from dataclasses import dataclass
+
+from shelfscan.aggregator import SceneAggregator
+from shelfscan.config import Compartment
+from shelfscan.errors import FrameError, LookupFailed
+from shelfscan.io.messages import CameraInfoTrack, add_tf_message, frame_from_messages, stamp_ns
+from shelfscan.tf import TfBuffer
+
+S = 1_000_000_000
+
+
+@dataclass(frozen=True, kw_only=True)
+class LiveParams:
+    wait_for_tf_s: float = 0.5  # stamp time: give up once tf is this far past an image still not covered
+    max_wait_wall_s: float = 2.0  # wall time: give up on an image however tf behaves
+    time_jump_s: float = 1.0  # a stamp this far behind the newest one means time went backwards
+    tf_cache_s: float = 30.0
+    camera_info_kept: int = 300
+
+
+class LiveAggregator:
+    def __init__(self, compartments: list[Compartment], approach: str, params,
+                 live: LiveParams = LiveParams(), on_problem=None) -> None:
+        self.live = live
+        self.tf = TfBuffer(cache_ns=int(live.tf_cache_s * S))
+        self.cameras = CameraInfoTrack(max_entries=live.camera_info_kept)
+        self.aggregator = SceneAggregator(compartments, approach, params, self.tf)
+        self.pending: collections.deque = collections.deque()  # (image msg, stamp, wall time received)
+        self.newest_stamp_ns: int | None = None
+        self.newest_tf_stamp_ns: int | None = None
+        self.resets = 0
+        self.last_reset = ""
+        self.problems: Counter = Counter()  # cause -> count, across all compartments
+        self._on_problem = on_problem or (lambda reason, message: None)
+
+    # --- events ------------------------------------------------------------------------------
+    def _time(self, stamp: int) -> None:
+        newest = self.newest_stamp_ns
+        if newest is not None and stamp < newest - int(self.live.time_jump_s * S):
+            self.reset_all(f"time jumped back by {(newest - stamp) / S:.1f} s")
+        self.newest_stamp_ns = stamp if self.newest_stamp_ns is None else max(self.newest_stamp_ns, stamp)
+
+    def on_tf(self, msg, *, static: bool) -> None:
+        if not static and msg.transforms:
+            stamp = max(stamp_ns(t.header) for t in msg.transforms)
+            self._time(stamp)
+            self.newest_tf_stamp_ns = stamp if self.newest_tf_stamp_ns is None else max(self.newest_tf_stamp_ns,
+                                                                                         stamp)
+        add_tf_message(self.tf, msg, static=static)
+
+    def on_camera_info(self, msg) -> None:
+        self._time(stamp_ns(msg.header))
+        try:
+            self.cameras.add(msg)
+        except FrameError as err:
+            self._problem(err.reason, str(err))
+
+    def on_image(self, msg, wall_s: float) -> None:
+        stamp = stamp_ns(msg.header)
+        self._time(stamp)
+        self.pending.append((msg, stamp, wall_s))
+
+    # --- processing --------------------------------------------------------------------------
+    def _problem(self, reason: str, message: str) -> None:
+        self.problems[reason] += 1
+        if self.problems[reason] == 1:
+            self._on_problem(reason, message)
+
+    def _ready(self, msg, stamp: int, waited_s: float) -> bool:
+        if waited_s > self.live.max_wait_wall_s:
+            return True
+        newest_tf = self.newest_tf_stamp_ns
+        tf_given_up = newest_tf is not None and newest_tf - stamp > int(self.live.wait_for_tf_s * S)
+        camera_known = self.cameras.has(stamp) or (self.cameras.newest_stamp or -1) > stamp
+        if not camera_known and not tf_given_up:
+            return False
+        for frame_id in list(self.aggregator.states):
+            try:
+                self.tf.lookup(frame_id, msg.header.frame_id, stamp)
+            except LookupFailed as err:
+                if err.reason == "tf_after_buffer" and not tf_given_up:
+                    return False
+        return True
+
+    def poll(self, wall_s: float) -> int:
+        """Integrate every pending image that is ready, oldest first; returns how many were handled."""
+        handled = 0
+        while self.pending:
+            msg, stamp, received = self.pending[0]
+            if not self._ready(msg, stamp, wall_s - received):
+                break
+            self.pending.popleft()
+            handled += 1
+            try:
+                frame = frame_from_messages(msg, self.cameras.at(stamp))
+            except FrameError as err:
+                self._problem(err.reason, str(err))
+                self.aggregator.skip_frame(err.reason, str(err))
+                continue
+            for failure in self.aggregator.process(frame):
+                self._problem(failure.reason, str(failure))
+        return handled
+
+    def reset_all(self, why: str) -> None:
+        self.tf.clear(keep_static=True)
+        self.cameras.clear()
+        self.pending.clear()
+        self.aggregator.reset()
+        self.newest_stamp_ns = self.newest_tf_stamp_ns = None
+        self.resets += 1
+        self.last_reset = why
+        self._on_problem("reset", why)
