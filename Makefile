@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench bench-calibration venv clean
+.PHONY: demo test bench bench-calibration venv ros clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON_SYS) -m venv --system-site-packages $(VENV)
@@ -18,7 +18,11 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/shelfscan demo demo_out
 
-test: $(STAMP)
+# Debian's ROS 1 packages (installed when missing and root) and the generated service module
+ros: $(STAMP)
+	bash ros/setup.sh $(PY)
+
+test: $(STAMP) ros
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 bench: $(STAMP)
@@ -29,4 +33,4 @@ bench-calibration: $(STAMP)
 	$(PY) bench/calibration.py --dataset thesis
 
 clean:
-	rm -rf $(VENV) demo_out bench/out
+	rm -rf $(VENV) demo_out bench/out build

@@ -94,6 +94,12 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_node(args) -> int:
+    from shelfscan.ros.node import run_node
+
+    return run_node(args.config)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="shelfscan", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -125,6 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference", type=Path, help="a projection.npy to compare against (e.g. the ideal run's)")
     p.set_defaults(func=cmd_evaluate)
 
+    p = sub.add_parser("node", help="run the scene_aggregator ROS 1 node (needs ROS; see README)")
+    p.add_argument("--config", type=Path, help="YAML with approach, parameters, compartments, topics")
+    p.set_defaults(func=cmd_node)
+
     p = sub.add_parser("demo", help="simulate the smoke set, reconstruct and score it")
     p.add_argument("out_dir", type=Path, nargs="?", default=Path("demo_out"))
     p.set_defaults(func=cmd_demo)
@@ -132,7 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    # rosrun/roslaunch append remappings (name:=value, __name:=...) that are ROS's, not ours
+    args = build_parser().parse_args([a for a in argv if ":=" not in a])
     try:
         return args.func(args)
     except ShelfscanError as err:

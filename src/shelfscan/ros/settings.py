@@ -1,0 +1,95 @@
+"""The node's settings: a YAML config file, overridden by the node's private ROS parameters.
+
+    approach: assisted
+    parameters: {voxel_size_m: 0.004, update: hits, min_hits: 3}   # the approach's parameter record
+    compartments: [{frame_id: shelf_1_c2, size: [1.4, 0.5, 0.36]}]  # the --compartments format
+    topics: {image: /image_rect, camera_info: /camera_info, tf: /tf, tf_static: /tf_static}
+    live: {wait_for_tf_s: 0.5, time_jump_s: 1.0}
+    queue_size: 1000          # images waiting for the integration thread; beyond it they are dropped
+    publish_rate_hz: 1.0      # colour-mapped projection images and diagnostics
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from shelfscan.aggregator import approach_types
+from shelfscan.config import Compartment, Topics, load_yaml, parse_compartments
+from shelfscan.errors import ConfigError
+from shelfscan.live import LiveParams
+
+KEYS = {"approach", "parameters", "compartments", "topics", "live", "queue_size", "publish_rate_hz"}
+
+
+@dataclass(frozen=True, kw_only=True)
+class NodeSettings:
+    approach: str = "assisted"
+    parameters: Any = None
+    compartments: tuple[Compartment, ...] = ()
+    topics: Topics = field(default_factory=Topics)
+    live: LiveParams = field(default_factory=LiveParams)
+    queue_size: int = 1000
+    publish_rate_hz: float = 1.0
+
+
+def _record(cls, values: Any, where: str):
+    if values is None:
+        return cls()
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"{where}: expected a mapping of {cls.__name__} fields")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ConfigError(f"{where}.{unknown[0]}: unknown field (known: {', '.join(sorted(names))})")
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{where}: {err}") from err
+
+
+def merge(base: Mapping, override: Mapping) -> dict:
+    out = dict(base)
+    for key, value in override.items():
+        out[key] = merge(out[key], value) if isinstance(value, Mapping) and isinstance(out.get(key), Mapping) else value
+    return out
+
+
+def parse_settings(data: Mapping, source: str) -> NodeSettings:
+    unknown = sorted(set(data) - KEYS)
+    if unknown:
+        raise ConfigError(f"{source}: unknown key '{unknown[0]}' (known: {', '.join(sorted(KEYS))})")
+    approach = data.get("approach", NodeSettings.approach)
+    params_type, _ = approach_types(approach)
+    compartments = ()
+    if data.get("compartments"):
+        compartments = tuple(parse_compartments({"compartments": data["compartments"]}, source))
+    settings = NodeSettings(
+        approach=approach,
+        parameters=_record(params_type, data.get("parameters"), f"{source}: parameters"),
+        compartments=compartments,
+        topics=_record(Topics, data.get("topics"), f"{source}: topics"),
+        live=_record(LiveParams, data.get("live"), f"{source}: live"),
+        queue_size=int(data.get("queue_size", NodeSettings.queue_size)),
+        publish_rate_hz=float(data.get("publish_rate_hz", NodeSettings.publish_rate_hz)),
+    )
+    if settings.queue_size < 1:
+        raise ConfigError(f"{source}: queue_size must be >= 1")
+    return settings
+
+
+def load_settings(config_path, ros_params: Mapping | None) -> NodeSettings:
+    data: dict = {}
+    source = "node settings"
+    if config_path is not None:
+        loaded = load_yaml(config_path)
+        if loaded is not None and not isinstance(loaded, Mapping):
+            raise ConfigError(f"{config_path}: expected a mapping at the top level")
+        data = dict(loaded or {})
+        source = str(config_path)
+    if ros_params:
+        data = merge(data, {k: v for k, v in ros_params.items() if k in KEYS})
+        source += " + ROS parameters"
+    return parse_settings(data, source)

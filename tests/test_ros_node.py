@@ -1,0 +1,208 @@
+"""The scene_aggregator node against a real roscore, fed by a real `rosbag play`."""
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from shelfscan.aggregator import SceneAggregator
+from shelfscan.config import AssistedParams, load_compartments
+from shelfscan.io.bag import BagRecording
+from shelfscan.pipeline import replay
+from shelfscan.tf import TfBuffer
+
+NAME = "realistic_left_2-boxes"
+VOXEL = 0.01
+
+if shutil.which("roscore") is None or shutil.which("rosbag") is None:
+    if os.environ.get("CI"):
+        raise RuntimeError("CI must have ROS 1 (ros/setup.sh installs it): roscore or rosbag not found")
+    pytest.skip("ROS 1 is not installed (make ros installs it as root)", allow_module_level=True)
+
+rospy = pytest.importorskip("rospy")
+srv = pytest.importorskip("shelfscan_msgs.srv")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _stop(proc):
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def ros_env(tmp_path_factory):
+    port = _free_port()
+    home = tmp_path_factory.mktemp("ros_home")
+    env = {**os.environ, "ROS_MASTER_URI": f"http://127.0.0.1:{port}", "ROS_HOSTNAME": "127.0.0.1",
+           "ROS_HOME": str(home), "ROS_PACKAGE_PATH": str(ROOT / "ros"),
+           "PYTHONPATH": str(ROOT / "build" / "ros" / "python")}
+    master = subprocess.Popen(["roscore", "-p", str(port)], env=env, start_new_session=True,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    saved = {k: os.environ.get(k) for k in ("ROS_MASTER_URI", "ROS_HOSTNAME")}
+    os.environ.update(ROS_MASTER_URI=env["ROS_MASTER_URI"], ROS_HOSTNAME="127.0.0.1")
+    import rosgraph
+
+    deadline = time.monotonic() + 30
+    while not rosgraph.is_master_online():
+        assert time.monotonic() < deadline and master.poll() is None, "roscore did not come up"
+        time.sleep(0.2)
+    yield env
+    _stop(master)
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
+@pytest.fixture()
+def node(ros_env, tmp_path, smoke_dir):
+    config = tmp_path / "node.yaml"
+    config.write_text(f"approach: assisted\nparameters: {{voxel_size_m: {VOXEL}}}\n"
+                      "compartments: [{frame_id: shelf_1_c2, size: [1.4, 0.5, 0.36]}]\n")
+    exe = Path(sys.executable).with_name("shelfscan")
+    log = open(tmp_path / "node.log", "w")
+    proc = subprocess.Popen([str(exe), "node", "--config", str(config)], env=ros_env, start_new_session=True,
+                            stdout=log, stderr=subprocess.STDOUT)
+    try:
+        rospy.wait_for_service("/req_agg_scene_data", timeout=60)
+    except rospy.ROSException:
+        _stop(proc)
+        raise AssertionError((tmp_path / "node.log").read_text())
+    yield proc
+    _stop(proc)
+    log.close()
+
+
+def _play(ros_env, bag, *extra, wait=True):
+    proc = subprocess.Popen(["rosbag", "play", "-q", *extra, str(bag)], env=ros_env, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if wait:
+        assert proc.wait(timeout=120) == 0, proc.stderr.read()
+        time.sleep(1.0)  # the last messages are in flight and images wait for the tf past their stamp
+    return proc
+
+
+def _call(frame_id="shelf_1_c2"):
+    return rospy.ServiceProxy("/req_agg_scene_data", srv.ReqAggSceneData)(frame_id)
+
+
+def _projection(reply) -> np.ndarray:
+    assert reply.projection.encoding == "32FC1" and not reply.projection.is_bigendian
+    return np.frombuffer(reply.projection.data, np.float32).reshape(reply.projection.height,
+                                                                   reply.projection.width)
+
+
+def _offline(smoke_dir):
+    return replay(smoke_dir / f"{NAME}.bag", load_compartments(smoke_dir / f"{NAME}.yaml"), "assisted",
+                  AssistedParams(voxel_size_m=VOXEL)).aggregator.states["shelf_1_c2"]
+
+
+def _offline_prefixes(smoke_dir, counts: set[int]) -> dict[int, np.ndarray]:
+    """The offline model's projection after the first N images, for each N in counts."""
+    tf = TfBuffer()
+    out = {}
+    with BagRecording(smoke_dir / f"{NAME}.bag") as bag:
+        cameras = bag.read_tf_and_camera_info(tf)
+        agg = SceneAggregator(load_compartments(smoke_dir / f"{NAME}.yaml"), "assisted",
+                              AssistedParams(voxel_size_m=VOXEL), tf)
+        if 0 in counts:
+            out[0] = agg.snapshot("shelf_1_c2").projection
+        for frame in bag.frames(cameras):
+            agg.process(frame)
+            n = agg.states["shelf_1_c2"].frames_integrated
+            if n in counts:
+                out[n] = agg.snapshot("shelf_1_c2").projection
+    return out
+
+
+def test_projection_after_playback_equals_offline_reconstruct(node, ros_env, smoke_dir):
+    _play(ros_env, smoke_dir / f"{NAME}.bag")
+    reply = _call()
+    offline = _offline(smoke_dir)
+    assert reply.success and reply.images_integrated == offline.frames_integrated == 49
+    D, D_offline = _projection(reply), offline.model.projection()
+    # at the recorded rate nothing is dropped: every cell agrees (the issue's floor is 99 %)
+    assert np.mean(D == D_offline) == 1.0
+    assert reply.voxel_size_m == pytest.approx(VOXEL)
+    assert (reply.compartment_size_m.x, reply.compartment_size_m.y, reply.compartment_size_m.z) == \
+        pytest.approx((1.4, 0.5, 0.36))
+    assert reply.last_image_stamp.to_nsec() == offline.stamps_ns[-1]
+    assert not _call("no_such_compartment").success
+
+
+def test_200_calls_from_two_threads_during_playback_are_consistent(node, ros_env, smoke_dir):
+    replies, errors = [], []
+
+    def client():
+        proxy = rospy.ServiceProxy("/req_agg_scene_data", srv.ReqAggSceneData)
+        for _ in range(100):
+            try:
+                replies.append(proxy("shelf_1_c2"))
+            except Exception as err:  # noqa: BLE001 - a failed call is what this test counts
+                errors.append(err)
+            time.sleep(0.02)
+
+    player = _play(ros_env, smoke_dir / f"{NAME}.bag", wait=False)
+    threads = [threading.Thread(target=client) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert player.wait(timeout=120) == 0
+    assert not errors and len(replies) == 200 and all(r.success for r in replies)
+    counts = {r.images_integrated for r in replies}
+    assert len(counts) > 5, f"calls did not overlap the playback: {sorted(counts)}"
+    prefixes = _offline_prefixes(smoke_dir, counts)
+    for reply in replies:
+        np.testing.assert_array_equal(_projection(reply), prefixes[reply.images_integrated])
+
+
+def test_bag_played_twice_resets_and_reports(node, ros_env, smoke_dir):
+    _play(ros_env, smoke_dir / f"{NAME}.bag")
+    _play(ros_env, smoke_dir / f"{NAME}.bag")
+    reply = _call()
+    assert reply.resets == 1 and reply.images_integrated == 49
+    np.testing.assert_array_equal(_projection(reply), _offline(smoke_dir).model.projection())
+
+
+def test_reset_and_manage_compartments(node, ros_env, smoke_dir):
+    _play(ros_env, smoke_dir / f"{NAME}.bag", "--rate", "4")
+    manage = rospy.ServiceProxy("/scene_aggregator/manage_compartments", srv.ManageCompartments)
+    added = manage(srv.ManageCompartmentsRequest.ADD, "shelf_1", [2.0, 0.6, 2.0])
+    assert added.success and set(added.active_compartments) == {"shelf_1_c2", "shelf_1"}
+    assert not manage(srv.ManageCompartmentsRequest.ADD, "shelf_1", [1.0, 1.0]).success
+    assert _call("shelf_1").images_integrated == 0
+    reset = rospy.ServiceProxy("/scene_aggregator/reset_compartment", srv.ResetCompartment)
+    assert _call().images_integrated > 0
+    assert reset("shelf_1_c2").success
+    assert _call().images_integrated == 0
+    assert manage(srv.ManageCompartmentsRequest.REMOVE, "shelf_1", []).active_compartments == ["shelf_1_c2"]
+
+
+def test_rosservice_call_from_the_command_line(node, ros_env, smoke_dir):
+    _play(ros_env, smoke_dir / f"{NAME}.bag", "--rate", "4")
+    proc = subprocess.run(["rosservice", "call", "/req_agg_scene_data", "compartment_frame_id: shelf_1_c2"],
+                          env=ros_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "success: True" in proc.stdout and 'encoding: "32FC1"' in proc.stdout
+    assert "images_integrated: " in proc.stdout
