@@ -1,0 +1,57 @@
+"""The node's settings (no ROS needed): config file, ROS parameters over it, errors naming the field."""
+
+import pytest
+
+from shelfscan.config import UpdateRule
+from shelfscan.errors import ShelfscanError
+from shelfscan.ros.node import colour_image
+from shelfscan.ros.settings import load_settings
+
+CONFIG = """
+approach: assisted
+parameters: {voxel_size_m: 0.005, update: hits}
+compartments:
+  - {frame_id: rack_a_c3, size: [1.0, 0.45, 0.30]}
+topics: {image: /cam/depth}
+"""
+
+
+def test_config_file_then_ros_parameters(tmp_path):
+    path = tmp_path / "node.yaml"
+    path.write_text(CONFIG)
+    s = load_settings(path, {"parameters": {"min_hits": 4}, "queue_size": 7, "unrelated": 1})
+    assert s.parameters.voxel_size_m == 0.005 and s.parameters.update is UpdateRule.HITS
+    assert s.parameters.min_hits == 4 and s.queue_size == 7
+    assert s.topics.image == "/cam/depth" and s.topics.tf == "/tf"
+    assert [c.frame_id for c in s.compartments] == ["rack_a_c3"]
+
+
+def test_ros_parameters_alone(tmp_path):
+    s = load_settings(None, {"compartments": [{"frame_id": "c", "size": [1, 1, 1]}]})
+    assert s.approach == "assisted" and s.parameters.voxel_size_m == 0.004
+
+
+@pytest.mark.parametrize("text, match", [
+    ("approach: magic", "approach: unknown 'magic'"),
+    ("parameters: {voxel: 1}", r"parameters\.voxel: unknown field"),
+    ("parameters: {voxel_size_m: -1}", "voxel_size_m: must be a positive"),
+    ("topics: {images: /x}", r"topics\.images: unknown field"),
+    ("compartments: [{frame_id: a, size: [1, 2]}]", r"compartments\[0\]\.size"),
+    ("colour: red", "unknown key 'colour'"),
+    ("- 1", "expected a mapping"),
+])
+def test_bad_settings_name_the_field(tmp_path, text, match):
+    path = tmp_path / "node.yaml"
+    path.write_text(text)
+    with pytest.raises(ShelfscanError, match=match):
+        load_settings(path, None)
+
+
+def test_colour_image_is_the_front_view():
+    import numpy as np
+
+    D = np.zeros((4, 3), np.float32)
+    D[3, 2] = 0.5  # i' = n_x - 1 is +x (the robot's left), j' = n_z - 1 the top: top-left, far = dark
+    rgb = colour_image(D, 0.5)
+    assert rgb.shape == (3, 4, 3) and rgb.dtype == np.uint8
+    assert rgb[0, 0].sum() < rgb[1, 1].sum()
