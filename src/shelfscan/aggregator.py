@@ -9,15 +9,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shelfscan.config import AssistedParams, Compartment
-from shelfscan.errors import ConfigError, LookupFailed
+from shelfscan.config import AssistedParams, Compartment, KinfuParams
+from shelfscan.errors import ConfigError, FrameSkipped, LookupFailed
 from shelfscan.io.images import DepthFrame
 from shelfscan.recon.assisted import AssistedModel
+from shelfscan.recon.kinfu import KinfuModel
 from shelfscan.tf import TfBuffer
 
 # approach name -> (parameter record, model class). A new approach registers here and nowhere else.
+# A model has: requires_pose_hint, integrate(frame, T_C_S_hint) -> (T_C_S, diagnostics) (may raise
+# FrameSkipped), projection(), cloud() -> (points, normals | None, scalars), reset().
 APPROACHES: dict[str, tuple[type, type]] = {
     "assisted": (AssistedParams, AssistedModel),
+    "kinfu": (KinfuParams, KinfuModel),
 }
 
 
@@ -98,20 +102,25 @@ class SceneAggregator:
                     state.model.reset()
                     self.states[fid] = CompartmentState(state.compartment, state.model)
 
-    def process(self, frame: DepthFrame) -> list[LookupFailed]:
-        """Integrate one frame into every compartment whose pose can be looked up; returns the failures."""
+    def process(self, frame: DepthFrame) -> list[FrameSkipped]:
+        """Integrate one frame into every compartment that can take it; returns why the others did not."""
         failures = []
         with self.lock:
             self.frames_seen += 1
             for frame_id, state in self.states.items():
+                start = time.perf_counter()
                 try:
-                    T_C_S = self.tf.lookup(frame_id, frame.frame_id, frame.stamp_ns)
-                except LookupFailed as err:
+                    try:
+                        T_C_S = self.tf.lookup(frame_id, frame.frame_id, frame.stamp_ns)
+                    except LookupFailed:
+                        if state.model.requires_pose_hint:
+                            raise
+                        T_C_S = None  # a tracking model after its first frame does without tf
+                    pose, diagnostics = state.model.integrate(frame, T_C_S)
+                except FrameSkipped as err:
                     state.skip(err.reason, str(err))
                     failures.append(err)
                     continue
-                start = time.perf_counter()
-                pose, diagnostics = state.model.integrate(frame, T_C_S)
                 state.integrate_s.append(time.perf_counter() - start)
                 state.stamps_ns.append(frame.stamp_ns)
                 state.poses.append(pose)

@@ -39,6 +39,13 @@ class UpdateRule(str, enum.Enum):
     HITS = "hits"  # probabilistic option: occupied once `min_hits` points fell into it
 
 
+class ProjectionMethod(str, enum.Enum):
+    """How a TSDF model becomes eq. 2.13's array."""
+
+    DIRECT = "direct"  # orthographic march through the TSDF from the front side
+    POINTS = "points"  # thesis Alg. 3 over the extracted surface points
+
+
 @dataclass(frozen=True)
 class Topics:
     image: str = "/image_rect"
@@ -61,6 +68,52 @@ class AssistedParams:
         object.__setattr__(self, "update", UpdateRule(self.update))
         if self.min_hits < 1:
             raise ConfigError(f"min_hits: must be >= 1, got {self.min_hits!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class KinfuParams:
+    """KinectFusion; defaults as OpenCV's kinfu::Params::defaultParams where it has the parameter."""
+
+    voxel_size_m: float = 0.004
+    truncation_voxels: float = 7.0  # truncation distance = 7 voxels
+    max_weight: int = 64
+    raycast_step_factor: float = 0.25  # raycast step = truncation distance x factor
+    icp_iterations: tuple[int, ...] = (10, 5, 4)  # per pyramid level, fine -> coarse (3 levels)
+    icp_distance_threshold_m: float = 0.1
+    icp_angle_threshold_deg: float = 30.0
+    bilateral_kernel_size: int = 7
+    bilateral_sigma_depth_m: float = 0.04
+    bilateral_sigma_spatial_px: float = 4.5
+    depth_truncation_m: float = 0.0  # drop depth beyond this; 0 keeps all
+    volume_margin_m: float = 0.10  # around the compartment, so boards, back panel and pillars are modelled
+    projection: ProjectionMethod = ProjectionMethod.DIRECT
+    # tracking failure: too few correspondences, a (near) singular system, an implausible jump
+    min_inlier_fraction: float = 0.05  # of the finest level's pixels with a normal
+    min_eigenvalue_ratio: float = 1e-12
+    max_jump_m: float = 0.10
+    max_jump_deg: float = 15.0
+    max_grid_bytes: int = 2 * 1024**3
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.voxel_size_m) and self.voxel_size_m > 0):
+            raise ConfigError(f"voxel_size_m: must be a positive number of metres, got {self.voxel_size_m!r}")
+        object.__setattr__(self, "projection", ProjectionMethod(self.projection))
+        iterations = tuple(int(n) for n in self.icp_iterations)
+        if not iterations or min(iterations) < 0:
+            raise ConfigError(f"icp_iterations: expected counts per level (fine -> coarse), got {self.icp_iterations!r}")
+        object.__setattr__(self, "icp_iterations", iterations)
+        if self.bilateral_kernel_size < 1 or self.bilateral_kernel_size % 2 == 0:
+            raise ConfigError(f"bilateral_kernel_size: must be odd and >= 1, got {self.bilateral_kernel_size}")
+        if not 1 <= self.max_weight <= 255:
+            raise ConfigError(f"max_weight: must be in 1..255 (uint8 weights), got {self.max_weight}")
+
+    @property
+    def pyramid_levels(self) -> int:
+        return len(self.icp_iterations)
+
+    @property
+    def truncation_distance_m(self) -> float:
+        return self.truncation_voxels * self.voxel_size_m
 
 
 @dataclass(frozen=True, kw_only=True)

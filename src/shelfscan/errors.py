@@ -25,9 +25,13 @@ class FrameError(InputError):
         self.reason = reason
 
 
-class LookupFailed(ShelfscanError):
-    """A transform cannot be looked up. Per-frame, never fatal; `reason` is the count key."""
+class FrameSkipped(ShelfscanError):
+    """One frame is left out for one model. Per-frame, never fatal; `reason` is the count key."""
 
     def __init__(self, message: str, *, reason: str) -> None:
         super().__init__(message)
         self.reason = reason
+
+
+class LookupFailed(FrameSkipped):
+    """A transform cannot be looked up (outside the buffer, gap, disconnected tree)."""

@@ -80,8 +80,8 @@ def write_outputs(result: ReplayResult, out_dir: Path | str, options: ReplayOpti
         np.save(folder / "projection.npy", D)
         outputs.save_projection_png(folder / "projection.png", D, state.compartment,
                                     title=f"{result.recording.name} · {frame_id} · {agg.approach}")
-        points, hits = state.model.surface_points()
-        outputs.write_ply(folder / "cloud.ply", points, scalars={"hits": hits})
+        points, normals, scalars = state.model.cloud()
+        outputs.write_ply(folder / "cloud.ply", points, normals=normals, scalars=scalars)
         summary = {
             "recording": str(result.recording),
             "compartment": state.compartment.to_yaml_entry(),
@@ -100,6 +100,7 @@ def write_outputs(result: ReplayResult, out_dir: Path | str, options: ReplayOpti
             "timings_ms": {"integrate": _stats_ms(state.integrate_s), "projection": projection_s * 1e3,
                            "replay_total": result.read_s * 1e3},
             "error": str(result.error) if result.error else None,
+            "per_frame": [{"stamp_ns": s, **d} for s, d in zip(state.stamps_ns, state.diagnostics)],
         }
         outputs.write_json(folder / "summary.json", summary)
         summaries[frame_id] = summary

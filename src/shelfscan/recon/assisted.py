@@ -22,6 +22,8 @@ class AssistedModel:
         self.grid.check_memory(np.dtype(np.uint16).itemsize, params.max_grid_bytes, "Assisted hit-count")
         self.counts = np.zeros(self.grid.shape, np.uint16)
 
+    requires_pose_hint = True  # every pose comes from tf
+
     @property
     def min_hits(self) -> int:
         # f = 1 (thesis §2.2.3): a single point marks its voxel occupied.
@@ -38,10 +40,10 @@ class AssistedModel:
     def projection(self) -> np.ndarray:
         return project_first_hit(self.counts, self.min_hits, self.grid.voxel_size_m)
 
-    def surface_points(self) -> tuple[np.ndarray, np.ndarray]:
+    def cloud(self) -> tuple[np.ndarray, np.ndarray | None, dict]:
         """Centres of the occupied voxels in the compartment frame, with their hit counts."""
         idx = np.argwhere(self.counts >= self.min_hits)
         g = self.grid
         offset = np.array([g.i_min, g.j_min, g.k_min])
         centres = (idx + offset + 0.5) * g.voxel_size_m
-        return centres, self.counts[tuple(idx.T)].astype(np.float32)
+        return centres, None, {"hits": self.counts[tuple(idx.T)].astype(np.float32)}

@@ -1,0 +1,457 @@
+"""Numba kernels of the KinectFusion approach (Newcombe et al., ISMAR 2011), NaN-aware.
+
+Conventions: a volume voxel (i, j, k) has its centre at ((i + .5) v, (j + .5) v, (k + .5) v) in
+the volume frame V, and that same point is used by integration, interpolation and raycasting, so the
+surface is not shifted by half a voxel anywhere. TSDF values are stored as int16 (value / 32767 is
+the signed distance in units of the truncation distance), weights as uint8: 3 bytes a voxel.
+Depth images are float32 metres, NaN = no return. Pixel (u, v) centres sit at integer coordinates.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from shelfscan._numba import NJIT_OPTIONS
+
+TSDF_SCALE = 32767.0
+BLOCK = 8  # voxels per block edge: the unit of allocation-free empty-space bookkeeping
+
+
+# --- depth preprocessing ------------------------------------------------------------------------
+
+@njit(**NJIT_OPTIONS)
+def bilateral_filter(depth, kernel_size, sigma_depth_m, sigma_spatial_px):
+    """Edge-preserving smoothing for tracking (KinectFusion §3.2); invalid pixels stay invalid."""
+    h, w = depth.shape
+    out = np.empty_like(depth)
+    r = kernel_size // 2
+    inv_s = 0.5 / (sigma_spatial_px * sigma_spatial_px)
+    inv_d = 0.5 / (sigma_depth_m * sigma_depth_m)
+    for v in range(h):
+        for u in range(w):
+            d0 = depth[v, u]
+            if not (d0 > 0.0):
+                out[v, u] = np.nan
+                continue
+            total = 0.0
+            norm = 0.0
+            for dv in range(-r, r + 1):
+                vv = v + dv
+                if vv < 0 or vv >= h:
+                    continue
+                for du in range(-r, r + 1):
+                    uu = u + du
+                    if uu < 0 or uu >= w:
+                        continue
+                    d = depth[vv, uu]
+                    if not (d > 0.0):
+                        continue
+                    diff = d - d0
+                    wgt = math.exp(-(du * du + dv * dv) * inv_s - diff * diff * inv_d)
+                    total += wgt * d
+                    norm += wgt
+            out[v, u] = total / norm
+    return out
+
+
+@njit(**NJIT_OPTIONS)
+def pyramid_down(depth, max_diff_m):
+    """Half resolution: each 2x2 block -> mean of its valid depths within max_diff of the nearest one."""
+    h, w = depth.shape[0] // 2, depth.shape[1] // 2
+    out = np.empty((h, w), depth.dtype)
+    for v in range(h):
+        for u in range(w):
+            nearest = np.inf
+            for dv in range(2):
+                for du in range(2):
+                    d = depth[2 * v + dv, 2 * u + du]
+                    if d > 0.0 and d < nearest:
+                        nearest = d
+            if nearest == np.inf:
+                out[v, u] = np.nan
+                continue
+            total = 0.0
+            n = 0
+            for dv in range(2):
+                for du in range(2):
+                    d = depth[2 * v + dv, 2 * u + du]
+                    if d > 0.0 and d - nearest <= max_diff_m:
+                        total += d
+                        n += 1
+            out[v, u] = total / n
+    return out
+
+
+@njit(**NJIT_OPTIONS)
+def vertex_normal_maps(depth, fx, fy, cx, cy):
+    """Back-projected points (eq. 2.2) and normals from neighbour differences, camera frame.
+
+    A normal needs all four neighbours; it is oriented towards the camera. Missing -> NaN.
+    """
+    h, w = depth.shape
+    vertices = np.full((h, w, 3), np.nan, np.float32)
+    normals = np.full((h, w, 3), np.nan, np.float32)
+    for v in range(h):
+        for u in range(w):
+            d = depth[v, u]
+            if d > 0.0:
+                vertices[v, u, 0] = d * (u - cx) / fx
+                vertices[v, u, 1] = d * (v - cy) / fy
+                vertices[v, u, 2] = d
+    for v in range(1, h - 1):
+        for u in range(1, w - 1):
+            if not (depth[v, u] > 0.0 and depth[v, u - 1] > 0.0 and depth[v, u + 1] > 0.0
+                    and depth[v - 1, u] > 0.0 and depth[v + 1, u] > 0.0):
+                continue
+            ax = vertices[v, u + 1, 0] - vertices[v, u - 1, 0]
+            ay = vertices[v, u + 1, 1] - vertices[v, u - 1, 1]
+            az = vertices[v, u + 1, 2] - vertices[v, u - 1, 2]
+            bx = vertices[v + 1, u, 0] - vertices[v - 1, u, 0]
+            by = vertices[v + 1, u, 1] - vertices[v - 1, u, 1]
+            bz = vertices[v + 1, u, 2] - vertices[v - 1, u, 2]
+            nx = ay * bz - az * by
+            ny = az * bx - ax * bz
+            nz = ax * by - ay * bx
+            norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+            if norm == 0.0:
+                continue
+            if nx * vertices[v, u, 0] + ny * vertices[v, u, 1] + nz * vertices[v, u, 2] > 0.0:
+                norm = -norm
+            normals[v, u, 0] = nx / norm
+            normals[v, u, 1] = ny / norm
+            normals[v, u, 2] = nz / norm
+    return vertices, normals
+
+
+# --- TSDF volume ----------------------------------------------------------------------------------
+
+@njit(**NJIT_OPTIONS)
+def mark_blocks(depth, x_over_z, y_over_z, T_V_C, voxel, trunc, stride, block_mask):
+    """Set block_mask for every block the band [d - trunc, d + trunc] of a sampled pixel crosses."""
+    h, w = depth.shape
+    nbx, nby, nbz = block_mask.shape
+    block_m = BLOCK * voxel
+    n_steps = int(math.ceil(2.0 * trunc / (0.5 * block_m))) + 1
+    marked = 0
+    for v in range(0, h, stride):
+        for u in range(0, w, stride):
+            d = depth[v, u]
+            if not (d > 0.0):
+                continue
+            rx, ry = x_over_z[u], y_over_z[v]
+            for s in range(n_steps):
+                t = d - trunc + 2.0 * trunc * s / (n_steps - 1)
+                if t <= 0.0:
+                    continue
+                cx_, cy_, cz_ = t * rx, t * ry, t
+                px = T_V_C[0, 0] * cx_ + T_V_C[0, 1] * cy_ + T_V_C[0, 2] * cz_ + T_V_C[0, 3]
+                py = T_V_C[1, 0] * cx_ + T_V_C[1, 1] * cy_ + T_V_C[1, 2] * cz_ + T_V_C[1, 3]
+                pz = T_V_C[2, 0] * cx_ + T_V_C[2, 1] * cy_ + T_V_C[2, 2] * cz_ + T_V_C[2, 3]
+                bi = int(math.floor(px / block_m))
+                bj = int(math.floor(py / block_m))
+                bk = int(math.floor(pz / block_m))
+                if 0 <= bi < nbx and 0 <= bj < nby and 0 <= bk < nbz and block_mask[bi, bj, bk] == 0:
+                    block_mask[bi, bj, bk] = 1
+                    marked += 1
+    return marked
+
+
+@njit(**NJIT_OPTIONS)
+def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, max_weight, blocks, tsdf, weight):
+    """Projective TSDF update (KinectFusion eq. 6-11) of every voxel of the listed blocks.
+
+    sdf = D(pixel) - z (projective distance along the optical axis), nearest pixel; voxels more than
+    `trunc` behind the surface are left alone; the running weighted mean is capped at max_weight.
+    """
+    h, w = depth.shape
+    nx, ny, nz = tsdf.shape
+    updated = 0
+    for b in range(blocks.shape[0]):
+        i0, j0, k0 = blocks[b, 0] * BLOCK, blocks[b, 1] * BLOCK, blocks[b, 2] * BLOCK
+        for i in range(i0, min(i0 + BLOCK, nx)):
+            x = (i + 0.5) * voxel
+            for j in range(j0, min(j0 + BLOCK, ny)):
+                y = (j + 0.5) * voxel
+                bx = T_C_V[0, 0] * x + T_C_V[0, 1] * y + T_C_V[0, 3]
+                by = T_C_V[1, 0] * x + T_C_V[1, 1] * y + T_C_V[1, 3]
+                bz = T_C_V[2, 0] * x + T_C_V[2, 1] * y + T_C_V[2, 3]
+                for k in range(k0, min(k0 + BLOCK, nz)):
+                    z = (k + 0.5) * voxel
+                    pz = bz + T_C_V[2, 2] * z
+                    if pz <= 0.0:
+                        continue
+                    px = bx + T_C_V[0, 2] * z
+                    py = by + T_C_V[1, 2] * z
+                    u = int(math.floor(fx * px / pz + cx + 0.5))
+                    v = int(math.floor(fy * py / pz + cy + 0.5))
+                    if u < 0 or u >= w or v < 0 or v >= h:
+                        continue
+                    d = depth[v, u]
+                    if not (d > 0.0):
+                        continue
+                    sdf = d - pz
+                    if sdf < -trunc:
+                        continue
+                    value = min(1.0, sdf / trunc)
+                    w_old = np.float64(weight[i, j, k])
+                    mean = (tsdf[i, j, k] / TSDF_SCALE * w_old + value) / (w_old + 1.0)
+                    tsdf[i, j, k] = np.int16(round(mean * TSDF_SCALE))
+                    weight[i, j, k] = np.uint8(min(w_old + 1.0, max_weight))
+                    updated += 1
+    return updated
+
+
+@njit(**NJIT_OPTIONS)
+def _trilinear(tsdf, weight, x, y, z, voxel):
+    """TSDF at a point of the volume frame from the 8 surrounding voxel centres; NaN if any unseen."""
+    nx, ny, nz = tsdf.shape
+    gx, gy, gz = x / voxel - 0.5, y / voxel - 0.5, z / voxel - 0.5
+    i, j, k = int(math.floor(gx)), int(math.floor(gy)), int(math.floor(gz))
+    if i < 0 or j < 0 or k < 0 or i + 1 >= nx or j + 1 >= ny or k + 1 >= nz:
+        return np.nan
+    fx_, fy_, fz_ = gx - i, gy - j, gz - k
+    total = 0.0
+    for di in range(2):
+        wx = fx_ if di else 1.0 - fx_
+        for dj in range(2):
+            wy = fy_ if dj else 1.0 - fy_
+            for dk in range(2):
+                if weight[i + di, j + dj, k + dk] == 0:
+                    return np.nan
+                wz = fz_ if dk else 1.0 - fz_
+                total += wx * wy * wz * tsdf[i + di, j + dj, k + dk]
+    return total / TSDF_SCALE
+
+
+@njit(**NJIT_OPTIONS)
+def _gradient(tsdf, weight, x, y, z, voxel):
+    """(ok, unit TSDF gradient) by central differences one voxel apart; not ok if a sample is unseen."""
+    gx = _trilinear(tsdf, weight, x + voxel, y, z, voxel) - _trilinear(tsdf, weight, x - voxel, y, z, voxel)
+    gy = _trilinear(tsdf, weight, x, y + voxel, z, voxel) - _trilinear(tsdf, weight, x, y - voxel, z, voxel)
+    gz = _trilinear(tsdf, weight, x, y, z + voxel, voxel) - _trilinear(tsdf, weight, x, y, z - voxel, voxel)
+    norm = math.sqrt(gx * gx + gy * gy + gz * gz)
+    if not norm > 0.0:  # NaN (unseen sample) or flat
+        return False, 0.0, 0.0, 0.0
+    return True, gx / norm, gy / norm, gz / norm
+
+
+@njit(**NJIT_OPTIONS)
+def raycast(T_V_C, x_over_z, y_over_z, tsdf, weight, block_mask, voxel, trunc, step_factor, max_range_m):
+    """March each pixel's ray to the first + -> - zero crossing of the TSDF (KinectFusion §3.5).
+
+    Returns depth (along the optical axis), and vertices and normals in the volume frame. The step
+    inside the truncation band is trunc * step_factor; unseen blocks are crossed in one jump.
+    """
+    h, w = y_over_z.shape[0], x_over_z.shape[0]
+    nx, ny, nz = tsdf.shape
+    depth = np.full((h, w), np.nan, np.float32)
+    vertices = np.full((h, w, 3), np.nan, np.float32)
+    normals = np.full((h, w, 3), np.nan, np.float32)
+    size = np.array([nx * voxel, ny * voxel, nz * voxel])
+    block_m = BLOCK * voxel
+    step_min = trunc * step_factor
+    ox, oy, oz = T_V_C[0, 3], T_V_C[1, 3], T_V_C[2, 3]
+    origin = np.array([ox, oy, oz])
+    direction = np.empty(3)
+    for v in range(h):
+        for u in range(w):
+            for a in range(3):
+                direction[a] = T_V_C[a, 0] * x_over_z[u] + T_V_C[a, 1] * y_over_z[v] + T_V_C[a, 2]
+            # clip the ray to the volume box (parametrised by depth t)
+            t_near, t_far = 0.0, max_range_m
+            for a in range(3):
+                if direction[a] == 0.0:
+                    if origin[a] < 0.0 or origin[a] > size[a]:
+                        t_near, t_far = 1.0, 0.0
+                    continue
+                t1 = (0.0 - origin[a]) / direction[a]
+                t2 = (size[a] - origin[a]) / direction[a]
+                if t1 > t2:
+                    t1, t2 = t2, t1
+                t_near = max(t_near, t1)
+                t_far = min(t_far, t2)
+            if t_near >= t_far:
+                continue
+            t = t_near + 1e-6
+            f_prev = np.nan
+            t_prev = t
+            while t < t_far:
+                px, py, pz = ox + t * direction[0], oy + t * direction[1], oz + t * direction[2]
+                bi, bj, bk = int(px / block_m), int(py / block_m), int(pz / block_m)
+                if bi >= block_mask.shape[0] or bj >= block_mask.shape[1] or bk >= block_mask.shape[2]:
+                    break
+                if block_mask[bi, bj, bk] == 0:
+                    # jump to where the ray leaves this block
+                    t_exit = t_far
+                    for a in range(3):
+                        if direction[a] > 0.0:
+                            edge = ((bi, bj, bk)[a] + 1) * block_m
+                        elif direction[a] < 0.0:
+                            edge = (bi, bj, bk)[a] * block_m
+                        else:
+                            continue
+                        t_exit = min(t_exit, (edge - origin[a]) / direction[a])
+                    t = max(t_exit, t) + 1e-6
+                    f_prev = np.nan
+                    continue
+                f = _trilinear(tsdf, weight, px, py, pz, voxel)
+                if not math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and f <= 0.0:
+                    t_hit = t_prev + (t - t_prev) * f_prev / (f_prev - f)
+                    hx, hy, hz = ox + t_hit * direction[0], oy + t_hit * direction[1], oz + t_hit * direction[2]
+                    ok, gx, gy, gz = _gradient(tsdf, weight, hx, hy, hz, voxel)
+                    if ok:
+                        depth[v, u] = t_hit
+                        vertices[v, u, 0], vertices[v, u, 1], vertices[v, u, 2] = hx, hy, hz
+                        normals[v, u, 0], normals[v, u, 1], normals[v, u, 2] = gx, gy, gz
+                    break
+                if not math.isnan(f) and f < 0.0 and (math.isnan(f_prev) or f_prev < 0.0):
+                    f_prev, t_prev = f, t  # behind a surface seen from elsewhere: no crossing here
+                    t += step_min
+                    continue
+                f_prev, t_prev = f, t
+                if not math.isnan(f) and f > 0.0:
+                    t += max(step_min, 0.8 * f * trunc)
+                else:
+                    t += step_min
+    return depth, vertices, normals
+
+
+# --- tracking ---------------------------------------------------------------------------------
+
+@njit(**NJIT_OPTIONS)
+def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
+               dist_thresh, cos_angle_thresh):
+    """Point-to-plane normal equations of projective frame-to-model ICP (KinectFusion §3.4).
+
+    vertices/normals: current frame, camera frame; T_W_C: its pose estimate. model_*: raycast of the
+    model from the previous pose, in the world frame W; T_P_W maps W into that previous camera.
+    Returns (A 6x6, b 6, inliers, sum of squared residuals) for the update [omega, tau] applied as
+    T_W_C <- exp(xi) T_W_C, with residual n . (q - p).
+    """
+    h, w = vertices.shape[0], vertices.shape[1]
+    mh, mw = model_vertices.shape[0], model_vertices.shape[1]
+    A = np.zeros((6, 6))
+    b = np.zeros(6)
+    J = np.empty(6)
+    inliers = 0
+    sse = 0.0
+    for v in range(h):
+        for u in range(w):
+            if math.isnan(normals[v, u, 0]):
+                continue
+            cx_, cy_, cz_ = vertices[v, u, 0], vertices[v, u, 1], vertices[v, u, 2]
+            px = T_W_C[0, 0] * cx_ + T_W_C[0, 1] * cy_ + T_W_C[0, 2] * cz_ + T_W_C[0, 3]
+            py = T_W_C[1, 0] * cx_ + T_W_C[1, 1] * cy_ + T_W_C[1, 2] * cz_ + T_W_C[1, 3]
+            pz = T_W_C[2, 0] * cx_ + T_W_C[2, 1] * cy_ + T_W_C[2, 2] * cz_ + T_W_C[2, 3]
+            qx = T_P_W[0, 0] * px + T_P_W[0, 1] * py + T_P_W[0, 2] * pz + T_P_W[0, 3]
+            qy = T_P_W[1, 0] * px + T_P_W[1, 1] * py + T_P_W[1, 2] * pz + T_P_W[1, 3]
+            qz = T_P_W[2, 0] * px + T_P_W[2, 1] * py + T_P_W[2, 2] * pz + T_P_W[2, 3]
+            if qz <= 0.0:
+                continue
+            mu = int(math.floor(fx * qx / qz + cx + 0.5))
+            mv = int(math.floor(fy * qy / qz + cy + 0.5))
+            if mu < 0 or mu >= mw or mv < 0 or mv >= mh or math.isnan(model_normals[mv, mu, 0]):
+                continue
+            mx, my, mz = model_vertices[mv, mu, 0], model_vertices[mv, mu, 1], model_vertices[mv, mu, 2]
+            dx, dy, dz = mx - px, my - py, mz - pz
+            if dx * dx + dy * dy + dz * dz > dist_thresh * dist_thresh:
+                continue
+            nx, ny, nz = model_normals[mv, mu, 0], model_normals[mv, mu, 1], model_normals[mv, mu, 2]
+            sx, sy, sz = normals[v, u, 0], normals[v, u, 1], normals[v, u, 2]
+            rnx = T_W_C[0, 0] * sx + T_W_C[0, 1] * sy + T_W_C[0, 2] * sz
+            rny = T_W_C[1, 0] * sx + T_W_C[1, 1] * sy + T_W_C[1, 2] * sz
+            rnz = T_W_C[2, 0] * sx + T_W_C[2, 1] * sy + T_W_C[2, 2] * sz
+            if rnx * nx + rny * ny + rnz * nz < cos_angle_thresh:
+                continue
+            r = nx * dx + ny * dy + nz * dz
+            J[0] = py * nz - pz * ny
+            J[1] = pz * nx - px * nz
+            J[2] = px * ny - py * nx
+            J[3], J[4], J[5] = nx, ny, nz
+            for a in range(6):
+                b[a] += J[a] * r
+                for c in range(a, 6):
+                    A[a, c] += J[a] * J[c]
+            inliers += 1
+            sse += r * r
+    for a in range(6):
+        for c in range(a):
+            A[a, c] = A[c, a]
+    return A, b, inliers, sse
+
+
+# --- surface output ---------------------------------------------------------------------------
+
+@njit(**NJIT_OPTIONS)
+def extract_surface_points(tsdf, weight, voxel, min_weight):
+    """Zero crossings between neighbouring seen voxel centres along x, y and z, with unit normals."""
+    nx, ny, nz = tsdf.shape
+    capacity = 1024
+    points = np.empty((capacity, 3))
+    normals = np.empty((capacity, 3))
+    n = 0
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if weight[i, j, k] < min_weight:
+                    continue
+                f0 = tsdf[i, j, k] / TSDF_SCALE
+                for a in range(3):
+                    i1, j1, k1 = i + (a == 0), j + (a == 1), k + (a == 2)
+                    if i1 >= nx or j1 >= ny or k1 >= nz or weight[i1, j1, k1] < min_weight:
+                        continue
+                    f1 = tsdf[i1, j1, k1] / TSDF_SCALE
+                    if (f0 > 0.0) == (f1 > 0.0) or f0 == f1:
+                        continue
+                    s = f0 / (f0 - f1)
+                    x = (i + 0.5 + s * (a == 0)) * voxel
+                    y = (j + 0.5 + s * (a == 1)) * voxel
+                    z = (k + 0.5 + s * (a == 2)) * voxel
+                    ok, gx, gy, gz = _gradient(tsdf, weight, x, y, z, voxel)
+                    if not ok:
+                        continue
+                    if n == capacity:
+                        capacity *= 2
+                        grown = np.empty((capacity, 3))
+                        grown[:n] = points[:n]
+                        points = grown
+                        grown = np.empty((capacity, 3))
+                        grown[:n] = normals[:n]
+                        normals = grown
+                    points[n, 0], points[n, 1], points[n, 2] = x, y, z
+                    normals[n, 0], normals[n, 1], normals[n, 2] = gx, gy, gz
+                    n += 1
+    return points[:n].copy(), normals[:n].copy()
+
+
+@njit(**NJIT_OPTIONS)
+def front_projection(tsdf, weight, voxel, T_V_P, i_min, k_min, n_x, n_z, y_front_m, y_back_m, cell_m):
+    """Orthographic projection of the TSDF from the compartment's front side (the direct method).
+
+    For each projection cell (i', j') the line x = (i' + i_min + .5) cell, z = (j' + k_min + .5) cell
+    of the compartment frame P (T_V_P maps it into the volume) is marched from y_front towards y_back;
+    the first + -> - crossing gives the surface's y. Returns that y per cell (NaN: no surface met).
+    """
+    y_hit = np.full((n_x, n_z), np.nan)
+    step = 0.5 * voxel
+    n_steps = int(math.ceil((y_front_m - y_back_m) / step)) + 1
+    for ii in range(n_x):
+        x = (ii + i_min + 0.5) * cell_m
+        for kk in range(n_z):
+            z = (kk + k_min + 0.5) * cell_m
+            f_prev = np.nan
+            y_prev = y_front_m
+            for s in range(n_steps):
+                y = y_front_m - s * step
+                px = T_V_P[0, 0] * x + T_V_P[0, 1] * y + T_V_P[0, 2] * z + T_V_P[0, 3]
+                py = T_V_P[1, 0] * x + T_V_P[1, 1] * y + T_V_P[1, 2] * z + T_V_P[1, 3]
+                pz = T_V_P[2, 0] * x + T_V_P[2, 1] * y + T_V_P[2, 2] * z + T_V_P[2, 3]
+                f = _trilinear(tsdf, weight, px, py, pz, voxel)
+                if not math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and f <= 0.0:
+                    y_hit[ii, kk] = y_prev + (y - y_prev) * f_prev / (f_prev - f)
+                    break
+                f_prev, y_prev = f, y
+    return y_hit

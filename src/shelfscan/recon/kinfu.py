@@ -1,0 +1,258 @@
+"""The KinectFusion approach: TSDF volume, bilateral filter, pyramid ICP, raycasting (Alg. 3 + direct)."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from shelfscan import geometry
+from shelfscan.config import Compartment, KinfuParams, ProjectionMethod
+from shelfscan.errors import ConfigError, FrameSkipped
+from shelfscan.geometry import PinholeCamera
+from shelfscan.io.images import DepthFrame
+from shelfscan.recon.grid import VoxelGrid
+from shelfscan.recon.kernels import kinfu as k
+
+BYTES_PER_VOXEL = 3  # int16 TSDF + uint8 weight
+
+
+def level_camera(camera: PinholeCamera, level: int) -> PinholeCamera:
+    """Intrinsics of pyramid level `level` (each halves the image; pixel centres stay consistent)."""
+    s = 2 ** level
+    return PinholeCamera(camera.width // s, camera.height // s, camera.fx / s, camera.fy / s,
+                         (camera.cx + 0.5) / s - 0.5, (camera.cy + 0.5) / s - 0.5)
+
+
+class TsdfVolume:
+    """A dense TSDF of dims voxels whose frame V sits at T_W_V in the world frame W."""
+
+    def __init__(self, T_W_V: np.ndarray, dims: tuple[int, int, int], params: KinfuParams) -> None:
+        self.params = params
+        self.voxel = params.voxel_size_m
+        self.trunc = params.truncation_distance_m
+        self.T_W_V = np.asarray(T_W_V, float)
+        self.T_V_W = geometry.inverse(self.T_W_V)
+        dims = tuple(int(n) for n in dims)
+        need = int(np.prod(dims)) * BYTES_PER_VOXEL
+        if need > params.max_grid_bytes:
+            raise ConfigError(
+                f"voxel_size_m={self.voxel}: the TSDF volume would be {dims[0]}x{dims[1]}x{dims[2]} voxels = "
+                f"{need / 2**30:.2f} GiB, above the limit of {params.max_grid_bytes / 2**30:.2f} GiB "
+                "(use a larger voxel size or raise max_grid_bytes)")
+        self.tsdf = np.zeros(dims, np.int16)
+        self.weight = np.zeros(dims, np.uint8)
+        self.blocks_seen = np.zeros(tuple(-(-n // k.BLOCK) for n in dims), np.uint8)
+
+    @property
+    def nbytes(self) -> int:
+        return self.tsdf.nbytes + self.weight.nbytes + self.blocks_seen.nbytes
+
+    def reset(self) -> None:
+        self.tsdf[:] = 0
+        self.weight[:] = 0
+        self.blocks_seen[:] = 0
+
+    def integrate(self, depth: np.ndarray, camera: PinholeCamera, T_W_C: np.ndarray) -> int:
+        T_V_C = self.T_V_W @ T_W_C
+        x_over_z, y_over_z = camera.rays()
+        frame_blocks = np.zeros_like(self.blocks_seen)
+        # a pixel every ~half a block at 1 m is enough to find every block the band crosses
+        stride = max(1, int(0.5 * k.BLOCK * self.voxel * camera.fx / 1.0))
+        k.mark_blocks(depth, x_over_z, y_over_z, T_V_C, self.voxel, self.trunc, min(stride, 4), frame_blocks)
+        blocks = np.argwhere(frame_blocks)
+        self.blocks_seen |= frame_blocks
+        return k.integrate_blocks(depth, camera.fx, camera.fy, camera.cx, camera.cy, geometry.inverse(T_V_C),
+                                  self.voxel, self.trunc, float(self.params.max_weight), blocks, self.tsdf,
+                                  self.weight)
+
+    def raycast(self, camera: PinholeCamera, T_W_C: np.ndarray, max_range_m: float = 10.0):
+        """(depth, vertices, normals) seen from T_W_C; vertices and normals in the world frame."""
+        x_over_z, y_over_z = camera.rays()
+        depth, vertices, normals = k.raycast(self.T_V_W @ T_W_C, x_over_z, y_over_z, self.tsdf, self.weight,
+                                             self.blocks_seen, self.voxel, self.trunc,
+                                             self.params.raycast_step_factor, max_range_m)
+        R, t = self.T_W_V[:3, :3].astype(np.float32), self.T_W_V[:3, 3].astype(np.float32)
+        return depth, vertices @ R.T + t, normals @ R.T
+
+    def surface_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Zero crossings (world frame) with unit normals pointing out of the surface."""
+        points, normals = k.extract_surface_points(self.tsdf, self.weight, self.voxel, 1)
+        return points @ self.T_W_V[:3, :3].T + self.T_W_V[:3, 3], normals @ self.T_W_V[:3, :3].T
+
+
+class TrackingLost(FrameSkipped):
+    """ICP could not give a trustworthy pose; the frame is not integrated."""
+
+
+def _exp(xi: np.ndarray) -> np.ndarray:
+    return geometry.transform(Rotation.from_rotvec(xi[:3]).as_matrix(), xi[3:])
+
+
+class KinfuTracker:
+    """Frame-to-model tracking + integration on one TSDF volume (Newcombe et al. 2011)."""
+
+    def __init__(self, volume: TsdfVolume, params: KinfuParams) -> None:
+        self.volume = volume
+        self.params = params
+        self.T_W_C: np.ndarray | None = None
+        self._model = None  # per level: (camera, vertices, normals) raycast at T_W_C
+
+    @property
+    def initialised(self) -> bool:
+        return self.T_W_C is not None
+
+    def reset(self) -> None:
+        self.volume.reset()
+        self.T_W_C = None
+        self._model = None
+
+    def _prepare(self, depth: np.ndarray, camera: PinholeCamera):
+        """Bilateral filter, pyramid, vertex and normal maps per level (fine first)."""
+        p = self.params
+        filtered = k.bilateral_filter(depth, p.bilateral_kernel_size, p.bilateral_sigma_depth_m,
+                                      p.bilateral_sigma_spatial_px)
+        levels = []
+        for level in range(p.pyramid_levels):
+            if level:
+                filtered = k.pyramid_down(filtered, 3 * p.bilateral_sigma_depth_m)
+            cam = level_camera(camera, level)
+            vertices, normals = k.vertex_normal_maps(filtered, cam.fx, cam.fy, cam.cx, cam.cy)
+            levels.append((cam, vertices, normals))
+        return levels
+
+    def _render_model(self, camera: PinholeCamera) -> None:
+        self._model = []
+        for level in range(self.params.pyramid_levels):
+            cam = level_camera(camera, level)
+            _, vertices, normals = self.volume.raycast(cam, self.T_W_C)
+            self._model.append((cam, vertices, normals))
+
+    def _track(self, levels) -> tuple[np.ndarray, dict]:
+        p = self.params
+        T = self.T_W_C.copy()
+        T_P_W = geometry.inverse(self.T_W_C)
+        cos_angle = math.cos(math.radians(p.icp_angle_threshold_deg))
+        stats = {"inliers": [], "rmse_m": [], "iterations": []}
+        eigenvalues = None
+        for level in reversed(range(p.pyramid_levels)):
+            cam, vertices, normals = levels[level]
+            model_cam, model_vertices, model_normals = self._model[level]
+            inliers, sse, done = 0, 0.0, 0
+            for _ in range(p.icp_iterations[level]):
+                A, b, inliers, sse = k.icp_reduce(vertices, normals, T, model_vertices, model_normals, T_P_W,
+                                                  model_cam.fx, model_cam.fy, model_cam.cx, model_cam.cy,
+                                                  p.icp_distance_threshold_m, cos_angle)
+                done += 1
+                if inliers < 6:
+                    break
+                eigenvalues = np.linalg.eigvalsh(A)
+                if not eigenvalues[0] > p.min_eigenvalue_ratio * eigenvalues[-1]:
+                    raise TrackingLost(f"ICP system singular at level {level} (eigenvalues {eigenvalues[0]:.3g} "
+                                       f"... {eigenvalues[-1]:.3g})", reason="tracking_ill_conditioned")
+                T = _exp(np.linalg.solve(A, b)) @ T
+            stats["inliers"].append(int(inliers))
+            stats["rmse_m"].append(math.sqrt(sse / inliers) if inliers else float("nan"))
+            stats["iterations"].append(done)
+        with_normal = int(np.count_nonzero(~np.isnan(levels[0][2][..., 0])))
+        if stats["inliers"][-1] < max(6, p.min_inlier_fraction * with_normal):
+            raise TrackingLost(f"ICP found {stats['inliers'][-1]} correspondences for {with_normal} pixels",
+                               reason="tracking_too_few_correspondences")
+        step = geometry.inverse(self.T_W_C) @ T
+        moved = float(np.linalg.norm(step[:3, 3]))
+        turned = float(np.degrees(Rotation.from_matrix(step[:3, :3]).magnitude()))
+        if moved > p.max_jump_m or turned > p.max_jump_deg:
+            raise TrackingLost(f"ICP jumped {moved:.3f} m / {turned:.1f} deg in one frame", reason="tracking_jump")
+        stats["eigenvalues"] = [float(e) for e in eigenvalues] if eigenvalues is not None else []
+        return T, stats
+
+    def process(self, depth: np.ndarray, camera: PinholeCamera, T_W_C_first: np.ndarray | None):
+        """Track (after the first frame) and integrate one depth image; returns (T_W_C, diagnostics)."""
+        p = self.params
+        if p.depth_truncation_m > 0:
+            depth = np.where(depth <= p.depth_truncation_m, depth, np.nan).astype(np.float32)
+        timings = {}
+        start = time.perf_counter()
+        if not self.initialised:
+            if T_W_C_first is None:
+                raise FrameSkipped("the first image needs a pose", reason="no_initial_pose")
+            T, stats = np.asarray(T_W_C_first, float), {}
+        else:
+            levels = self._prepare(depth, camera)
+            timings["preprocess_ms"] = 1e3 * (time.perf_counter() - start)
+            start = time.perf_counter()
+            T, stats = self._track(levels)  # raises TrackingLost: pose and model stay as they were
+            timings["track_ms"] = 1e3 * (time.perf_counter() - start)
+        start = time.perf_counter()
+        updated = self.volume.integrate(depth, camera, T)
+        timings["integrate_ms"] = 1e3 * (time.perf_counter() - start)
+        self.T_W_C = T
+        start = time.perf_counter()
+        self._render_model(camera)
+        timings["raycast_ms"] = 1e3 * (time.perf_counter() - start)
+        return T, {**stats, "voxels_updated": int(updated), **timings}
+
+
+class KinfuModel:
+    """One compartment reconstructed by KinectFusion; the world frame is the compartment frame."""
+
+    name = "kinfu"
+
+    def __init__(self, compartment: Compartment, params: KinfuParams) -> None:
+        self.compartment = compartment
+        self.params = params
+        self.grid = VoxelGrid.for_compartment(compartment, params.voxel_size_m)
+        m = params.volume_margin_m
+        x_end, y_end, z_end = compartment.half_extents_m
+        dims = [math.ceil((2 * e + 2 * m) / params.voxel_size_m) for e in (x_end, y_end, z_end)]
+        T_C_V = geometry.transform(None, (-x_end - m, -y_end - m, -z_end - m))
+        self.tracker = KinfuTracker(TsdfVolume(T_C_V, dims, params), params)
+
+    @property
+    def requires_pose_hint(self) -> bool:
+        return not self.tracker.initialised  # tf gives the first pose only (§2.2.2)
+
+    def reset(self) -> None:
+        self.tracker.reset()
+
+    def integrate(self, frame: DepthFrame, T_C_S_hint: np.ndarray | None):
+        return self.tracker.process(frame.depth_m, frame.camera, T_C_S_hint)
+
+    def projection(self) -> np.ndarray:
+        g = self.grid
+        v = g.voxel_size_m
+        n_x, n_z = g.projection_shape
+        fall_through = np.float32(v * (g.j_max - g.j_min + 1))
+        if self.params.projection is ProjectionMethod.POINTS:
+            points, _ = self.tracker.volume.surface_points()
+            return project_points(points, g)
+        vol = self.tracker.volume
+        y_front = (g.j_max + 1) * v
+        y_back = g.j_min * v
+        y_hit = k.front_projection(vol.tsdf, vol.weight, vol.voxel, vol.T_V_W, g.i_min, g.k_min, n_x, n_z,
+                                   y_front, y_back, v)
+        # the cell holding the surface, as Alg. 2 reports it: v * (j_max - j)
+        j = np.floor(y_hit / v + 1e-9)
+        D = np.where(np.isnan(y_hit), fall_through, v * (g.j_max - j))
+        return D.astype(np.float32)
+
+    def cloud(self) -> tuple[np.ndarray, np.ndarray | None, dict]:
+        points, normals = self.tracker.volume.surface_points()
+        return points, normals, {}
+
+
+def project_points(points: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+    """Thesis Alg. 3: start from the back side, keep each cell's smallest j_max v - p_y."""
+    v = grid.voxel_size_m
+    n_x, n_z = grid.projection_shape
+    D = np.full((n_x, n_z), v * (grid.j_max - grid.j_min), np.float32)
+    if len(points):
+        i = np.floor(points[:, 0] / v).astype(np.int64) - grid.i_min
+        j = np.floor(points[:, 1] / v).astype(np.int64)
+        kk = np.floor(points[:, 2] / v).astype(np.int64) - grid.k_min
+        inside = (i >= 0) & (i < n_x) & (kk >= 0) & (kk < n_z) & (j >= grid.j_min) & (j <= grid.j_max)
+        d = (grid.j_max * v - points[inside, 1]).astype(np.float32)
+        np.minimum.at(D, (i[inside], kk[inside]), d)
+    return D
