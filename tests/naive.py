@@ -45,3 +45,125 @@ def render_depth(camera, T_W_S, lo, hi, max_range):
     hit = (near <= far) & (near > 0) & (near < max_range)
     near = np.where(hit, near, np.inf).min(axis=-1)
     return np.where(np.isfinite(near), near, np.nan)
+
+
+# --- KinectFusion twins -----------------------------------------------------------------------
+
+TSDF_SCALE = 32767.0
+
+
+def bilateral_filter(depth, kernel_size, sigma_depth, sigma_spatial):
+    h, w = depth.shape
+    r = kernel_size // 2
+    out = np.full_like(depth, np.nan)
+    for v in range(h):
+        for u in range(w):
+            d0 = depth[v, u]
+            if not d0 > 0:
+                continue
+            win = depth[max(v - r, 0): v + r + 1, max(u - r, 0): u + r + 1].astype(np.float64)
+            dv, du = np.mgrid[max(v - r, 0) - v: min(v + r, h - 1) - v + 1, max(u - r, 0) - u: min(u + r, w - 1) - u + 1]
+            ok = win > 0
+            wgt = np.exp(-(du ** 2 + dv ** 2) / (2 * sigma_spatial ** 2) - (win - d0) ** 2 / (2 * sigma_depth ** 2))
+            out[v, u] = (wgt * np.where(ok, win, 0))[ok].sum() / wgt[ok].sum()
+    return out
+
+
+def pyramid_down(depth, max_diff):
+    h, w = depth.shape[0] // 2, depth.shape[1] // 2
+    blocks = depth[: 2 * h, : 2 * w].reshape(h, 2, w, 2).transpose(0, 2, 1, 3).reshape(h, w, 4).astype(np.float64)
+    valid = blocks > 0
+    nearest = np.where(valid, blocks, np.inf).min(axis=-1, keepdims=True)
+    keep = valid & (blocks - nearest <= max_diff)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (np.where(keep, blocks, 0).sum(-1) / keep.sum(-1)).astype(depth.dtype)
+
+
+def vertex_normal_maps(depth, camera):
+    vertices = camera.backproject(depth).astype(np.float32)
+    normals = np.full_like(vertices, np.nan)
+    a = vertices[1:-1, 2:] - vertices[1:-1, :-2]
+    b = vertices[2:, 1:-1] - vertices[:-2, 1:-1]
+    n = np.cross(a.astype(np.float64), b.astype(np.float64))
+    ok = (depth[1:-1, 1:-1] > 0) & np.isfinite(a).all(-1) & np.isfinite(b).all(-1)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = n / np.where(norm > 0, norm, np.nan)
+    flip = np.sum(n * vertices[1:-1, 1:-1], axis=-1, keepdims=True) > 0
+    n = np.where(flip, -n, n)
+    normals[1:-1, 1:-1] = np.where(ok[..., None], n, np.nan)
+    return vertices, normals
+
+
+def integrate_blocks(depth, camera, T_C_V, voxel, trunc, max_weight, blocks, tsdf, weight, block=8):
+    for bi, bj, bk in blocks:
+        idx = np.stack(np.meshgrid(*[np.arange(b * block, min((b + 1) * block, n)) for b, n in
+                                     zip((bi, bj, bk), tsdf.shape)], indexing="ij"), -1).reshape(-1, 3)
+        p = ((idx + 0.5) * voxel) @ T_C_V[:3, :3].T + T_C_V[:3, 3]
+        front = p[:, 2] > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.floor(camera.fx * p[:, 0] / p[:, 2] + camera.cx + 0.5)
+            v = np.floor(camera.fy * p[:, 1] / p[:, 2] + camera.cy + 0.5)
+        inside = front & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+        idx, p, u, v = idx[inside], p[inside], u[inside].astype(int), v[inside].astype(int)
+        d = depth[v, u].astype(np.float64)
+        sdf = d - p[:, 2]
+        use = (d > 0) & (sdf >= -trunc)
+        idx, value = idx[use], np.minimum(1.0, sdf[use] / trunc)
+        i, j, k = idx.T
+        w_old = weight[i, j, k].astype(np.float64)
+        mean = (tsdf[i, j, k] / TSDF_SCALE * w_old + value) / (w_old + 1)
+        tsdf[i, j, k] = np.round(mean * TSDF_SCALE).astype(np.int16)
+        weight[i, j, k] = np.minimum(w_old + 1, max_weight).astype(np.uint8)
+
+
+def trilinear(tsdf, weight, p, voxel):
+    """TSDF at points p (N, 3) of the volume frame, NaN where any of the 8 voxels is unseen."""
+    g = p / voxel - 0.5
+    i0 = np.floor(g).astype(int)
+    f = g - i0
+    out = np.zeros(len(p))
+    bad = np.any((i0 < 0) | (i0 + 1 >= np.array(tsdf.shape)), axis=1)
+    i0 = np.where(bad[:, None], 0, i0)
+    for corner in np.ndindex(2, 2, 2):
+        c = np.array(corner)
+        idx = tuple((i0 + c).T)
+        wgt = np.prod(np.where(c, f, 1 - f), axis=1)
+        bad |= weight[idx] == 0
+        out += wgt * tsdf[idx]
+    return np.where(bad, np.nan, out / TSDF_SCALE)
+
+
+def raycast_depth(T_V_C, camera, tsdf, weight, voxel, max_range, step):
+    """Fine fixed-step march of every ray to its first + -> - crossing; linear interpolation."""
+    xz, yz = camera.rays()
+    rays = np.stack(np.broadcast_arrays(xz[None, :], yz[:, None], 1.0), -1).reshape(-1, 3)
+    dirs = rays @ T_V_C[:3, :3].T
+    ts = np.arange(step, max_range, step)
+    out = np.full(len(rays), np.nan)
+    for n, d in enumerate(dirs):
+        f = trilinear(tsdf, weight, T_V_C[:3, 3] + ts[:, None] * d, voxel)
+        cross = np.nonzero((f[:-1] > 0) & (f[1:] <= 0))[0]
+        if len(cross):
+            c = cross[0]
+            out[n] = ts[c] + step * f[c] / (f[c] - f[c + 1])
+    return out.reshape(camera.height, camera.width)
+
+
+def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, model_camera, dist, cos_angle):
+    ok = np.isfinite(normals[..., 0])
+    v, n = vertices[ok].astype(np.float64), normals[ok].astype(np.float64)
+    p = v @ T_W_C[:3, :3].T + T_W_C[:3, 3]
+    rn = n @ T_W_C[:3, :3].T
+    q = p @ T_P_W[:3, :3].T + T_P_W[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mu = np.floor(model_camera.fx * q[:, 0] / q[:, 2] + model_camera.cx + 0.5)
+        mv = np.floor(model_camera.fy * q[:, 1] / q[:, 2] + model_camera.cy + 0.5)
+    inside = (q[:, 2] > 0) & (mu >= 0) & (mu < model_camera.width) & (mv >= 0) & (mv < model_camera.height)
+    p, rn, mu, mv = p[inside], rn[inside], mu[inside].astype(int), mv[inside].astype(int)
+    m, mn = model_vertices[mv, mu].astype(np.float64), model_normals[mv, mu].astype(np.float64)
+    diff = m - p
+    use = np.isfinite(mn[:, 0]) & (np.sum(diff ** 2, 1) <= dist ** 2) & (np.sum(rn * mn, 1) >= cos_angle)
+    p, mn, diff = p[use], mn[use], diff[use]
+    J = np.hstack([np.cross(p, mn), mn])
+    r = np.sum(mn * diff, 1)
+    return J.T @ J, J.T @ r, len(r), float(r @ r)

@@ -1,0 +1,166 @@
+"""KinectFusion kernels against their numpy twins (tests/naive.py), with NaN/zero depth and empty views."""
+
+import math
+
+import numpy as np
+import pytest
+
+import naive
+from shelfscan import geometry
+from shelfscan.config import KinfuParams
+from shelfscan.geometry import PinholeCamera
+from shelfscan.recon.kernels import kinfu as k
+from shelfscan.recon.kinfu import TsdfVolume
+from shelfscan.sim.scene import SceneParams, build_scene
+from shelfscan.sim.sensor import render_depth
+
+CAM = PinholeCamera(40, 30, 38.0, 41.0, 19.3, 14.6)
+
+
+def _noisy_depth(rng, shape=(30, 40), holes=0.2):
+    depth = (0.8 + 0.1 * np.sin(np.arange(shape[1]) / 5)[None, :] + rng.normal(0, 0.005, shape)).astype(np.float32)
+    depth[rng.random(shape) < holes] = np.nan
+    depth[rng.random(shape) < 0.05] = 0.0
+    depth[:, 25:] += 0.3  # a depth step the filters must not smear across
+    return depth
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_bilateral_matches_naive(seed):
+    depth = _noisy_depth(np.random.default_rng(seed))
+    fast = k.bilateral_filter(depth, 7, 0.04, 4.5)
+    np.testing.assert_allclose(fast, naive.bilateral_filter(depth, 7, 0.04, 4.5), rtol=1e-5)
+    assert np.isnan(fast[~(depth > 0)]).all()
+    assert np.isnan(k.bilateral_filter(np.full((5, 6), np.nan, np.float32), 7, 0.04, 4.5)).all()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_pyramid_matches_naive(seed):
+    depth = _noisy_depth(np.random.default_rng(seed), shape=(31, 40))
+    np.testing.assert_allclose(k.pyramid_down(depth, 0.12), naive.pyramid_down(depth, 0.12), rtol=1e-6)
+    assert np.isnan(k.pyramid_down(np.zeros((4, 4), np.float32), 0.12)).all()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_vertex_normal_maps_match_naive(seed):
+    depth = _noisy_depth(np.random.default_rng(seed))
+    v1, n1 = k.vertex_normal_maps(depth, CAM.fx, CAM.fy, CAM.cx, CAM.cy)
+    v2, n2 = naive.vertex_normal_maps(depth, CAM)
+    np.testing.assert_allclose(v1, v2, rtol=1e-6)
+    np.testing.assert_allclose(n1, n2, atol=1e-5)
+    assert np.isfinite(n1[..., 0]).sum() > 100
+
+
+def _scene_volume(voxel=0.01, frames=1, seed=0):
+    """A small volume in front of a camera that looks at a box scene (compartment frame = world)."""
+    scene = build_scene("2-stacks", SceneParams(), np.random.default_rng(seed))
+    lo, hi, _ = scene.as_arrays()
+    params = KinfuParams(voxel_size_m=voxel)
+    volume = TsdfVolume(geometry.transform(None, (-0.4, -0.3, -0.25)), (80, 56, 48), params)
+    R = np.array([[-1.0, 0, 0], [0, 0, -1], [0, -1, 0]]) @ geometry.from_euler(roll=-0.3)[:3, :3]
+    poses = [geometry.transform(R, (-0.1 + 0.02 * n, 0.7, 0.12)) for n in range(frames)]
+    depths = [render_depth(CAM, T, lo, hi, 4.0)[0].astype(np.float32) for T in poses]
+    return volume, poses, depths
+
+
+def test_integrate_blocks_matches_naive():
+    volume, (T,), (depth,) = _scene_volume()
+    depth[::3, ::2] = np.nan
+    T_V_C = volume.T_V_W @ T
+    marks = np.zeros_like(volume.blocks_seen)
+    xz, yz = CAM.rays()
+    assert k.mark_blocks(depth, xz, yz, T_V_C, volume.voxel, volume.trunc, 1, marks) > 0
+    blocks = np.argwhere(marks)
+    a_t, a_w = np.zeros_like(volume.tsdf), np.zeros_like(volume.weight)
+    b_t, b_w = np.zeros_like(volume.tsdf), np.zeros_like(volume.weight)
+    for _ in range(3):  # repeated updates exercise the running mean and the weight cap
+        k.integrate_blocks(depth, CAM.fx, CAM.fy, CAM.cx, CAM.cy, geometry.inverse(T_V_C), volume.voxel,
+                           volume.trunc, 2.0, blocks, a_t, a_w)
+        naive.integrate_blocks(depth, CAM, geometry.inverse(T_V_C), volume.voxel, volume.trunc, 2, blocks, b_t, b_w)
+    np.testing.assert_array_equal(a_w, b_w)
+    assert a_w.max() == 2 and np.count_nonzero(a_w) > 1000
+    assert np.abs(a_t.astype(int) - b_t).max() <= 1  # rounding of the int16 mean
+
+
+def test_integrate_empty_view_touches_nothing():
+    volume, (T,), (depth,) = _scene_volume()
+    away = T @ geometry.from_euler(pitch=math.pi)  # turned round: the volume is behind the camera
+    assert volume.integrate(depth, CAM, away) == 0 and volume.weight.sum() == 0
+    assert volume.integrate(np.full_like(depth, np.nan), CAM, T) == 0
+
+
+def test_raycast_matches_naive_and_input_depth():
+    volume, (T,), (depth,) = _scene_volume()
+    volume.integrate(depth, CAM, T)
+    fast, vertices, normals = volume.raycast(CAM, T)
+    slow = naive.raycast_depth(volume.T_V_W @ T, CAM, volume.tsdf, volume.weight, volume.voxel, 2.0,
+                               0.1 * volume.voxel)
+    both = np.isfinite(fast) & np.isfinite(slow)
+    # the kernel also needs a normal (samples one voxel around the hit), so it may report fewer hits
+    # near the volume's border, never more
+    assert both.mean() > 0.6 and not (np.isfinite(fast) & ~np.isfinite(slow)).any()
+    np.testing.assert_allclose(fast[both], slow[both], atol=0.05 * volume.voxel)
+    # vertices are the rays' points at that depth, in the world frame
+    rays = CAM.backproject(fast)
+    np.testing.assert_allclose(vertices[both], (rays[both] @ T[:3, :3].T + T[:3, 3]), atol=1e-5)
+    assert np.all(np.abs(np.linalg.norm(normals[both], axis=-1) - 1) < 1e-5)
+    # an empty view and an empty volume give nothing
+    empty = TsdfVolume(volume.T_W_V, volume.tsdf.shape, volume.params)
+    assert np.isnan(empty.raycast(CAM, T)[0]).all()
+
+
+def test_surface_has_no_bias():
+    """One noise-free image in, raycast out: the surface is where the depth said (< 0.1 voxel median)."""
+    for voxel in (0.004, 0.01):
+        volume, (T,), (depth,) = _scene_volume(voxel=voxel)
+        if voxel == 0.004:
+            volume = TsdfVolume(volume.T_W_V, (200, 140, 120), volume.params.__class__(voxel_size_m=voxel))
+        volume.integrate(depth, CAM, T)
+        cast, _, _ = volume.raycast(CAM, T)
+        both = np.isfinite(cast) & np.isfinite(depth)
+        error = cast[both] - depth[both]
+        assert both.mean() > 0.7
+        assert abs(np.median(error)) < 0.1 * voxel, (voxel, np.median(error))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_icp_reduce_matches_naive(seed):
+    rng = np.random.default_rng(seed)
+    volume, (T0, T1), (d0, d1) = _scene_volume(frames=2)
+    volume.integrate(d0, CAM, T0)
+    _, model_v, model_n = volume.raycast(CAM, T0)
+    vertices, normals = k.vertex_normal_maps(d1, CAM.fx, CAM.fy, CAM.cx, CAM.cy)
+    guess = T1 @ geometry.from_euler(rng.normal(0, 0.005, 3), roll=rng.normal(0, 0.01))
+    T_P_W = geometry.inverse(T0)
+    fast = k.icp_reduce(vertices, normals, guess, model_v, model_n, T_P_W, CAM.fx, CAM.fy, CAM.cx, CAM.cy,
+                        0.1, math.cos(math.radians(30)))
+    slow = naive.icp_reduce(vertices, normals, guess, model_v, model_n, T_P_W, CAM, 0.1, math.cos(math.radians(30)))
+    assert fast[2] == slow[2] > 200
+    np.testing.assert_allclose(fast[0], slow[0], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(fast[1], slow[1], rtol=1e-6, atol=1e-9)
+    assert fast[3] == pytest.approx(slow[3], rel=1e-6)
+    # no model (empty view): no correspondences, a zero system
+    empty = np.full_like(model_v, np.nan)
+    A, b, n, sse = k.icp_reduce(vertices, normals, guess, empty, empty, T_P_W, CAM.fx, CAM.fy, CAM.cx, CAM.cy,
+                                0.1, 0.8)
+    assert n == 0 and not A.any() and not b.any()
+
+
+def test_surface_points_and_front_projection_of_a_plane():
+    params = KinfuParams(voxel_size_m=0.01)
+    volume = TsdfVolume(geometry.transform(None, (-0.3, -0.3, -0.3)), (60, 60, 60), params)
+    # a wall at y = -0.123 (world), seen from y = +0.5 looking along -y
+    lo, hi = np.array([[-1.0, -1.0, -1.0]]), np.array([[1.0, -0.123, 1.0]])
+    R = np.array([[-1.0, 0, 0], [0, 0, -1], [0, -1, 0]])
+    for x in (-0.05, 0.0, 0.05):
+        T = geometry.transform(R, (x, 0.5, 0.0))
+        volume.integrate(render_depth(CAM, T, lo, hi, 4.0)[0].astype(np.float32), CAM, T)
+    points, normals = volume.surface_points()
+    assert len(points) > 100
+    np.testing.assert_allclose(points[:, 1], -0.123, atol=0.01 * 0.1)
+    np.testing.assert_allclose(normals[:, 1], 1.0, atol=1e-3)  # out of the wall, towards the camera
+    y_hit = k.front_projection(volume.tsdf, volume.weight, volume.voxel, volume.T_V_W, -10, -10, 20, 20, 0.25,
+                               -0.25, 0.01)
+    seen = np.isfinite(y_hit)
+    assert seen.mean() > 0.5
+    np.testing.assert_allclose(y_hit[seen], -0.123, atol=0.001)
