@@ -299,7 +299,19 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, weight, block_mask, voxel, trunc, s
                     continue
                 f = _trilinear(tsdf, weight, px, py, pz, voxel)
                 if not math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and f <= 0.0:
-                    t_hit = t_prev + (t - t_prev) * f_prev / (f_prev - f)
+                    # regula falsi inside the bracket: the TSDF is not linear over a long step
+                    t_lo, f_lo, t_hi, f_hi = t_prev, f_prev, t, f
+                    t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
+                    for _ in range(2):
+                        f_mid = _trilinear(tsdf, weight, ox + t_hit * direction[0], oy + t_hit * direction[1],
+                                           oz + t_hit * direction[2], voxel)
+                        if math.isnan(f_mid) or f_mid == 0.0:
+                            break
+                        if f_mid > 0.0:
+                            t_lo, f_lo = t_hit, f_mid
+                        else:
+                            t_hi, f_hi = t_hit, f_mid
+                        t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
                     hx, hy, hz = ox + t_hit * direction[0], oy + t_hit * direction[1], oz + t_hit * direction[2]
                     ok, gx, gy, gz = _gradient(tsdf, weight, hx, hy, hz, voxel)
                     if ok:
