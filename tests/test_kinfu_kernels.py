@@ -100,10 +100,11 @@ def test_raycast_matches_naive_and_input_depth():
     # near the volume's border, never more
     assert both.mean() > 0.6 and not (np.isfinite(fast) & ~np.isfinite(slow)).any()
     # the kernel brackets the crossing with trunc x step_factor steps and refines by regula falsi; the
-    # twin steps 0.1 voxel: they agree closely except where a step straddles a box edge's sliver of
-    # surface, which the coarse march may step over to the surface behind
+    # twin steps 0.1 voxel with one linear interpolation, which errs by up to ~0.15 voxel where the
+    # TSDF kinks (clipped at +-1 near box edges; there the kernel is the closer of the two to the input
+    # depth); and a coarse step may step over a box edge's sliver of surface to the surface behind
     diff = np.abs(fast[both] - slow[both]) / volume.voxel
-    assert np.median(diff) < 0.01 and np.percentile(diff, 95) < 0.05 and np.mean(diff > 0.1) < 0.01
+    assert np.median(diff) < 0.01 and np.percentile(diff, 95) < 0.05 and np.mean(diff > 0.2) < 0.01
     # vertices are the rays' points at that depth, in the world frame
     rays = CAM.backproject(fast)
     np.testing.assert_allclose(vertices[both], (rays[both] @ T[:3, :3].T + T[:3, 3]), atol=1e-5)

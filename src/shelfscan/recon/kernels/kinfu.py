@@ -18,6 +18,7 @@ from shelfscan._numba import NJIT_OPTIONS
 
 TSDF_SCALE = 32767.0
 BLOCK = 8  # voxels per block edge: the unit of allocation-free empty-space bookkeeping
+REFINE_STEPS = 4  # regula falsi steps after the march brackets a zero crossing
 
 
 # --- depth preprocessing ------------------------------------------------------------------------
@@ -302,7 +303,7 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, weight, block_mask, voxel, trunc, s
                     # regula falsi inside the bracket: the TSDF is not linear over a long step
                     t_lo, f_lo, t_hi, f_hi = t_prev, f_prev, t, f
                     t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
-                    for _ in range(2):
+                    for _ in range(REFINE_STEPS):
                         f_mid = _trilinear(tsdf, weight, ox + t_hit * direction[0], oy + t_hit * direction[1],
                                            oz + t_hit * direction[2], voxel)
                         if math.isnan(f_mid) or f_mid == 0.0:
