@@ -50,6 +50,7 @@ def render_depth(camera, T_W_S, lo, hi, max_range):
 # --- KinectFusion twins -----------------------------------------------------------------------
 
 TSDF_SCALE = 32767.0
+UNSEEN = -32768
 
 
 def bilateral_filter(depth, kernel_size, sigma_depth, sigma_spatial):
@@ -110,13 +111,13 @@ def integrate_blocks(depth, camera, T_C_V, voxel, trunc, max_weight, blocks, tsd
         use = (d > 0) & (sdf >= -trunc)
         idx, value = idx[use], np.minimum(1.0, sdf[use] / trunc)
         i, j, k = idx.T
-        w_old = weight[i, j, k].astype(np.float64)
+        w_old = np.where(tsdf[i, j, k] == UNSEEN, 0, weight[i, j, k]).astype(np.float64)
         mean = (tsdf[i, j, k] / TSDF_SCALE * w_old + value) / (w_old + 1)
         tsdf[i, j, k] = np.round(mean * TSDF_SCALE).astype(np.int16)
         weight[i, j, k] = np.minimum(w_old + 1, max_weight).astype(np.uint8)
 
 
-def trilinear(tsdf, weight, p, voxel):
+def trilinear(tsdf, p, voxel):
     """TSDF at points p (N, 3) of the volume frame, NaN where any of the 8 voxels is unseen."""
     g = p / voxel - 0.5
     i0 = np.floor(g).astype(int)
@@ -128,12 +129,12 @@ def trilinear(tsdf, weight, p, voxel):
         c = np.array(corner)
         idx = tuple((i0 + c).T)
         wgt = np.prod(np.where(c, f, 1 - f), axis=1)
-        bad |= weight[idx] == 0
+        bad |= tsdf[idx] == UNSEEN
         out += wgt * tsdf[idx]
     return np.where(bad, np.nan, out / TSDF_SCALE)
 
 
-def raycast_depth(T_V_C, camera, tsdf, weight, voxel, max_range, step):
+def raycast_depth(T_V_C, camera, tsdf, voxel, max_range, step):
     """Fine fixed-step march of every ray to its first + -> - crossing; linear interpolation."""
     xz, yz = camera.rays()
     rays = np.stack(np.broadcast_arrays(xz[None, :], yz[:, None], 1.0), -1).reshape(-1, 3)
@@ -141,7 +142,7 @@ def raycast_depth(T_V_C, camera, tsdf, weight, voxel, max_range, step):
     ts = np.arange(step, max_range, step)
     out = np.full(len(rays), np.nan)
     for n, d in enumerate(dirs):
-        f = trilinear(tsdf, weight, T_V_C[:3, 3] + ts[:, None] * d, voxel)
+        f = trilinear(tsdf, T_V_C[:3, 3] + ts[:, None] * d, voxel)
         cross = np.nonzero((f[:-1] > 0) & (f[1:] <= 0))[0]
         if len(cross):
             c = cross[0]

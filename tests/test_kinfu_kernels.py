@@ -71,8 +71,8 @@ def test_integrate_blocks_matches_naive():
     xz, yz = CAM.rays()
     assert k.mark_blocks(depth, xz, yz, T_V_C, volume.voxel, volume.trunc, 1, marks) > 0
     blocks = np.argwhere(marks)
-    a_t, a_w = np.zeros_like(volume.tsdf), np.zeros_like(volume.weight)
-    b_t, b_w = np.zeros_like(volume.tsdf), np.zeros_like(volume.weight)
+    a_t, a_w = volume.tsdf.copy(), np.zeros_like(volume.weight)
+    b_t, b_w = volume.tsdf.copy(), np.zeros_like(volume.weight)
     for _ in range(3):  # repeated updates exercise the running mean and the weight cap
         k.integrate_blocks(depth, CAM.fx, CAM.fy, CAM.cx, CAM.cy, geometry.inverse(T_V_C), volume.voxel,
                            volume.trunc, 2.0, blocks, a_t, a_w)
@@ -93,12 +93,13 @@ def test_raycast_matches_naive_and_input_depth():
     volume, (T,), (depth,) = _scene_volume()
     volume.integrate(depth, CAM, T)
     fast, vertices, normals = volume.raycast(CAM, T)
-    slow = naive.raycast_depth(volume.T_V_W @ T, CAM, volume.tsdf, volume.weight, volume.voxel, 2.0,
+    slow = naive.raycast_depth(volume.T_V_W @ T, CAM, volume.tsdf, volume.voxel, 2.0,
                                0.1 * volume.voxel)
     both = np.isfinite(fast) & np.isfinite(slow)
-    # the kernel also needs a normal (samples one voxel around the hit), so it may report fewer hits
-    # near the volume's border, never more
-    assert both.mean() > 0.6 and not (np.isfinite(fast) & ~np.isfinite(slow)).any()
+    assert both.mean() > 0.6 and (np.isfinite(fast) == np.isfinite(slow)).mean() > 0.99
+    # where they disagree on a hit at the volume's border, the kernel's hit is the input surface
+    only_fast = np.isfinite(fast) & ~np.isfinite(slow)
+    np.testing.assert_allclose(fast[only_fast], depth[only_fast], atol=0.1 * volume.voxel)
     # the kernel brackets the crossing with trunc x step_factor steps and refines by regula falsi; the
     # twin steps 0.1 voxel with one linear interpolation, which errs by up to ~0.15 voxel where the
     # TSDF kinks (clipped at +-1 near box edges; there the kernel is the closer of the two to the input
@@ -164,7 +165,7 @@ def test_surface_points_and_front_projection_of_a_plane():
     assert len(points) > 100
     np.testing.assert_allclose(points[:, 1], -0.123, atol=0.01 * 0.1)
     np.testing.assert_allclose(normals[:, 1], 1.0, atol=1e-3)  # out of the wall, towards the camera
-    y_hit = k.front_projection(volume.tsdf, volume.weight, volume.voxel, volume.T_V_W, -10, -10, 20, 20, 0.25,
+    y_hit = k.front_projection(volume.tsdf, volume.voxel, volume.T_V_W, -10, -10, 20, 20, 0.25,
                                -0.25, 0.01)
     seen = np.isfinite(y_hit)
     assert seen.mean() > 0.5

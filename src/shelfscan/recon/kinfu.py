@@ -42,7 +42,7 @@ class TsdfVolume:
                 f"voxel_size_m={self.voxel}: the TSDF volume would be {dims[0]}x{dims[1]}x{dims[2]} voxels = "
                 f"{need / 2**30:.2f} GiB, above the limit of {params.max_grid_bytes / 2**30:.2f} GiB "
                 "(use a larger voxel size or raise max_grid_bytes)")
-        self.tsdf = np.zeros(dims, np.int16)
+        self.tsdf = np.full(dims, k.UNSEEN, np.int16)
         self.weight = np.zeros(dims, np.uint8)
         self.blocks_seen = np.zeros(tuple(-(-n // k.BLOCK) for n in dims), np.uint8)
 
@@ -51,7 +51,7 @@ class TsdfVolume:
         return self.tsdf.nbytes + self.weight.nbytes + self.blocks_seen.nbytes
 
     def reset(self) -> None:
-        self.tsdf[:] = 0
+        self.tsdf[:] = k.UNSEEN
         self.weight[:] = 0
         self.blocks_seen[:] = 0
 
@@ -71,15 +71,14 @@ class TsdfVolume:
     def raycast(self, camera: PinholeCamera, T_W_C: np.ndarray, max_range_m: float = 10.0):
         """(depth, vertices, normals) seen from T_W_C; vertices and normals in the world frame."""
         x_over_z, y_over_z = camera.rays()
-        depth, vertices, normals = k.raycast(self.T_V_W @ T_W_C, x_over_z, y_over_z, self.tsdf, self.weight,
-                                             self.blocks_seen, self.voxel, self.trunc,
+        depth, vertices, normals = k.raycast(self.T_V_W @ T_W_C, x_over_z, y_over_z, self.tsdf, self.blocks_seen, self.voxel, self.trunc,
                                              self.params.raycast_step_factor, max_range_m)
         R, t = self.T_W_V[:3, :3].astype(np.float32), self.T_W_V[:3, 3].astype(np.float32)
         return depth, vertices @ R.T + t, normals @ R.T
 
     def surface_points(self) -> tuple[np.ndarray, np.ndarray]:
         """Zero crossings (world frame) with unit normals pointing out of the surface."""
-        points, normals = k.extract_surface_points(self.tsdf, self.weight, self.voxel, 1)
+        points, normals = k.extract_surface_points(self.tsdf, self.voxel)
         return points @ self.T_W_V[:3, :3].T + self.T_W_V[:3, 3], normals @ self.T_W_V[:3, :3].T
 
 
@@ -124,11 +123,15 @@ class KinfuTracker:
         return levels
 
     def _render_model(self, camera: PinholeCamera) -> None:
+        """One raycast at full resolution; coarser levels take every 2^l-th pixel of it, with the
+        intrinsics of that subsampling (not of the block-averaged frame pyramid)."""
+        _, vertices, normals = self.volume.raycast(camera, self.T_W_C)
         self._model = []
         for level in range(self.params.pyramid_levels):
-            cam = level_camera(camera, level)
-            _, vertices, normals = self.volume.raycast(cam, self.T_W_C)
-            self._model.append((cam, vertices, normals))
+            s = 2 ** level
+            cam = PinholeCamera(-(-camera.width // s), -(-camera.height // s), camera.fx / s, camera.fy / s,
+                                camera.cx / s, camera.cy / s)
+            self._model.append((cam, vertices[::s, ::s], normals[::s, ::s]))
 
     def _track(self, levels) -> tuple[np.ndarray, dict]:
         p = self.params
@@ -231,7 +234,7 @@ class KinfuModel:
         vol = self.tracker.volume
         y_front = (g.j_max + 1) * v
         y_back = g.j_min * v
-        y_hit = k.front_projection(vol.tsdf, vol.weight, vol.voxel, vol.T_V_W, g.i_min, g.k_min, n_x, n_z,
+        y_hit = k.front_projection(vol.tsdf, vol.voxel, vol.T_V_W, g.i_min, g.k_min, n_x, n_z,
                                    y_front, y_back, v)
         # the cell holding the surface, as Alg. 2 reports it: v * (j_max - j)
         j = np.floor(y_hit / v + 1e-9)

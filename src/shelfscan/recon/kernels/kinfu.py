@@ -3,7 +3,8 @@
 Conventions: a volume voxel (i, j, k) has its centre at ((i + .5) v, (j + .5) v, (k + .5) v) in
 the volume frame V, and that same point is used by integration, interpolation and raycasting, so the
 surface is not shifted by half a voxel anywhere. TSDF values are stored as int16 (value / 32767 is
-the signed distance in units of the truncation distance), weights as uint8: 3 bytes a voxel.
+the signed distance in units of the truncation distance; UNSEEN marks a voxel never updated),
+weights as uint8: 3 bytes a voxel.
 Depth images are float32 metres, NaN = no return. Pixel (u, v) centres sit at integer coordinates.
 """
 
@@ -12,18 +13,19 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import get_num_threads, njit, prange
 
-from shelfscan._numba import NJIT_OPTIONS
+from shelfscan._numba import NJIT_OPTIONS, NJIT_PARALLEL_OPTIONS
 
 TSDF_SCALE = 32767.0
+UNSEEN = -32768  # TSDF value of a voxel never updated: interpolation needs no weight look-up
 BLOCK = 8  # voxels per block edge: the unit of allocation-free empty-space bookkeeping
 REFINE_STEPS = 4  # regula falsi steps after the march brackets a zero crossing
 
 
 # --- depth preprocessing ------------------------------------------------------------------------
 
-@njit(**NJIT_OPTIONS)
+@njit(**NJIT_PARALLEL_OPTIONS)
 def bilateral_filter(depth, kernel_size, sigma_depth_m, sigma_spatial_px):
     """Edge-preserving smoothing for tracking (KinectFusion §3.2); invalid pixels stay invalid."""
     h, w = depth.shape
@@ -31,7 +33,7 @@ def bilateral_filter(depth, kernel_size, sigma_depth_m, sigma_spatial_px):
     r = kernel_size // 2
     inv_s = 0.5 / (sigma_spatial_px * sigma_spatial_px)
     inv_d = 0.5 / (sigma_depth_m * sigma_depth_m)
-    for v in range(h):
+    for v in prange(h):
         for u in range(w):
             d0 = depth[v, u]
             if not (d0 > 0.0):
@@ -86,7 +88,7 @@ def pyramid_down(depth, max_diff_m):
     return out
 
 
-@njit(**NJIT_OPTIONS)
+@njit(**NJIT_PARALLEL_OPTIONS)
 def vertex_normal_maps(depth, fx, fy, cx, cy):
     """Back-projected points (eq. 2.2) and normals from neighbour differences, camera frame.
 
@@ -95,14 +97,14 @@ def vertex_normal_maps(depth, fx, fy, cx, cy):
     h, w = depth.shape
     vertices = np.full((h, w, 3), np.nan, np.float32)
     normals = np.full((h, w, 3), np.nan, np.float32)
-    for v in range(h):
+    for v in prange(h):
         for u in range(w):
             d = depth[v, u]
             if d > 0.0:
                 vertices[v, u, 0] = d * (u - cx) / fx
                 vertices[v, u, 1] = d * (v - cy) / fy
                 vertices[v, u, 2] = d
-    for v in range(1, h - 1):
+    for v in prange(1, h - 1):
         for u in range(1, w - 1):
             if not (depth[v, u] > 0.0 and depth[v, u - 1] > 0.0 and depth[v, u + 1] > 0.0
                     and depth[v - 1, u] > 0.0 and depth[v + 1, u] > 0.0):
@@ -160,7 +162,7 @@ def mark_blocks(depth, x_over_z, y_over_z, T_V_C, voxel, trunc, stride, block_ma
     return marked
 
 
-@njit(**NJIT_OPTIONS)
+@njit(**NJIT_PARALLEL_OPTIONS)
 def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, max_weight, blocks, tsdf, weight):
     """Projective TSDF update (KinectFusion eq. 6-11) of every voxel of the listed blocks.
 
@@ -169,8 +171,9 @@ def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, max_weight, blo
     """
     h, w = depth.shape
     nx, ny, nz = tsdf.shape
-    updated = 0
-    for b in range(blocks.shape[0]):
+    per_block = np.zeros(blocks.shape[0], np.int64)
+    for b in prange(blocks.shape[0]):  # blocks are disjoint: no two threads touch one voxel
+        updated = 0
         i0, j0, k0 = blocks[b, 0] * BLOCK, blocks[b, 1] * BLOCK, blocks[b, 2] * BLOCK
         for i in range(i0, min(i0 + BLOCK, nx)):
             x = (i + 0.5) * voxel
@@ -197,50 +200,71 @@ def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, max_weight, blo
                     if sdf < -trunc:
                         continue
                     value = min(1.0, sdf / trunc)
-                    w_old = np.float64(weight[i, j, k])
+                    w_old = 0.0 if tsdf[i, j, k] == UNSEEN else np.float64(weight[i, j, k])
                     mean = (tsdf[i, j, k] / TSDF_SCALE * w_old + value) / (w_old + 1.0)
                     tsdf[i, j, k] = np.int16(round(mean * TSDF_SCALE))
                     weight[i, j, k] = np.uint8(min(w_old + 1.0, max_weight))
                     updated += 1
-    return updated
+        per_block[b] = updated
+    return per_block.sum()
 
 
 @njit(**NJIT_OPTIONS)
-def _trilinear(tsdf, weight, x, y, z, voxel):
-    """TSDF at a point of the volume frame from the 8 surrounding voxel centres; NaN if any unseen."""
+def _cell(tsdf, x, y, z, voxel):
+    """The 8 voxel centres around a point: (ok, i, j, k, fractions); not ok outside or if any is unseen."""
     nx, ny, nz = tsdf.shape
     gx, gy, gz = x / voxel - 0.5, y / voxel - 0.5, z / voxel - 0.5
     i, j, k = int(math.floor(gx)), int(math.floor(gy)), int(math.floor(gz))
     if i < 0 or j < 0 or k < 0 or i + 1 >= nx or j + 1 >= ny or k + 1 >= nz:
-        return np.nan
-    fx_, fy_, fz_ = gx - i, gy - j, gz - k
-    total = 0.0
+        return False, i, j, k, 0.0, 0.0, 0.0
     for di in range(2):
-        wx = fx_ if di else 1.0 - fx_
         for dj in range(2):
-            wy = fy_ if dj else 1.0 - fy_
             for dk in range(2):
-                if weight[i + di, j + dj, k + dk] == 0:
-                    return np.nan
-                wz = fz_ if dk else 1.0 - fz_
-                total += wx * wy * wz * tsdf[i + di, j + dj, k + dk]
-    return total / TSDF_SCALE
+                if tsdf[i + di, j + dj, k + dk] == UNSEEN:
+                    return False, i, j, k, 0.0, 0.0, 0.0
+    return True, i, j, k, gx - i, gy - j, gz - k
 
 
 @njit(**NJIT_OPTIONS)
-def _gradient(tsdf, weight, x, y, z, voxel):
-    """(ok, unit TSDF gradient) by central differences one voxel apart; not ok if a sample is unseen."""
-    gx = _trilinear(tsdf, weight, x + voxel, y, z, voxel) - _trilinear(tsdf, weight, x - voxel, y, z, voxel)
-    gy = _trilinear(tsdf, weight, x, y + voxel, z, voxel) - _trilinear(tsdf, weight, x, y - voxel, z, voxel)
-    gz = _trilinear(tsdf, weight, x, y, z + voxel, voxel) - _trilinear(tsdf, weight, x, y, z - voxel, voxel)
+def _trilinear(tsdf, x, y, z, voxel):
+    """TSDF at a point of the volume frame from the 8 surrounding voxel centres; NaN if any unseen."""
+    ok, i, j, k, fx_, fy_, fz_ = _cell(tsdf, x, y, z, voxel)
+    if not ok:
+        return np.nan
+    c00 = tsdf[i, j, k] * (1 - fx_) + tsdf[i + 1, j, k] * fx_
+    c01 = tsdf[i, j, k + 1] * (1 - fx_) + tsdf[i + 1, j, k + 1] * fx_
+    c10 = tsdf[i, j + 1, k] * (1 - fx_) + tsdf[i + 1, j + 1, k] * fx_
+    c11 = tsdf[i, j + 1, k + 1] * (1 - fx_) + tsdf[i + 1, j + 1, k + 1] * fx_
+    c0 = c00 * (1 - fy_) + c10 * fy_
+    c1 = c01 * (1 - fy_) + c11 * fy_
+    return (c0 * (1 - fz_) + c1 * fz_) / TSDF_SCALE
+
+
+@njit(**NJIT_OPTIONS)
+def _gradient(tsdf, x, y, z, voxel):
+    """(ok, unit gradient of the trilinear interpolant at the point): the cell's own derivative."""
+    ok, i, j, k, fx_, fy_, fz_ = _cell(tsdf, x, y, z, voxel)
+    if not ok:
+        return False, 0.0, 0.0, 0.0
+    gx = gy = gz = 0.0
+    for di in range(2):
+        wx, dwx = (fx_, 1.0) if di else (1.0 - fx_, -1.0)
+        for dj in range(2):
+            wy, dwy = (fy_, 1.0) if dj else (1.0 - fy_, -1.0)
+            for dk in range(2):
+                wz, dwz = (fz_, 1.0) if dk else (1.0 - fz_, -1.0)
+                value = np.float64(tsdf[i + di, j + dj, k + dk])
+                gx += dwx * wy * wz * value
+                gy += wx * dwy * wz * value
+                gz += wx * wy * dwz * value
     norm = math.sqrt(gx * gx + gy * gy + gz * gz)
-    if not norm > 0.0:  # NaN (unseen sample) or flat
+    if not norm > 0.0:
         return False, 0.0, 0.0, 0.0
     return True, gx / norm, gy / norm, gz / norm
 
 
-@njit(**NJIT_OPTIONS)
-def raycast(T_V_C, x_over_z, y_over_z, tsdf, weight, block_mask, voxel, trunc, step_factor, max_range_m):
+@njit(**NJIT_PARALLEL_OPTIONS)
+def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_factor, max_range_m):
     """March each pixel's ray to the first + -> - zero crossing of the TSDF (KinectFusion §3.5).
 
     Returns depth (along the optical axis), and vertices and normals in the volume frame. The step
@@ -256,8 +280,8 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, weight, block_mask, voxel, trunc, s
     step_min = trunc * step_factor
     ox, oy, oz = T_V_C[0, 3], T_V_C[1, 3], T_V_C[2, 3]
     origin = np.array([ox, oy, oz])
-    direction = np.empty(3)
-    for v in range(h):
+    for v in prange(h):
+        direction = np.empty(3)
         for u in range(w):
             for a in range(3):
                 direction[a] = T_V_C[a, 0] * x_over_z[u] + T_V_C[a, 1] * y_over_z[v] + T_V_C[a, 2]
@@ -287,24 +311,22 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, weight, block_mask, voxel, trunc, s
                 if block_mask[bi, bj, bk] == 0:
                     # jump to where the ray leaves this block
                     t_exit = t_far
-                    for a in range(3):
-                        if direction[a] > 0.0:
-                            edge = ((bi, bj, bk)[a] + 1) * block_m
-                        elif direction[a] < 0.0:
-                            edge = (bi, bj, bk)[a] * block_m
-                        else:
-                            continue
-                        t_exit = min(t_exit, (edge - origin[a]) / direction[a])
+                    if direction[0] != 0.0:
+                        t_exit = min(t_exit, ((bi + (direction[0] > 0.0)) * block_m - ox) / direction[0])
+                    if direction[1] != 0.0:
+                        t_exit = min(t_exit, ((bj + (direction[1] > 0.0)) * block_m - oy) / direction[1])
+                    if direction[2] != 0.0:
+                        t_exit = min(t_exit, ((bk + (direction[2] > 0.0)) * block_m - oz) / direction[2])
                     t = max(t_exit, t) + 1e-6
                     f_prev = np.nan
                     continue
-                f = _trilinear(tsdf, weight, px, py, pz, voxel)
+                f = _trilinear(tsdf, px, py, pz, voxel)
                 if not math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and f <= 0.0:
                     # regula falsi inside the bracket: the TSDF is not linear over a long step
                     t_lo, f_lo, t_hi, f_hi = t_prev, f_prev, t, f
                     t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
                     for _ in range(REFINE_STEPS):
-                        f_mid = _trilinear(tsdf, weight, ox + t_hit * direction[0], oy + t_hit * direction[1],
+                        f_mid = _trilinear(tsdf, ox + t_hit * direction[0], oy + t_hit * direction[1],
                                            oz + t_hit * direction[2], voxel)
                         if math.isnan(f_mid) or f_mid == 0.0:
                             break
@@ -314,7 +336,7 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, weight, block_mask, voxel, trunc, s
                             t_hi, f_hi = t_hit, f_mid
                         t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
                     hx, hy, hz = ox + t_hit * direction[0], oy + t_hit * direction[1], oz + t_hit * direction[2]
-                    ok, gx, gy, gz = _gradient(tsdf, weight, hx, hy, hz, voxel)
+                    ok, gx, gy, gz = _gradient(tsdf, hx, hy, hz, voxel)
                     if ok:
                         depth[v, u] = t_hit
                         vertices[v, u, 0], vertices[v, u, 1], vertices[v, u, 2] = hx, hy, hz
@@ -334,7 +356,7 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, weight, block_mask, voxel, trunc, s
 
 # --- tracking ---------------------------------------------------------------------------------
 
-@njit(**NJIT_OPTIONS)
+@njit(**NJIT_PARALLEL_OPTIONS)
 def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
                dist_thresh, cos_angle_thresh):
     """Point-to-plane normal equations of projective frame-to-model ICP (KinectFusion §3.4).
@@ -342,16 +364,33 @@ def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, f
     vertices/normals: current frame, camera frame; T_W_C: its pose estimate. model_*: raycast of the
     model from the previous pose, in the world frame W; T_P_W maps W into that previous camera.
     Returns (A 6x6, b 6, inliers, sum of squared residuals) for the update [omega, tau] applied as
-    T_W_C <- exp(xi) T_W_C, with residual n . (q - p).
+    T_W_C <- exp(xi) T_W_C, with residual n . (q - p). Rows are split into chunks, each with its own
+    partial sums (no shared accumulators between threads), added up at the end.
     """
-    h, w = vertices.shape[0], vertices.shape[1]
-    mh, mw = model_vertices.shape[0], model_vertices.shape[1]
+    h = vertices.shape[0]
+    n_chunks = min(h, 4 * get_num_threads())
+    partial = np.zeros((n_chunks, 29))  # 21 upper-triangle A, 6 b, inliers, sse
+    for c in prange(n_chunks):
+        _icp_rows(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
+                  dist_thresh, cos_angle_thresh, c * h // n_chunks, (c + 1) * h // n_chunks, partial[c])
+    total = partial.sum(axis=0)
     A = np.zeros((6, 6))
-    b = np.zeros(6)
+    n = 0
+    for a in range(6):
+        for c in range(a, 6):
+            A[a, c] = total[n]
+            A[c, a] = total[n]
+            n += 1
+    return A, total[21:27].copy(), int(total[27]), total[28]
+
+
+@njit(**NJIT_OPTIONS)
+def _icp_rows(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
+              dist_thresh, cos_angle_thresh, row_start, row_stop, out):
+    w = vertices.shape[1]
+    mh, mw = model_vertices.shape[0], model_vertices.shape[1]
     J = np.empty(6)
-    inliers = 0
-    sse = 0.0
-    for v in range(h):
+    for v in range(row_start, row_stop):
         for u in range(w):
             if math.isnan(normals[v, u, 0]):
                 continue
@@ -384,22 +423,20 @@ def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, f
             J[1] = pz * nx - px * nz
             J[2] = px * ny - py * nx
             J[3], J[4], J[5] = nx, ny, nz
+            n = 0
             for a in range(6):
-                b[a] += J[a] * r
                 for c in range(a, 6):
-                    A[a, c] += J[a] * J[c]
-            inliers += 1
-            sse += r * r
-    for a in range(6):
-        for c in range(a):
-            A[a, c] = A[c, a]
-    return A, b, inliers, sse
+                    out[n] += J[a] * J[c]
+                    n += 1
+                out[21 + a] += J[a] * r
+            out[27] += 1.0
+            out[28] += r * r
 
 
 # --- surface output ---------------------------------------------------------------------------
 
 @njit(**NJIT_OPTIONS)
-def extract_surface_points(tsdf, weight, voxel, min_weight):
+def extract_surface_points(tsdf, voxel):
     """Zero crossings between neighbouring seen voxel centres along x, y and z, with unit normals."""
     nx, ny, nz = tsdf.shape
     capacity = 1024
@@ -409,12 +446,12 @@ def extract_surface_points(tsdf, weight, voxel, min_weight):
     for i in range(nx):
         for j in range(ny):
             for k in range(nz):
-                if weight[i, j, k] < min_weight:
+                if tsdf[i, j, k] == UNSEEN:
                     continue
                 f0 = tsdf[i, j, k] / TSDF_SCALE
                 for a in range(3):
                     i1, j1, k1 = i + (a == 0), j + (a == 1), k + (a == 2)
-                    if i1 >= nx or j1 >= ny or k1 >= nz or weight[i1, j1, k1] < min_weight:
+                    if i1 >= nx or j1 >= ny or k1 >= nz or tsdf[i1, j1, k1] == UNSEEN:
                         continue
                     f1 = tsdf[i1, j1, k1] / TSDF_SCALE
                     if (f0 > 0.0) == (f1 > 0.0) or f0 == f1:
@@ -423,7 +460,7 @@ def extract_surface_points(tsdf, weight, voxel, min_weight):
                     x = (i + 0.5 + s * (a == 0)) * voxel
                     y = (j + 0.5 + s * (a == 1)) * voxel
                     z = (k + 0.5 + s * (a == 2)) * voxel
-                    ok, gx, gy, gz = _gradient(tsdf, weight, x, y, z, voxel)
+                    ok, gx, gy, gz = _gradient(tsdf, x, y, z, voxel)
                     if not ok:
                         continue
                     if n == capacity:
@@ -441,7 +478,7 @@ def extract_surface_points(tsdf, weight, voxel, min_weight):
 
 
 @njit(**NJIT_OPTIONS)
-def front_projection(tsdf, weight, voxel, T_V_P, i_min, k_min, n_x, n_z, y_front_m, y_back_m, cell_m):
+def front_projection(tsdf, voxel, T_V_P, i_min, k_min, n_x, n_z, y_front_m, y_back_m, cell_m):
     """Orthographic projection of the TSDF from the compartment's front side (the direct method).
 
     For each projection cell (i', j') the line x = (i' + i_min + .5) cell, z = (j' + k_min + .5) cell
@@ -462,7 +499,7 @@ def front_projection(tsdf, weight, voxel, T_V_P, i_min, k_min, n_x, n_z, y_front
                 px = T_V_P[0, 0] * x + T_V_P[0, 1] * y + T_V_P[0, 2] * z + T_V_P[0, 3]
                 py = T_V_P[1, 0] * x + T_V_P[1, 1] * y + T_V_P[1, 2] * z + T_V_P[1, 3]
                 pz = T_V_P[2, 0] * x + T_V_P[2, 1] * y + T_V_P[2, 2] * z + T_V_P[2, 3]
-                f = _trilinear(tsdf, weight, px, py, pz, voxel)
+                f = _trilinear(tsdf, px, py, pz, voxel)
                 if not math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and f <= 0.0:
                     y_hit[ii, kk] = y_prev + (y - y_prev) * f_prev / (f_prev - f)
                     break
