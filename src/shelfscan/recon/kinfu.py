@@ -17,6 +17,7 @@ from shelfscan.recon.grid import VoxelGrid
 from shelfscan.recon.kernels import kinfu as k
 
 BYTES_PER_VOXEL = 3  # int16 TSDF + uint8 weight
+ICP_CHUNKS = 16  # row chunks of the ICP reduction, each with its own partial sums
 
 
 def level_camera(camera: PinholeCamera, level: int) -> PinholeCamera:
@@ -147,7 +148,7 @@ class KinfuTracker:
             for _ in range(p.icp_iterations[level]):
                 A, b, inliers, sse = k.icp_reduce(vertices, normals, T, model_vertices, model_normals, T_P_W,
                                                   model_cam.fx, model_cam.fy, model_cam.cx, model_cam.cy,
-                                                  p.icp_distance_threshold_m, cos_angle)
+                                                  p.icp_distance_threshold_m, cos_angle, ICP_CHUNKS)
                 done += 1
                 if inliers < 6:
                     break

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import get_num_threads, njit, prange
+from numba import njit, prange
 
 from shelfscan._numba import NJIT_OPTIONS, NJIT_PARALLEL_OPTIONS
 
@@ -337,6 +337,12 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
                         t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
                     hx, hy, hz = ox + t_hit * direction[0], oy + t_hit * direction[1], oz + t_hit * direction[2]
                     ok, gx, gy, gz = _gradient(tsdf, hx, hy, hz, voxel)
+                    if not ok:  # the hit's cell touches an unseen voxel: use the seen bracket ends
+                        ok, gx, gy, gz = _gradient(tsdf, ox + t_lo * direction[0], oy + t_lo * direction[1],
+                                                   oz + t_lo * direction[2], voxel)
+                    if not ok:
+                        ok, gx, gy, gz = _gradient(tsdf, ox + t_hi * direction[0], oy + t_hi * direction[1],
+                                                   oz + t_hi * direction[2], voxel)
                     if ok:
                         depth[v, u] = t_hit
                         vertices[v, u, 0], vertices[v, u, 1], vertices[v, u, 2] = hx, hy, hz
@@ -345,6 +351,11 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
                 if not math.isnan(f) and f < 0.0 and (math.isnan(f_prev) or f_prev < 0.0):
                     f_prev, t_prev = f, t  # behind a surface seen from elsewhere: no crossing here
                     t += step_min
+                    continue
+                if math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and t - t_prev > 0.25 * voxel:
+                    # an unseen sliver right behind a surface: step back towards the positive sample
+                    # rather than lose the bracket
+                    t = t_prev + 0.5 * (t - t_prev)
                     continue
                 f_prev, t_prev = f, t
                 if not math.isnan(f) and f > 0.0:
@@ -358,17 +369,17 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
 
 @njit(**NJIT_PARALLEL_OPTIONS)
 def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
-               dist_thresh, cos_angle_thresh):
+               dist_thresh, cos_angle_thresh, n_chunks):
     """Point-to-plane normal equations of projective frame-to-model ICP (KinectFusion §3.4).
 
     vertices/normals: current frame, camera frame; T_W_C: its pose estimate. model_*: raycast of the
     model from the previous pose, in the world frame W; T_P_W maps W into that previous camera.
     Returns (A 6x6, b 6, inliers, sum of squared residuals) for the update [omega, tau] applied as
-    T_W_C <- exp(xi) T_W_C, with residual n . (q - p). Rows are split into chunks, each with its own
-    partial sums (no shared accumulators between threads), added up at the end.
+    T_W_C <- exp(xi) T_W_C, with residual n . (q - p). Rows are split into n_chunks chunks, each
+    with its own partial sums (no shared accumulators between threads), added up at the end.
     """
     h = vertices.shape[0]
-    n_chunks = min(h, 4 * get_num_threads())
+    n_chunks = max(1, min(h, n_chunks))
     partial = np.zeros((n_chunks, 29))  # 21 upper-triangle A, 6 b, inliers, sse
     for c in prange(n_chunks):
         _icp_rows(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
