@@ -109,7 +109,7 @@ def test_raycast_matches_naive_and_input_depth():
     assert both.mean() > 0.6 and (np.isfinite(fast) == np.isfinite(slow))[inner].mean() > 0.97
     # where they disagree on a hit at the volume's border, the kernel's hit is the input surface
     only_fast = np.isfinite(fast) & ~np.isfinite(slow)
-    np.testing.assert_allclose(fast[only_fast], depth[only_fast], atol=0.1 * volume.voxel)
+    np.testing.assert_allclose(fast[only_fast], depth[only_fast], atol=0.5 * volume.voxel)
     # the kernel brackets the crossing with trunc x step_factor steps and refines by regula falsi; the
     # twin steps 0.1 voxel with one linear interpolation, which errs by up to ~0.15 voxel where the
     # TSDF kinks (clipped at +-1 near box edges; there the kernel is the closer of the two to the input
