@@ -8,8 +8,9 @@ import sys
 from pathlib import Path
 
 from shelfscan.aggregator import APPROACHES
-from shelfscan.config import AssistedParams, ReplayOptions, Topics, UpdateRule, load_compartments
-from shelfscan.errors import ShelfscanError
+from shelfscan.config import (AssistedParams, ReplayOptions, Topics, UpdateRule, load_compartments, load_yaml,
+                              make_params)
+from shelfscan.errors import ConfigError, ShelfscanError
 
 EXIT_INPUT = 2
 
@@ -38,13 +39,29 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def _assisted_params(args) -> AssistedParams:
-    defaults = AssistedParams()
-    return AssistedParams(
-        voxel_size_m=args.voxel_size if args.voxel_size is not None else defaults.voxel_size_m,
-        update=UpdateRule(args.update) if args.update else defaults.update,
-        min_hits=args.min_hits if args.min_hits is not None else defaults.min_hits,
-    )
+def _approach_params(args):
+    """The approach's parameter record: --params FILE, then --set NAME=VALUE, then the named options."""
+    import yaml
+
+    from shelfscan.aggregator import approach_types
+
+    params_type, _ = approach_types(args.approach)
+    values = {}
+    if args.params:
+        loaded = load_yaml(args.params)
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"{args.params}: expected a mapping of {params_type.__name__} fields")
+        values.update(loaded)
+    for item in args.set or []:
+        name, sep, text = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item!r}: expected NAME=VALUE")
+        values[name.strip().replace("-", "_")] = yaml.safe_load(text)
+    for name in ("voxel_size_m", "update", "min_hits"):
+        cli = getattr(args, {"voxel_size_m": "voxel_size"}.get(name, name))
+        if cli is not None:
+            values[name] = cli
+    return make_params(params_type, values, f"{args.approach} parameters")
 
 
 def _replay_options(args) -> ReplayOptions:
@@ -53,11 +70,16 @@ def _replay_options(args) -> ReplayOptions:
 
 
 def cmd_reconstruct(args) -> int:
+    from shelfscan.io.tum_rgbd import is_tum_folder
     from shelfscan.pipeline import replay, write_outputs
 
-    compartments = load_compartments(args.compartments)
-    params = _assisted_params(args)
+    params = _approach_params(args)
     options = _replay_options(args)
+    if is_tum_folder(args.bag):
+        return _reconstruct_tum(args, params, options)
+    if args.compartments is None:
+        raise ConfigError("--compartments: required for a bag (only a TUM RGB-D folder does without)")
+    compartments = load_compartments(args.compartments)
     result = replay(args.bag, compartments, args.approach, params, options)
     summaries = write_outputs(result, args.out, options)
     rows = []
@@ -71,6 +93,41 @@ def cmd_reconstruct(args) -> int:
     print(f"outputs in {args.out}")
     if result.error is not None:
         raise result.error  # outputs above hold everything read before the damage
+    return 0
+
+
+def _reconstruct_tum(args, params, options) -> int:
+    from shelfscan.config import KinfuParams, params_to_dict
+    from shelfscan.io import outputs, tum
+    from shelfscan.pipeline import replay_tum
+
+    if not isinstance(params, KinfuParams):
+        raise ConfigError(f"--approach {args.approach}: a TUM RGB-D folder has no tf; use --approach kinfu")
+    intrinsics = None
+    if args.intrinsics:
+        try:
+            intrinsics = tuple(float(v) for v in args.intrinsics.split(","))
+        except ValueError:
+            intrinsics = ()
+        if len(intrinsics) != 4:
+            raise ConfigError(f"--intrinsics {args.intrinsics!r}: expected fx,fy,cx,cy")
+    tracker, sequence, stamps, poses, skipped, examples, diagnostics = replay_tum(
+        args.bag, params, volume_size_m=args.volume_size, intrinsics=intrinsics, options=options)
+    args.out.mkdir(parents=True, exist_ok=True)
+    tum.write_tum(args.out / "trajectory.tum", stamps, poses)
+    points, normals = tracker.volume.surface_points()
+    outputs.write_ply(args.out / "cloud.ply", points, normals=normals)
+    outputs.write_json(args.out / "summary.json", {
+        "recording": str(args.bag), "approach": args.approach, "parameters": params_to_dict(params),
+        "volume_size_m": args.volume_size, "intrinsics": sequence.intrinsics,
+        "frames": {"in_recording": len(sequence.entries), "integrated": len(stamps), "skipped": dict(skipped),
+                   "skip_examples": examples},
+        "start": "first ground-truth pose" if sequence.gt_stamps_ns is not None else "identity",
+        "per_frame": [{"stamp_ns": int(s), **d} for s, d in zip(stamps, diagnostics)]})
+    print_table([{"frames": len(sequence.entries), "tracked": len(stamps),
+                  "skipped": ", ".join(f"{k}={v}" for k, v in skipped.items()) or "-"}],
+                ["frames", "tracked", "skipped"])
+    print(f"trajectory in {args.out / 'trajectory.tum'} (ground-truth frame)")
     return 0
 
 
@@ -113,14 +170,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("reconstruct", help="replay a recording and build each compartment's projection")
-    p.add_argument("bag", type=Path, help="ROS 1 .bag file or ROS 2 bag folder")
-    p.add_argument("--compartments", type=Path, required=True, help="YAML with a 'compartments:' list")
+    p.add_argument("bag", type=Path, help="ROS 1 .bag file, ROS 2 bag folder, or TUM RGB-D folder")
+    p.add_argument("--compartments", type=Path, help="YAML with a 'compartments:' list (bags)")
     p.add_argument("--approach", default="assisted", choices=sorted(APPROACHES))
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--voxel-size", type=float, help=f"metres (default {AssistedParams().voxel_size_m})")
     p.add_argument("--downsample", type=int, help="keep every N-th image (default 1)")
-    p.add_argument("--update", choices=[u.value for u in UpdateRule], help="Alg. 1 update (default binary)")
-    p.add_argument("--min-hits", type=int, help=f"points per voxel for --update hits (default {AssistedParams().min_hits})")
+    p.add_argument("--update", choices=[u.value for u in UpdateRule], help="assisted: Alg. 1 update (default binary)")
+    p.add_argument("--min-hits", type=int, help=f"assisted: points per voxel for --update hits (default {AssistedParams().min_hits})")
+    p.add_argument("--params", type=Path, help="YAML mapping of the approach's parameters")
+    p.add_argument("--set", action="append", metavar="NAME=VALUE",
+                   help="one parameter of the approach, e.g. --set icp_iterations=20,12,8 (repeatable)")
+    p.add_argument("--volume-size", type=float, default=3.0, help="TUM folders: edge of the cubic volume, m")
+    p.add_argument("--intrinsics", help="TUM folders: fx,fy,cx,cy (default: the benchmark's 525,525,319.5,239.5)")
     for f in dataclasses.fields(Topics):
         p.add_argument(f"--topic-{f.name.replace('_', '-')}", dest=f"topic_{f.name}", help=f"default {f.default}")
     p.set_defaults(func=cmd_reconstruct)

@@ -128,6 +128,29 @@ class ReplayOptions:
             raise ConfigError(f"downsample: must be >= 1, got {self.downsample!r}")
 
 
+def make_params(cls, values: Any, where: str):
+    """A parameter record from a mapping (YAML, ROS parameters, --set), naming any bad field."""
+    if values is None:
+        return cls()
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"{where}: expected a mapping of {cls.__name__} fields")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ConfigError(f"{where}.{unknown[0]}: unknown field (known: {', '.join(sorted(names))})")
+    values = dict(values)
+    for f in dataclasses.fields(cls):
+        value = values.get(f.name)
+        if isinstance(value, str) and "tuple" in str(f.type) and "," in value:
+            values[f.name] = tuple(yaml.safe_load(v) for v in value.split(","))  # "10,5,4"
+    try:
+        return cls(**values)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{where}: {err}") from err
+
+
 def params_to_dict(params: Any) -> dict[str, Any]:
     """A JSON/YAML-friendly view of a parameter record (enums as their values)."""
     out = {}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -105,3 +106,39 @@ def write_outputs(result: ReplayResult, out_dir: Path | str, options: ReplayOpti
         outputs.write_json(folder / "summary.json", summary)
         summaries[frame_id] = summary
     return summaries
+
+
+def replay_tum(folder: Path | str, params, *, volume_size_m: float, intrinsics=None,
+               options: ReplayOptions = ReplayOptions()):
+    """KinectFusion on a TUM RGB-D folder: a cube of `volume_size_m` in front of the first camera,
+    starting from the first ground-truth pose (identity without ground truth), poses in the
+    ground truth's frame. Returns (tracker, stamps, poses, skipped Counter, examples)."""
+    from collections import Counter
+
+    from shelfscan import geometry
+    from shelfscan.errors import FrameSkipped
+    from shelfscan.io.tum_rgbd import TumSequence
+    from shelfscan.recon.kinfu import KinfuTracker, TsdfVolume
+
+    sequence = TumSequence.open(folder, intrinsics)
+    first = sequence.ground_truth_at(sequence.entries[0][0])
+    T_W_C0 = np.eye(4) if first is None else first
+    n = int(math.ceil(volume_size_m / params.voxel_size_m))
+    T_W_V = T_W_C0 @ geometry.transform(None, (-volume_size_m / 2, -volume_size_m / 2, 0.0))
+    tracker = KinfuTracker(TsdfVolume(T_W_V, (n, n, n), params), params)
+    stamps, poses, diagnostics, skipped, examples = [], [], [], Counter(), {}
+    for item in sequence.frames(options.downsample):
+        if isinstance(item, FrameError):
+            skipped[item.reason] += 1
+            examples.setdefault(item.reason, str(item))
+            continue
+        try:
+            T, diag = tracker.process(item.depth_m, item.camera, None if tracker.initialised else T_W_C0)
+        except FrameSkipped as err:
+            skipped[err.reason] += 1
+            examples.setdefault(err.reason, str(err))
+            continue
+        stamps.append(item.stamp_ns)
+        poses.append(T)
+        diagnostics.append(diag)
+    return tracker, sequence, np.array(stamps, np.int64), np.array(poses).reshape(-1, 4, 4), skipped, examples, diagnostics

@@ -11,13 +11,12 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 from shelfscan.aggregator import approach_types
-from shelfscan.config import Compartment, Topics, load_yaml, parse_compartments
+from shelfscan.config import Compartment, Topics, load_yaml, make_params, parse_compartments
 from shelfscan.errors import ConfigError
 from shelfscan.live import LiveParams
 
@@ -33,21 +32,6 @@ class NodeSettings:
     live: LiveParams = field(default_factory=LiveParams)
     queue_size: int = 1000
     publish_rate_hz: float = 1.0
-
-
-def _record(cls, values: Any, where: str):
-    if values is None:
-        return cls()
-    if not isinstance(values, Mapping):
-        raise ConfigError(f"{where}: expected a mapping of {cls.__name__} fields")
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ConfigError(f"{where}.{unknown[0]}: unknown field (known: {', '.join(sorted(names))})")
-    try:
-        return cls(**values)
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"{where}: {err}") from err
 
 
 def merge(base: Mapping, override: Mapping) -> dict:
@@ -68,10 +52,10 @@ def parse_settings(data: Mapping, source: str) -> NodeSettings:
         compartments = tuple(parse_compartments({"compartments": data["compartments"]}, source))
     settings = NodeSettings(
         approach=approach,
-        parameters=_record(params_type, data.get("parameters"), f"{source}: parameters"),
+        parameters=make_params(params_type, data.get("parameters"), f"{source}: parameters"),
         compartments=compartments,
-        topics=_record(Topics, data.get("topics"), f"{source}: topics"),
-        live=_record(LiveParams, data.get("live"), f"{source}: live"),
+        topics=make_params(Topics, data.get("topics"), f"{source}: topics"),
+        live=make_params(LiveParams, data.get("live"), f"{source}: live"),
         queue_size=int(data.get("queue_size", NodeSettings.queue_size)),
         publish_rate_hz=float(data.get("publish_rate_hz", NodeSettings.publish_rate_hz)),
     )
