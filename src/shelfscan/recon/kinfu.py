@@ -154,8 +154,11 @@ class KinfuTracker:
                     break
                 eigenvalues = np.linalg.eigvalsh(A)
                 if not eigenvalues[0] > p.min_eigenvalue_ratio * eigenvalues[-1]:
-                    raise TrackingLost(f"ICP system singular at level {level} (eigenvalues {eigenvalues[0]:.3g} "
-                                       f"... {eigenvalues[-1]:.3g})", reason="tracking_ill_conditioned")
+                    if level == 0:
+                        raise TrackingLost(f"ICP system singular at the finest level (eigenvalues "
+                                           f"{eigenvalues[0]:.3g} ... {eigenvalues[-1]:.3g})",
+                                           reason="tracking_ill_conditioned")
+                    break  # a coarse level that cannot constrain every direction hands over to the finer
                 T = _exp(np.linalg.solve(A, b)) @ T
             stats["inliers"].append(int(inliers))
             stats["rmse_m"].append(math.sqrt(sse / inliers) if inliers else float("nan"))

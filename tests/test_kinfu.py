@@ -1,0 +1,145 @@
+"""KinectFusion end to end: real TUM depth, simulated shelves, tracking failures, memory."""
+
+import json
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+from shelfscan.aggregator import SceneAggregator
+from shelfscan.config import Compartment, KinfuParams, ProjectionMethod, load_compartments
+from shelfscan.evaluation import metrics
+from shelfscan.io.bag import BagRecording
+from shelfscan.io.images import DepthFrame
+from shelfscan.pipeline import replay
+from shelfscan.recon.kinfu import KinfuModel
+from shelfscan.sim.datasets import scene_from_yaml
+from shelfscan.sim.scene import analytic_projection, edge_mask
+from shelfscan.tf import TfBuffer
+
+TUM = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr1_xyz_head37"
+# Published KinectFusion-style depth-only trackers reach about 2 cm ATE on the whole fr1/xyz
+# sequence (Whelan et al., Kintinuous, 2012: 0.017 m); 37 frames of it should not do worse.
+# Standing still at the first pose scores 0.25 m, so the bound shows real tracking.
+TUM_ATE_BOUND_M = 0.02
+
+
+@pytest.mark.skipif(not TUM.exists(), reason="shared TUM data not present")
+def test_tum_fr1_xyz_head37_tracks_every_frame(tmp_path):
+    run_cli("reconstruct", TUM, "--approach", "kinfu", "--voxel-size", "0.01", "--volume-size", "3.0",
+            "--out", tmp_path, check_rc=0)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["frames"]["integrated"] == 37 and not summary["frames"]["skipped"]
+    home = tmp_path / "home"
+    home.mkdir()
+    subprocess.run([str(Path(sys.executable).with_name("evo_ape")), "tum", str(TUM / "groundtruth.txt"),
+                    str(tmp_path / "trajectory.tum"), "--save_results", str(tmp_path / "ape.zip")],
+                   check=True, capture_output=True, env={**os.environ, "HOME": str(home)})
+    with zipfile.ZipFile(tmp_path / "ape.zip") as z:
+        stats = json.loads(z.read("stats.json"))
+    assert stats["rmse"] < TUM_ATE_BOUND_M
+
+
+def _kinfu(bag, yaml_path, **params):
+    result = replay(bag, load_compartments(yaml_path), "kinfu", KinfuParams(**params))
+    return result.aggregator.states["shelf_1_c2"]
+
+
+def test_ideal_boxes_true_ate_within_2mm_at_4mm(thesis_pair):
+    name = "ideal_left_4-stacks"
+    state = _kinfu(thesis_pair / f"{name}.bag", thesis_pair / f"{name}.yaml", voxel_size_m=0.004)
+    from shelfscan.io import tum
+
+    gt_stamps, gt_poses = tum.read_tum(thesis_pair / f"{name}.gt.tum")
+    stamps, poses = state.trajectory()
+    assert state.frames_integrated == 146
+    assert metrics.ate_true(stamps, poses, gt_stamps, gt_poses) <= 0.002
+
+
+def test_empty_compartment_is_compressed_and_boxes_are_not(tmp_path):
+    """The thesis's Fig. 4.8a: with only planes parallel to the motion in view, ICP cannot see motion
+    along the shelf and the travel shrinks; boxes give it something to hold on to."""
+    from shelfscan.sim.datasets import DATASETS, simulate_recording
+
+    ratios = {}
+    for arrangement in ("empty", "4-boxes"):
+        y = simulate_recording(tmp_path, DATASETS["smoke"], "realistic", "left", arrangement)
+        state = _kinfu(tmp_path / f"{y.stem}.bag", y, voxel_size_m=0.01)
+        _, poses = state.trajectory()
+        import yaml
+
+        ratios[arrangement] = metrics.travel_length(poses) / yaml.safe_load(y.read_text())["true_travel_m"]
+    assert ratios["empty"] < 0.9
+    assert abs(ratios["4-boxes"] - 1) < 0.03
+
+
+@pytest.mark.parametrize("method", list(ProjectionMethod))
+def test_both_projection_methods_match_the_analytic_truth(smoke_dir, method):
+    import yaml
+
+    name = "ideal_left_2-boxes"
+    state = _kinfu(smoke_dir / f"{name}.bag", smoke_dir / f"{name}.yaml", voxel_size_m=0.01, projection=method)
+    scene = scene_from_yaml(yaml.safe_load((smoke_dir / f"{name}.yaml").read_text()))
+    D, D_true = state.model.projection(), analytic_projection(scene, 0.01)
+    assert D.shape == D_true.shape and D.dtype == np.float32
+    assert metrics.within_ratio(D, D_true, 0.01, exclude=edge_mask(scene, 0.01)) > 0.9
+    assert metrics.mismatch_ratio(D, D_true) < 0.15
+
+
+def test_tracking_failure_is_counted_and_the_run_goes_on(smoke_dir):
+    name = "ideal_left_2-boxes"
+    compartments = load_compartments(smoke_dir / f"{name}.yaml")
+    tf = TfBuffer()
+    with BagRecording(smoke_dir / f"{name}.bag") as bag:
+        cameras = bag.read_tf_and_camera_info(tf)
+        frames = list(bag.frames(cameras))
+    agg = SceneAggregator(compartments, "kinfu", KinfuParams(voxel_size_m=0.01), tf)
+    for n, frame in enumerate(frames):
+        if n == 10:  # a blinded sensor: nothing to match
+            frame = DepthFrame(np.full_like(frame.depth_m, np.nan), frame.camera, frame.stamp_ns, frame.frame_id)
+        agg.process(frame)
+    state = agg.states["shelf_1_c2"]
+    assert state.skipped == {"tracking_too_few_correspondences": 1}
+    assert state.frames_integrated == len(frames) - 1
+    assert frames[10].stamp_ns not in state.stamps_ns
+
+
+def test_kinfu_needs_tf_for_the_first_frame_only(smoke_dir):
+    name = "ideal_left_2-boxes"
+    compartments = load_compartments(smoke_dir / f"{name}.yaml")
+    tf = TfBuffer()
+    with BagRecording(smoke_dir / f"{name}.bag") as bag:
+        cameras = bag.read_tf_and_camera_info(tf)
+        frames = list(bag.frames(cameras))
+    agg = SceneAggregator(compartments, "kinfu", KinfuParams(voxel_size_m=0.01), tf)
+    agg.process(frames[0])
+    tf.clear(keep_static=True)  # tf gone after the first frame: tracking carries on
+    for frame in frames[1:]:
+        agg.process(frame)
+    assert agg.states["shelf_1_c2"].frames_integrated == len(frames)
+
+
+def test_volume_at_2mm_fits_300MB():
+    model = KinfuModel(Compartment("c", 1.40, 0.50, 0.36), KinfuParams(voxel_size_m=0.002))
+    assert model.tracker.volume.nbytes <= 300 * 1024**2
+
+
+def test_cli_kinfu_with_parameters(smoke_dir, tmp_path):
+    name = "ideal_left_2-boxes"
+    run_cli("reconstruct", smoke_dir / f"{name}.bag", "--compartments", smoke_dir / f"{name}.yaml",
+            "--approach", "kinfu", "--voxel-size", "0.01", "--set", "icp_iterations=5,3,2",
+            "--set", "projection=points", "--out", tmp_path, check_rc=0)
+    summary = json.loads((tmp_path / "shelf_1_c2" / "summary.json").read_text())
+    assert summary["parameters"]["icp_iterations"] == [5, 3, 2]
+    assert summary["parameters"]["projection"] == "points"
+    assert summary["frames"]["integrated"] == 49
+    frame = summary["per_frame"][5]
+    assert len(frame["inliers"]) == 3 and frame["track_ms"] > 0 and len(frame["eigenvalues"]) == 6
+    proc = run_cli("reconstruct", smoke_dir / f"{name}.bag", "--compartments", smoke_dir / f"{name}.yaml",
+                   "--approach", "kinfu", "--set", "icp_iteration=5", "--out", tmp_path)
+    assert proc.returncode == 2 and "icp_iteration: unknown field" in proc.stderr
