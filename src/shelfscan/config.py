@@ -86,8 +86,13 @@ class KinfuParams:
     bilateral_sigma_spatial_px: float = 4.5
     depth_truncation_m: float = 0.0  # drop depth beyond this; 0 keeps all
     volume_margin_m: float = 0.10  # around the compartment, so boards, back panel and pillars are modelled
+    # The model is raycast at every model_stride-th pixel for tracking (1 = every pixel, as KinFu on a
+    # GPU); 2 quarters the raycast and ICP associates each frame pixel with its 2x2 block's ray.
+    model_stride: int = 2
     projection: ProjectionMethod = ProjectionMethod.DIRECT
     # tracking failure: too few correspondences, a (near) singular system, an implausible jump
+    # a level's iterations stop early once an update moves less than this (m and rad)
+    icp_convergence: float = 1e-6
     min_inlier_fraction: float = 0.05  # of the finest level's pixels with a normal
     min_eigenvalue_ratio: float = 1e-12
     max_jump_m: float = 0.10

@@ -27,6 +27,12 @@ def level_camera(camera: PinholeCamera, level: int) -> PinholeCamera:
                          (camera.cx + 0.5) / s - 0.5, (camera.cy + 0.5) / s - 0.5)
 
 
+def _strided(camera: PinholeCamera, s: int) -> PinholeCamera:
+    """Intrinsics of every s-th pixel of an image (pixel u' is pixel s u' of the original)."""
+    return PinholeCamera(-(-camera.width // s), -(-camera.height // s), camera.fx / s, camera.fy / s,
+                         camera.cx / s, camera.cy / s)
+
+
 class TsdfVolume:
     """A dense TSDF of dims voxels whose frame V sits at T_W_V in the world frame W."""
 
@@ -124,15 +130,15 @@ class KinfuTracker:
         return levels
 
     def _render_model(self, camera: PinholeCamera) -> None:
-        """One raycast at full resolution; coarser levels take every 2^l-th pixel of it, with the
-        intrinsics of that subsampling (not of the block-averaged frame pyramid)."""
-        _, vertices, normals = self.volume.raycast(camera, self.T_W_C)
+        """One raycast at every `model_stride`-th pixel; coarser levels take every 2^l-th pixel of it,
+        each with the intrinsics of its subsampling (not those of the block-averaged frame pyramid)."""
+        stride = self.params.model_stride
+        _, vertices, normals = self.volume.raycast(_strided(camera, stride), self.T_W_C)
         self._model = []
         for level in range(self.params.pyramid_levels):
             s = 2 ** level
-            cam = PinholeCamera(-(-camera.width // s), -(-camera.height // s), camera.fx / s, camera.fy / s,
-                                camera.cx / s, camera.cy / s)
-            self._model.append((cam, vertices[::s, ::s], normals[::s, ::s]))
+            m = s * stride
+            self._model.append((_strided(camera, m), vertices[::s, ::s], normals[::s, ::s]))
 
     def _track(self, levels) -> tuple[np.ndarray, dict]:
         p = self.params
@@ -159,7 +165,10 @@ class KinfuTracker:
                                            f"{eigenvalues[0]:.3g} ... {eigenvalues[-1]:.3g})",
                                            reason="tracking_ill_conditioned")
                     break  # a coarse level that cannot constrain every direction hands over to the finer
-                T = _exp(np.linalg.solve(A, b)) @ T
+                xi = np.linalg.solve(A, b)
+                T = _exp(xi) @ T
+                if np.abs(xi).max() < p.icp_convergence:
+                    break
             stats["inliers"].append(int(inliers))
             stats["rmse_m"].append(math.sqrt(sse / inliers) if inliers else float("nan"))
             stats["iterations"].append(done)

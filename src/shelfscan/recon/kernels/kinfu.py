@@ -25,14 +25,30 @@ REFINE_STEPS = 4  # regula falsi steps after the march brackets a zero crossing
 
 # --- depth preprocessing ------------------------------------------------------------------------
 
+RANGE_LUT_SIZE = 4096  # range weights tabulated over |d - d0| in [0, RANGE_CUTOFF_SIGMAS sigma]
+RANGE_CUTOFF_SIGMAS = 6.0  # beyond, the weight (< 2e-8) is taken as 0
+
+
 @njit(**NJIT_PARALLEL_OPTIONS)
 def bilateral_filter(depth, kernel_size, sigma_depth_m, sigma_spatial_px):
-    """Edge-preserving smoothing for tracking (KinectFusion §3.2); invalid pixels stay invalid."""
+    """Edge-preserving smoothing for tracking (KinectFusion §3.2); invalid pixels stay invalid.
+
+    Spatial weights come from a table per offset and range weights from a table over |d - d0|
+    (linear interpolation): no exp() per tap. Matches the exact filter to micrometres.
+    """
     h, w = depth.shape
     out = np.empty_like(depth)
     r = kernel_size // 2
-    inv_s = 0.5 / (sigma_spatial_px * sigma_spatial_px)
-    inv_d = 0.5 / (sigma_depth_m * sigma_depth_m)
+    spatial = np.empty((2 * r + 1, 2 * r + 1))
+    for dv in range(-r, r + 1):
+        for du in range(-r, r + 1):
+            spatial[dv + r, du + r] = math.exp(-(du * du + dv * dv) * 0.5 / (sigma_spatial_px * sigma_spatial_px))
+    cutoff = RANGE_CUTOFF_SIGMAS * sigma_depth_m
+    lut = np.empty(RANGE_LUT_SIZE + 1)
+    for entry in range(RANGE_LUT_SIZE + 1):
+        diff = cutoff * entry / RANGE_LUT_SIZE
+        lut[entry] = math.exp(-diff * diff * 0.5 / (sigma_depth_m * sigma_depth_m))
+    to_index = RANGE_LUT_SIZE / cutoff
     for v in prange(h):
         for u in range(w):
             d0 = depth[v, u]
@@ -52,8 +68,12 @@ def bilateral_filter(depth, kernel_size, sigma_depth_m, sigma_spatial_px):
                     d = depth[vv, uu]
                     if not (d > 0.0):
                         continue
-                    diff = d - d0
-                    wgt = math.exp(-(du * du + dv * dv) * inv_s - diff * diff * inv_d)
+                    x = abs(d - d0) * to_index
+                    if x >= RANGE_LUT_SIZE:
+                        continue
+                    cell = int(x)
+                    frac = x - cell
+                    wgt = spatial[dv + r, du + r] * (lut[cell] * (1.0 - frac) + lut[cell + 1] * frac)
                     total += wgt * d
                     norm += wgt
             out[v, u] = total / norm
