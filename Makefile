@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench bench-calibration venv ros clean
+.PHONY: demo test bench bench-calibration bench-peers venv ros clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON_SYS) -m venv --system-site-packages $(VENV)
@@ -27,6 +27,12 @@ test: $(STAMP) ros
 
 bench: $(STAMP)
 	$(PY) bench/assisted.py
+
+# KinectFusion beside OpenCV 5 and Open3D 0.20 (the optional `peers` extra; Open3D needs libusb)
+bench-peers: $(STAMP)
+	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && apt-get install -y -qq libusb-1.0-0 >/dev/null; } || true
+	$(PY) -m pip install -q -e '.[test,peers]'
+	$(PY) bench/peers.py
 
 # simulates the 28 thesis scans (~2.5 min, 2.5 GB in /tmp) and scores the Assisted approach on each
 bench-calibration: $(STAMP)
