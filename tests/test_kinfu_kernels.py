@@ -176,7 +176,7 @@ def test_surface_points_and_front_projection_of_a_plane():
     assert len(points) > 100
     np.testing.assert_allclose(points[:, 1], -0.123, atol=0.01 * 0.1)
     np.testing.assert_allclose(normals[:, 1], 1.0, atol=1e-3)  # out of the wall, towards the camera
-    y_hit = k.front_projection(volume.tsdf, volume.voxel, volume.T_V_W, -10, -10, 20, 20, 0.25,
+    y_hit = k.front_projection(volume.tsdf, volume.voxel, volume.trunc, volume.T_V_W, -10, -10, 20, 20, 0.25,
                                -0.25, 0.01)
     seen = np.isfinite(y_hit)
     assert seen.mean() > 0.5

@@ -247,7 +247,7 @@ class KinfuModel:
         vol = self.tracker.volume
         y_front = (g.j_max + 1) * v
         y_back = g.j_min * v
-        y_hit = k.front_projection(vol.tsdf, vol.voxel, vol.T_V_W, g.i_min, g.k_min, n_x, n_z,
+        y_hit = k.front_projection(vol.tsdf, vol.voxel, vol.trunc, vol.T_V_W, g.i_min, g.k_min, n_x, n_z,
                                    y_front, y_back, v)
         # the cell holding the surface, as Alg. 2 reports it: v * (j_max - j)
         j = np.floor(y_hit / v + 1e-9)

@@ -509,30 +509,51 @@ def extract_surface_points(tsdf, voxel):
 
 
 @njit(**NJIT_OPTIONS)
-def front_projection(tsdf, voxel, T_V_P, i_min, k_min, n_x, n_z, y_front_m, y_back_m, cell_m):
+def _march_front(tsdf, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m):
+    """y of the first surface on the line (x, z) marched from y_front along -y, or NaN."""
+    f_prev = np.nan
+    y_prev = y_front_m
+    y_close = np.nan
+    for s in range(n_steps):
+        y = y_front_m - s * step
+        px = T_V_P[0, 0] * x + T_V_P[0, 1] * y + T_V_P[0, 2] * z + T_V_P[0, 3]
+        py = T_V_P[1, 0] * x + T_V_P[1, 1] * y + T_V_P[1, 2] * z + T_V_P[1, 3]
+        pz = T_V_P[2, 0] * x + T_V_P[2, 1] * y + T_V_P[2, 2] * z + T_V_P[2, 3]
+        f = _trilinear(tsdf, px, py, pz, voxel)
+        if not math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and f <= 0.0:
+            return y_prev + (y - y_prev) * f_prev / (f_prev - f)
+        if not math.isnan(f) and abs(f) <= near and math.isnan(y_close):
+            y_close = y
+        if not math.isnan(y_close) and y_close - y > cell_m:
+            return y_close  # close to a surface for a whole cell, never through it
+        f_prev, y_prev = f, y
+    return y_close
+
+
+@njit(**NJIT_PARALLEL_OPTIONS)
+def front_projection(tsdf, voxel, trunc, T_V_P, i_min, k_min, n_x, n_z, y_front_m, y_back_m, cell_m):
     """Orthographic projection of the TSDF from the compartment's front side (the direct method).
 
-    For each projection cell (i', j') the line x = (i' + i_min + .5) cell, z = (j' + k_min + .5) cell
-    of the compartment frame P (T_V_P maps it into the volume) is marched from y_front towards y_back;
-    the first + -> - crossing gives the surface's y. Returns that y per cell (NaN: no surface met).
+    Each projection cell (i', j') is the column x in [(i' + i_min) c, (i' + i_min + 1) c), z likewise,
+    of the compartment frame P (T_V_P maps it into the volume). Five lines along -y sample it (its
+    centre and 0.45 c towards each side in x and z); on each, the surface is where it first crosses
+    + -> -, or where it first comes within half a cell of a surface it never crosses (a board lying
+    on the cell's face, as the floor does at z = -z_end). The front-most of the five is the cell's
+    first surface, as Alg. 2 counts a voxel that holds any surface point. Returns its y (NaN: none).
     """
     y_hit = np.full((n_x, n_z), np.nan)
     step = 0.5 * voxel
+    near = 0.5 * cell_m / trunc  # half a cell, in TSDF units
     n_steps = int(math.ceil((y_front_m - y_back_m) / step)) + 1
-    for ii in range(n_x):
-        x = (ii + i_min + 0.5) * cell_m
+    offsets = np.array([[0.0, 0.0], [-0.45, 0.0], [0.45, 0.0], [0.0, -0.45], [0.0, 0.45]])
+    for ii in prange(n_x):
         for kk in range(n_z):
-            z = (kk + k_min + 0.5) * cell_m
-            f_prev = np.nan
-            y_prev = y_front_m
-            for s in range(n_steps):
-                y = y_front_m - s * step
-                px = T_V_P[0, 0] * x + T_V_P[0, 1] * y + T_V_P[0, 2] * z + T_V_P[0, 3]
-                py = T_V_P[1, 0] * x + T_V_P[1, 1] * y + T_V_P[1, 2] * z + T_V_P[1, 3]
-                pz = T_V_P[2, 0] * x + T_V_P[2, 1] * y + T_V_P[2, 2] * z + T_V_P[2, 3]
-                f = _trilinear(tsdf, px, py, pz, voxel)
-                if not math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and f <= 0.0:
-                    y_hit[ii, kk] = y_prev + (y - y_prev) * f_prev / (f_prev - f)
-                    break
-                f_prev, y_prev = f, y
+            best = np.nan
+            for o in range(offsets.shape[0]):
+                x = (ii + i_min + 0.5 + offsets[o, 0]) * cell_m
+                z = (kk + k_min + 0.5 + offsets[o, 1]) * cell_m
+                y = _march_front(tsdf, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m)
+                if not math.isnan(y) and (math.isnan(best) or y > best):
+                    best = y
+            y_hit[ii, kk] = best
     return y_hit
