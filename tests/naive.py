@@ -150,7 +150,8 @@ def raycast_depth(T_V_C, camera, tsdf, voxel, max_range, step):
     return out.reshape(camera.height, camera.width)
 
 
-def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, model_camera, dist, cos_angle):
+def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, model_camera, dist, cos_angle,
+               huber_delta=0.0):
     ok = np.isfinite(normals[..., 0])
     v, n = vertices[ok].astype(np.float64), normals[ok].astype(np.float64)
     p = v @ T_W_C[:3, :3].T + T_W_C[:3, 3]
@@ -167,4 +168,5 @@ def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, m
     p, mn, diff = p[use], mn[use], diff[use]
     J = np.hstack([np.cross(p, mn), mn])
     r = np.sum(mn * diff, 1)
-    return J.T @ J, J.T @ r, len(r), float(r @ r)
+    w = np.ones_like(r) if huber_delta <= 0 else np.minimum(1.0, huber_delta / np.maximum(np.abs(r), 1e-300))
+    return J.T @ (w[:, None] * J), J.T @ (w * r), len(r), float(r @ r)

@@ -140,8 +140,8 @@ def test_surface_has_no_bias():
         assert abs(np.median(error)) < 0.1 * voxel, (voxel, np.median(error))
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_icp_reduce_matches_naive(seed):
+@pytest.mark.parametrize("seed, huber", [(0, 0.0), (1, 0.0), (2, 0.002), (3, 0.0005)])
+def test_icp_reduce_matches_naive(seed, huber):
     rng = np.random.default_rng(seed)
     volume, (T0, T1), (d0, d1) = _scene_volume(frames=2)
     volume.integrate(d0, CAM, T0)
@@ -150,8 +150,9 @@ def test_icp_reduce_matches_naive(seed):
     guess = T1 @ geometry.from_euler(rng.normal(0, 0.005, 3), roll=rng.normal(0, 0.01))
     T_P_W = geometry.inverse(T0)
     fast = k.icp_reduce(vertices, normals, guess, model_v, model_n, T_P_W, CAM.fx, CAM.fy, CAM.cx, CAM.cy,
-                        0.1, math.cos(math.radians(30)), 8)
-    slow = naive.icp_reduce(vertices, normals, guess, model_v, model_n, T_P_W, CAM, 0.1, math.cos(math.radians(30)))
+                        0.1, math.cos(math.radians(30)), 8, huber)
+    slow = naive.icp_reduce(vertices, normals, guess, model_v, model_n, T_P_W, CAM, 0.1,
+                            math.cos(math.radians(30)), huber)
     assert fast[2] == slow[2] > 200
     np.testing.assert_allclose(fast[0], slow[0], rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(fast[1], slow[1], rtol=1e-6, atol=1e-9)

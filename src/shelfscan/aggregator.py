@@ -9,10 +9,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shelfscan.config import AssistedParams, Compartment, KinfuParams
+from shelfscan.config import AssistedParams, Compartment, FusedParams, KinfuParams
 from shelfscan.errors import ConfigError, FrameSkipped, LookupFailed
 from shelfscan.io.images import DepthFrame
 from shelfscan.recon.assisted import AssistedModel
+from shelfscan.recon.fused import FusedModel
 from shelfscan.recon.kinfu import KinfuModel
 from shelfscan.tf import TfBuffer
 
@@ -22,6 +23,7 @@ from shelfscan.tf import TfBuffer
 APPROACHES: dict[str, tuple[type, type]] = {
     "assisted": (AssistedParams, AssistedModel),
     "kinfu": (KinfuParams, KinfuModel),
+    "fused": (FusedParams, FusedModel),
 }
 
 

@@ -122,6 +122,32 @@ class KinfuParams:
 
 
 @dataclass(frozen=True, kw_only=True)
+class FusedParams(KinfuParams):
+    """Fused: KinectFusion's parts, with the tf/odometry increment as a prior and as the fallback in
+    the directions the depth cannot constrain (solution remapping, Zhang, Kaess & Singh 2016)."""
+
+    # Expected error of the tf increment between two images, 1 sigma: a share of the distance
+    # travelled plus a rate (localisation corrections arrive as jumps), with a floor.
+    odom_sigma_per_m: float = 0.02
+    odom_sigma_m_per_s: float = 0.004
+    odom_sigma_floor_m: float = 0.0005
+    odom_sigma_deg_per_m: float = 0.5
+    odom_sigma_deg_per_s: float = 2.0  # tower sway turns the sensor at up to ~2 deg/s, unseen by tf
+    odom_sigma_floor_deg: float = 0.02
+    # The depth's information: residual noise, and how many independent points one image is worth
+    # (neighbouring correspondences share their errors; counting 10^5 of them as independent would
+    # make the depth's noise look like information along the shelf).
+    icp_sigma_m: float = 0.003
+    icp_effective_points: float = 1000.0
+    # A direction is degenerate when the depth's information along it is below this many times the
+    # prior's: there the prior's value is taken instead of the ICP solution.
+    degeneracy_factor: float = 1.0
+    huber_delta_m: float = 0.01  # robust weights against flying pixels and missing returns; 0 = off
+    use_prior: bool = True  # ablation switches
+    degeneracy_handling: bool = True
+
+
+@dataclass(frozen=True, kw_only=True)
 class ReplayOptions:
     """How a recording is read: which topics, which images."""
 

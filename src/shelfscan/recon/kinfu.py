@@ -184,8 +184,10 @@ class KinfuTracker:
         stats["eigenvalues"] = [float(e) for e in eigenvalues] if eigenvalues is not None else []
         return T, stats
 
-    def process(self, depth: np.ndarray, camera: PinholeCamera, T_W_C_first: np.ndarray | None):
-        """Track (after the first frame) and integrate one depth image; returns (T_W_C, diagnostics)."""
+    def process(self, depth: np.ndarray, camera: PinholeCamera, T_W_C_first: np.ndarray | None, tracker=None):
+        """Track (after the first frame) and integrate one depth image; returns (T_W_C, diagnostics).
+
+        tracker: levels -> (T_W_C, stats), replacing KinectFusion's own ICP (the Fused approach's)."""
         p = self.params
         if p.depth_truncation_m > 0:
             depth = np.where(depth <= p.depth_truncation_m, depth, np.nan).astype(np.float32)
@@ -199,7 +201,7 @@ class KinfuTracker:
             levels = self._prepare(depth, camera)
             timings["preprocess_ms"] = 1e3 * (time.perf_counter() - start)
             start = time.perf_counter()
-            T, stats = self._track(levels)  # raises TrackingLost: pose and model stay as they were
+            T, stats = (tracker or self._track)(levels)  # TrackingLost: pose and model stay as they were
             timings["track_ms"] = 1e3 * (time.perf_counter() - start)
         start = time.perf_counter()
         updated = self.volume.integrate(depth, camera, T)

@@ -389,13 +389,14 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
 
 @njit(**NJIT_PARALLEL_OPTIONS)
 def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
-               dist_thresh, cos_angle_thresh, n_chunks):
+               dist_thresh, cos_angle_thresh, n_chunks, huber_delta=0.0):
     """Point-to-plane normal equations of projective frame-to-model ICP (KinectFusion §3.4).
 
     vertices/normals: current frame, camera frame; T_W_C: its pose estimate. model_*: raycast of the
     model from the previous pose, in the world frame W; T_P_W maps W into that previous camera.
     Returns (A 6x6, b 6, inliers, sum of squared residuals) for the update [omega, tau] applied as
-    T_W_C <- exp(xi) T_W_C, with residual n . (q - p). Rows are split into n_chunks chunks, each
+    T_W_C <- exp(xi) T_W_C, with residual n . (q - p). huber_delta > 0 weights each residual by
+    min(1, delta / |r|) (Huber); sse stays unweighted. Rows are split into n_chunks chunks, each
     with its own partial sums (no shared accumulators between threads), added up at the end.
     """
     h = vertices.shape[0]
@@ -403,7 +404,8 @@ def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, f
     partial = np.zeros((n_chunks, 29))  # 21 upper-triangle A, 6 b, inliers, sse
     for c in prange(n_chunks):
         _icp_rows(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
-                  dist_thresh, cos_angle_thresh, c * h // n_chunks, (c + 1) * h // n_chunks, partial[c])
+                  dist_thresh, cos_angle_thresh, huber_delta, c * h // n_chunks, (c + 1) * h // n_chunks,
+                  partial[c])
     total = partial.sum(axis=0)
     A = np.zeros((6, 6))
     n = 0
@@ -417,7 +419,7 @@ def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, f
 
 @njit(**NJIT_OPTIONS)
 def _icp_rows(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
-              dist_thresh, cos_angle_thresh, row_start, row_stop, out):
+              dist_thresh, cos_angle_thresh, huber_delta, row_start, row_stop, out):
     w = vertices.shape[1]
     mh, mw = model_vertices.shape[0], model_vertices.shape[1]
     J = np.empty(6)
@@ -454,12 +456,15 @@ def _icp_rows(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx
             J[1] = pz * nx - px * nz
             J[2] = px * ny - py * nx
             J[3], J[4], J[5] = nx, ny, nz
+            wgt = 1.0
+            if huber_delta > 0.0 and abs(r) > huber_delta:
+                wgt = huber_delta / abs(r)
             n = 0
             for a in range(6):
                 for c in range(a, 6):
-                    out[n] += J[a] * J[c]
+                    out[n] += wgt * J[a] * J[c]
                     n += 1
-                out[21 + a] += J[a] * r
+                out[21 + a] += wgt * J[a] * r
             out[27] += 1.0
             out[28] += r * r
 

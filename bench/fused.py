@@ -1,0 +1,82 @@
+"""Fused beside Assisted and KinectFusion, and the ablation of its parts, on realistic scans.
+
+    python bench/fused.py [--only NAME ...] [--voxel-size 0.004] [--work DIR]
+
+Variants: assisted (hits), kinfu, fused without prior (starts from the tf increment, plain ICP),
+fused with the prior but no degeneracy handling, and full fused. Per recording: true ATE, travel
+ratio, mismatch against the analytic projection, median ms per frame; then the means. Simulates
+the thesis data set's realistic recordings into --work if missing. Writes
+bench/results/fused-ablation.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from shelfscan.config import AssistedParams, FusedParams, KinfuParams, ReplayOptions, UpdateRule, load_compartments
+from shelfscan.evaluation.evaluate import evaluate_run
+from shelfscan.pipeline import replay, write_outputs
+from shelfscan.sim.datasets import DATASETS, recording_name, simulate_dataset
+
+
+def variants(voxel: float) -> dict:
+    return {
+        "assisted": ("assisted", AssistedParams(voxel_size_m=voxel, update=UpdateRule.HITS)),
+        "kinfu": ("kinfu", KinfuParams(voxel_size_m=voxel)),
+        "fused, no prior": ("fused", FusedParams(voxel_size_m=voxel, use_prior=False, degeneracy_handling=False)),
+        "fused, prior only": ("fused", FusedParams(voxel_size_m=voxel, degeneracy_handling=False)),
+        "fused": ("fused", FusedParams(voxel_size_m=voxel)),
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--only", nargs="+", metavar="NAME")
+    parser.add_argument("--voxel-size", type=float, default=0.004)
+    parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "shelfscan-calibration")
+    args = parser.parse_args()
+    data = args.work / "thesis"
+    names = args.only or [recording_name(*r) for r in DATASETS["thesis"].recordings if r[0] == "realistic"]
+    missing = [n for n in names if not (data / f"{n}.yaml").exists()]
+    if missing:
+        simulate_dataset(data, "thesis", only=missing)
+    table = {label: [] for label in variants(args.voxel_size)}
+    lines = [f"Realistic scans, {args.voxel_size * 1e3:g} mm voxels (`python bench/fused.py`)", "",
+             "| recording | variant | true ATE mm | travel ratio | mismatch % | ms/frame |", "|---|---|---:|---:|---:|---:|"]
+    for name in names:
+        for label, (approach, params) in variants(args.voxel_size).items():
+            start = time.perf_counter()
+            result = replay(data / f"{name}.bag", load_compartments(data / f"{name}.yaml"), approach, params)
+            elapsed = time.perf_counter() - start
+            run_dir = args.work / "fused-runs" / f"{name}-{label.replace(' ', '_').replace(',', '')}"
+            write_outputs(result, run_dir, ReplayOptions())
+            m = evaluate_run(run_dir, data / f"{name}.yaml")["shelf_1_c2"]
+            state = result.aggregator.states["shelf_1_c2"]
+            ms = statistics.median(state.integrate_s) * 1e3 if state.integrate_s else float("nan")
+            row = {"ate": m["ate_true_m"] * 1e3, "travel": m["travel_estimated_m"] / m["travel_true_m"],
+                   "mismatch": m["mismatch_analytic"] * 100, "ms": ms}
+            table[label].append(row)
+            lines.append(f"| {name} | {label} | {row['ate']:.2f} | {row['travel']:.4f} | {row['mismatch']:.2f} | "
+                         f"{row['ms']:.0f} |")
+            print(lines[-1], file=sys.stderr, flush=True)
+    lines += ["", "| variant | mean true ATE mm | worst travel error % | mean mismatch % | median ms/frame |",
+              "|---|---:|---:|---:|---:|"]
+    for label, rows in table.items():
+        lines.append(f"| {label} | {np.mean([r['ate'] for r in rows]):.2f} | "
+                     f"{100 * max(abs(r['travel'] - 1) for r in rows):.2f} | "
+                     f"{np.mean([r['mismatch'] for r in rows]):.2f} | {np.median([r['ms'] for r in rows]):.0f} |")
+    text = "\n".join(lines)
+    print(text)
+    (Path(__file__).parent / "results" / "fused-ablation.md").write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,139 @@
+"""The Fused approach: depth alignment that keeps the odometry where the shelf cannot constrain the pose.
+
+Each frame starts from the previous estimate moved by the tf increment between the two image
+stamps. Frame-to-model point-to-plane ICP (KinectFusion's parts) is solved as a MAP problem with
+that increment as a prior, in camera-centred coordinates u = (rotation, camera-centre displacement)
+so rotations and translations are comparable. Every iteration the depth's information matrix is
+eigen-decomposed; along eigen-directions where it is weaker than the prior's (the motion along an
+empty shelf), the step takes the prior's value instead (solution remapping, Zhang, Kaess & Singh,
+ICRA 2016). Residuals are Huber-weighted against flying pixels and missing returns.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from shelfscan import geometry
+from shelfscan.config import Compartment, FusedParams
+from shelfscan.errors import FrameSkipped
+from shelfscan.recon.kernels import kinfu as k
+from shelfscan.recon.kinfu import ICP_CHUNKS, KinfuModel, KinfuTracker, TrackingLost, _exp
+
+AXES = ("rx", "ry", "rz", "x", "y", "z")  # u coordinates, in the compartment frame
+
+
+def _skew(c: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -c[2], c[1]], [c[2], 0.0, -c[0]], [-c[1], c[0], 0.0]])
+
+
+class FusedTracker(KinfuTracker):
+    def __init__(self, volume, params: FusedParams) -> None:
+        super().__init__(volume, params)
+        self._hint_prev: np.ndarray | None = None
+        self._stamp_prev: int | None = None
+
+    def reset(self) -> None:
+        super().reset()
+        self._hint_prev = self._stamp_prev = None
+
+    def prior_information(self, distance_m: float, dt_s: float) -> np.ndarray:
+        p = self.params
+        sigma_t = max(p.odom_sigma_floor_m, p.odom_sigma_per_m * distance_m + p.odom_sigma_m_per_s * dt_s)
+        sigma_r = math.radians(max(p.odom_sigma_floor_deg, p.odom_sigma_deg_per_m * distance_m
+                                   + p.odom_sigma_deg_per_s * dt_s))
+        return np.diag([sigma_r ** -2] * 3 + [sigma_t ** -2] * 3)
+
+    def _track_fused(self, levels, T_prior: np.ndarray, info_prior: np.ndarray):
+        p = self.params
+        T = T_prior.copy()
+        T_P_W = geometry.inverse(self.T_W_C)
+        cos_angle = math.cos(math.radians(p.icp_angle_threshold_deg))
+        stats = {"inliers": [], "rmse_m": [], "iterations": []}
+        eig, constrained = np.zeros(6), np.ones(6, bool)
+        for level in reversed(range(p.pyramid_levels)):
+            cam, vertices, normals = levels[level]
+            model_cam, model_vertices, model_normals = self._model[level]
+            inliers, sse, done = 0, 0.0, 0
+            for _ in range(p.icp_iterations[level]):
+                A, b, inliers, sse = k.icp_reduce(vertices, normals, T, model_vertices, model_normals, T_P_W,
+                                                  model_cam.fx, model_cam.fy, model_cam.cx, model_cam.cy,
+                                                  p.icp_distance_threshold_m, cos_angle, ICP_CHUNKS,
+                                                  p.huber_delta_m)
+                done += 1
+                # xi = (omega, tau) -> u = (omega, d), d = tau + omega x c: the camera centre's motion
+                c = T[:3, 3]
+                M_inv = np.eye(6)
+                M_inv[3:, :3] = _skew(c)
+                scale = p.icp_effective_points / (max(inliers, 1) * p.icp_sigma_m ** 2)
+                A_u = M_inv.T @ A @ M_inv * scale
+                b_u = M_inv.T @ b * scale
+                # where the estimate stands relative to the prior, in u
+                offset = np.concatenate([Rotation.from_matrix(T[:3, :3] @ T_prior[:3, :3].T).as_rotvec(),
+                                         c - T_prior[:3, 3]])
+                to_prior = -offset
+                H, g = A_u, b_u
+                if p.use_prior:
+                    H, g = A_u + info_prior, b_u + info_prior @ to_prior
+                eig, vectors = np.linalg.eigh(A_u)
+                prior_along = np.einsum("ij,ik,kj->j", vectors, info_prior, vectors)
+                constrained = eig >= p.degeneracy_factor * prior_along
+                if not p.use_prior and not constrained.any() and inliers < 6:
+                    break
+                step = np.linalg.lstsq(H, g, rcond=None)[0]
+                if p.degeneracy_handling:
+                    P = vectors[:, constrained] @ vectors[:, constrained].T
+                    step = P @ step + (np.eye(6) - P) @ to_prior
+                xi = M_inv @ step
+                T = _exp(xi) @ T
+                if np.abs(xi).max() < p.icp_convergence:
+                    break
+            stats["inliers"].append(int(inliers))
+            stats["rmse_m"].append(math.sqrt(sse / inliers) if inliers else float("nan"))
+            stats["iterations"].append(done)
+        with_normal = int(np.count_nonzero(~np.isnan(levels[0][2][..., 0])))
+        if stats["inliers"][-1] < max(6, p.min_inlier_fraction * with_normal) and not p.use_prior:
+            raise TrackingLost(f"ICP found {stats['inliers'][-1]} correspondences for {with_normal} pixels",
+                               reason="tracking_too_few_correspondences")
+        step = geometry.inverse(T_prior) @ T
+        moved = float(np.linalg.norm(step[:3, 3]))
+        turned = float(np.degrees(Rotation.from_matrix(step[:3, :3]).magnitude()))
+        if moved > p.max_jump_m or turned > p.max_jump_deg:
+            raise TrackingLost(f"depth moved the prior {moved:.3f} m / {turned:.1f} deg", reason="tracking_jump")
+        stats.update({
+            "eigenvalues": [float(e) for e in eig],
+            "constrained": [int(x) for x in constrained],
+            "prior_correction_mm": 1e3 * float(np.linalg.norm(T[:3, 3] - T_prior[:3, 3])),
+            "prior_correction_deg": turned,
+        })
+        return T, stats
+
+    def process_fused(self, depth, camera, T_W_C_hint: np.ndarray, stamp_ns: int):
+        if T_W_C_hint is None:
+            raise FrameSkipped("the Fused approach needs the tf pose of every image", reason="no_pose_hint")
+        if not self.initialised:
+            T, diag = self.process(depth, camera, T_W_C_hint)
+        else:
+            increment = geometry.inverse(self._hint_prev) @ T_W_C_hint  # what tf says the sensor did
+            T_prior = self.T_W_C @ increment
+            distance = float(np.linalg.norm(increment[:3, 3]))
+            info = self.prior_information(distance, (stamp_ns - self._stamp_prev) / 1e9)
+            T, diag = self.process(depth, camera, None, tracker=lambda levels: self._track_fused(levels, T_prior,
+                                                                                                 info))
+        self._hint_prev, self._stamp_prev = T_W_C_hint, stamp_ns
+        return T, diag
+
+
+class FusedModel(KinfuModel):
+    name = "fused"
+
+    def __init__(self, compartment: Compartment, params: FusedParams) -> None:
+        super().__init__(compartment, params)
+        self.tracker = FusedTracker(self.tracker.volume, params)
+
+    requires_pose_hint = True  # the increment of every frame comes from tf
+
+    def integrate(self, frame, T_C_S_hint):
+        return self.tracker.process_fused(frame.depth_m, frame.camera, T_C_S_hint, frame.stamp_ns)
