@@ -15,7 +15,6 @@ import argparse
 import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -52,9 +51,7 @@ def main() -> int:
              "| recording | variant | true ATE mm | travel ratio | mismatch % | ms/frame |", "|---|---|---:|---:|---:|---:|"]
     for name in names:
         for label, (approach, params) in variants(args.voxel_size).items():
-            start = time.perf_counter()
             result = replay(data / f"{name}.bag", load_compartments(data / f"{name}.yaml"), approach, params)
-            elapsed = time.perf_counter() - start
             run_dir = args.work / "fused-runs" / f"{name}-{label.replace(' ', '_').replace(',', '')}"
             write_outputs(result, run_dir, ReplayOptions())
             m = evaluate_run(run_dir, data / f"{name}.yaml")["shelf_1_c2"]

@@ -14,7 +14,7 @@ from shelfscan.evaluation.evaluate import evaluate_run
 from shelfscan.io import tum
 from shelfscan.io.bag import typestore_for
 from shelfscan.pipeline import replay, write_outputs
-from shelfscan.sim.datasets import DATASETS, scene_from_yaml, simulate_recording
+from shelfscan.sim.datasets import DATASETS, simulate_recording
 from shelfscan.sim.scene import SceneParams, analytic_projection, build_scene, edge_mask
 from shelfscan.sim.sensor import render_depth
 

@@ -2,15 +2,12 @@
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
 
 import numpy as np
-import pytest
-import yaml
 from rosbags.rosbag1 import Writer
 
 from conftest import run_cli

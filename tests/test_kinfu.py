@@ -91,13 +91,17 @@ def test_both_projection_methods_match_the_analytic_truth(smoke_dir, method):
     assert metrics.mismatch_ratio(D, D_true) < 0.15
 
 
-def test_tracking_failure_is_counted_and_the_run_goes_on(smoke_dir):
-    name = "ideal_left_2-boxes"
-    compartments = load_compartments(smoke_dir / f"{name}.yaml")
+def _smoke_frames(smoke_dir, name="ideal_left_2-boxes"):
+    """(compartments, tf buffer filled from the bag, every frame) of a smoke recording."""
     tf = TfBuffer()
     with BagRecording(smoke_dir / f"{name}.bag") as bag:
         cameras = bag.read_tf_and_camera_info(tf)
         frames = list(bag.frames(cameras))
+    return load_compartments(smoke_dir / f"{name}.yaml"), tf, frames
+
+
+def test_tracking_failure_is_counted_and_the_run_goes_on(smoke_dir):
+    compartments, tf, frames = _smoke_frames(smoke_dir)
     agg = SceneAggregator(compartments, "kinfu", KinfuParams(voxel_size_m=0.01), tf)
     for n, frame in enumerate(frames):
         if n == 10:  # a blinded sensor: nothing to match
@@ -110,12 +114,7 @@ def test_tracking_failure_is_counted_and_the_run_goes_on(smoke_dir):
 
 
 def test_kinfu_needs_tf_for_the_first_frame_only(smoke_dir):
-    name = "ideal_left_2-boxes"
-    compartments = load_compartments(smoke_dir / f"{name}.yaml")
-    tf = TfBuffer()
-    with BagRecording(smoke_dir / f"{name}.bag") as bag:
-        cameras = bag.read_tf_and_camera_info(tf)
-        frames = list(bag.frames(cameras))
+    compartments, tf, frames = _smoke_frames(smoke_dir)
     agg = SceneAggregator(compartments, "kinfu", KinfuParams(voxel_size_m=0.01), tf)
     agg.process(frames[0])
     tf.clear(keep_static=True)  # tf gone after the first frame: tracking carries on

@@ -141,7 +141,7 @@ class FusedParams(KinfuParams):
     icp_effective_points: float = 1000.0
     # A direction is degenerate when the depth's information along it is below this many times the
     # prior's: there the prior's value is taken instead of the ICP solution.
-    degeneracy_factor: float = 1.0
+    degeneracy_factor: float = 0.1
     huber_delta_m: float = 0.01  # robust weights against flying pixels and missing returns; 0 = off
     use_prior: bool = True  # ablation switches
     degeneracy_handling: bool = True

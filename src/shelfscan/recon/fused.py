@@ -20,7 +20,7 @@ from shelfscan import geometry
 from shelfscan.config import Compartment, FusedParams
 from shelfscan.errors import FrameSkipped
 from shelfscan.recon.kernels import kinfu as k
-from shelfscan.recon.kinfu import ICP_CHUNKS, KinfuModel, KinfuTracker, TrackingLost, _exp
+from shelfscan.recon.kinfu import ICP_CHUNKS, KinfuModel, KinfuTracker, _exp
 
 AXES = ("rx", "ry", "rz", "x", "y", "z")  # u coordinates, in the compartment frame
 
@@ -93,15 +93,8 @@ class FusedTracker(KinfuTracker):
             stats["inliers"].append(int(inliers))
             stats["rmse_m"].append(math.sqrt(sse / inliers) if inliers else float("nan"))
             stats["iterations"].append(done)
-        with_normal = int(np.count_nonzero(~np.isnan(levels[0][2][..., 0])))
-        if stats["inliers"][-1] < max(6, p.min_inlier_fraction * with_normal) and not p.use_prior:
-            raise TrackingLost(f"ICP found {stats['inliers'][-1]} correspondences for {with_normal} pixels",
-                               reason="tracking_too_few_correspondences")
-        step = geometry.inverse(T_prior) @ T
-        moved = float(np.linalg.norm(step[:3, 3]))
-        turned = float(np.degrees(Rotation.from_matrix(step[:3, :3]).magnitude()))
-        if moved > p.max_jump_m or turned > p.max_jump_deg:
-            raise TrackingLost(f"depth moved the prior {moved:.3f} m / {turned:.1f} deg", reason="tracking_jump")
+        # with a prior, a blinded sensor is no failure: the odometry carries the frame
+        turned = self._check(levels, stats, T_prior, T, need_inliers=not p.use_prior, what="depth moved the prior")
         stats.update({
             "eigenvalues": [float(e) for e in eig],
             "constrained": [int(x) for x in constrained],

@@ -172,17 +172,24 @@ class KinfuTracker:
             stats["inliers"].append(int(inliers))
             stats["rmse_m"].append(math.sqrt(sse / inliers) if inliers else float("nan"))
             stats["iterations"].append(done)
+        self._check(levels, stats, self.T_W_C, T, need_inliers=True, what="ICP jumped")
+        stats["eigenvalues"] = [float(e) for e in eigenvalues] if eigenvalues is not None else []
+        return T, stats
+
+    def _check(self, levels, stats, T_from, T, *, need_inliers: bool, what: str) -> float:
+        """Tracking failure: too few correspondences at the finest level, or an implausible jump
+        from T_from; returns the rotation of that step in degrees."""
+        p = self.params
         with_normal = int(np.count_nonzero(~np.isnan(levels[0][2][..., 0])))
-        if stats["inliers"][-1] < max(6, p.min_inlier_fraction * with_normal):
+        if need_inliers and stats["inliers"][-1] < max(6, p.min_inlier_fraction * with_normal):
             raise TrackingLost(f"ICP found {stats['inliers'][-1]} correspondences for {with_normal} pixels",
                                reason="tracking_too_few_correspondences")
-        step = geometry.inverse(self.T_W_C) @ T
+        step = geometry.inverse(T_from) @ T
         moved = float(np.linalg.norm(step[:3, 3]))
         turned = float(np.degrees(Rotation.from_matrix(step[:3, :3]).magnitude()))
         if moved > p.max_jump_m or turned > p.max_jump_deg:
-            raise TrackingLost(f"ICP jumped {moved:.3f} m / {turned:.1f} deg in one frame", reason="tracking_jump")
-        stats["eigenvalues"] = [float(e) for e in eigenvalues] if eigenvalues is not None else []
-        return T, stats
+            raise TrackingLost(f"{what} {moved:.3f} m / {turned:.1f} deg in one frame", reason="tracking_jump")
+        return turned
 
     def process(self, depth: np.ndarray, camera: PinholeCamera, T_W_C_first: np.ndarray | None, tracker=None):
         """Track (after the first frame) and integrate one depth image; returns (T_W_C, diagnostics).
