@@ -22,15 +22,18 @@ from shelfscan.sim.datasets import scene_from_yaml
 from shelfscan.sim.scene import analytic_projection, edge_mask
 from shelfscan.tf import TfBuffer
 
-TUM = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr1_xyz_head37"
+# shared/ sits beside the checkout (as in CI); SHELFSCAN_SHARED points elsewhere
+TUM = Path(os.environ.get("SHELFSCAN_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data" / \
+    "tum_fr1_xyz_head37"
 # Published KinectFusion-style depth-only trackers reach about 2 cm ATE on the whole fr1/xyz
 # sequence (Whelan et al., Kintinuous, 2012: 0.017 m); 37 frames of it should not do worse.
 # Standing still at the first pose scores 0.25 m, so the bound shows real tracking.
 TUM_ATE_BOUND_M = 0.02
 
 
-@pytest.mark.skipif(not TUM.exists(), reason="shared TUM data not present")
+@pytest.mark.skipif(not TUM.exists() and not os.environ.get("CI"), reason="shared TUM data not present")
 def test_tum_fr1_xyz_head37_tracks_every_frame(tmp_path):
+    assert TUM.exists(), f"{TUM}: the shared TUM data must be beside the checkout in CI"
     run_cli("reconstruct", TUM, "--approach", "kinfu", "--voxel-size", "0.01", "--volume-size", "3.0",
             "--out", tmp_path, check_rc=0)
     summary = json.loads((tmp_path / "summary.json").read_text())
