@@ -144,6 +144,21 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from shelfscan.sweep.runner import run_sweep
+    from shelfscan.sweep.store import Store
+
+    if args.scheduler and args.dask_local:
+        raise ConfigError("--scheduler and --dask-local: give one of them")
+    result = run_sweep(args.dataset_dir, args.db, args.grid, workers=args.workers, scheduler=args.scheduler,
+                       dask_local=args.dask_local)
+    print(f"{result.planned} runs planned, {result.skipped_done} already in {args.db}, {result.ran} run "
+          f"({result.failed} failed) in {result.wall_s:.1f} s")
+    if args.export:
+        print(f"{Store(args.db).export_csv(args.export)} rows written to {args.export}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from shelfscan.demo import run_demo
 
@@ -192,6 +207,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recording", type=Path, required=True, help="the recording's NAME.yaml")
     p.add_argument("--reference", type=Path, help="a projection.npy to compare against (e.g. the ideal run's)")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("sweep", help="run a parameter grid over a dataset into a resumable SQLite store")
+    p.add_argument("dataset_dir", type=Path)
+    p.add_argument("--db", type=Path, required=True, help="results.sqlite (artefacts go beside it)")
+    p.add_argument("--grid", default="thesis", help="thesis, smoke, or a grid YAML file")
+    p.add_argument("--workers", type=int, help="local processes (default: one per core)")
+    p.add_argument("--scheduler", help="join a Dask cluster: tcp://HOST:PORT")
+    p.add_argument("--dask-local", type=int, metavar="N", help="start a Dask LocalCluster of N workers")
+    p.add_argument("--export", type=Path, help="also write the store as CSV")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("node", help="run the scene_aggregator ROS 1 node (needs ROS; see README)")
     p.add_argument("--config", type=Path, help="YAML with approach, parameters, compartments, topics")

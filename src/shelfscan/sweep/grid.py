@@ -1,0 +1,101 @@
+"""Parameter grids of the sweep (thesis §3.3): recordings x approaches x parameter values.
+
+A grid is a mapping (built in, or a YAML file of the same shape):
+
+    downsample: [1, 2, 4, 8]
+    recordings: all                 # or a list of recording names
+    approaches:
+      assisted: {voxel_size_m: [0.002, 0.003, 0.004, 0.005]}
+      kinfu:    {voxel_size_m: [...], icp_iterations: [[5, 3, 2], [10, 6, 4]], raycast_step_factor: [0.25]}
+
+Every approach registered in shelfscan.aggregator.APPROACHES can appear; each listed parameter is
+an axis, every other parameter keeps its default.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from shelfscan import __version__
+from shelfscan.aggregator import approach_types
+from shelfscan.config import load_yaml, make_params, params_to_dict
+from shelfscan.errors import ConfigError
+
+VOXELS = [0.002, 0.003, 0.004, 0.005]
+GRIDS: dict[str, dict] = {
+    # 448 Assisted + 1792 KinectFusion runs on the 28 recordings (thesis §3.3)
+    "thesis": {"downsample": [1, 2, 4, 8], "recordings": "all", "approaches": {
+        "assisted": {"voxel_size_m": VOXELS},
+        "kinfu": {"voxel_size_m": VOXELS, "icp_iterations": [[5, 3, 2], [10, 6, 4], [15, 9, 6], [20, 12, 8]],
+                  "raycast_step_factor": [0.25]},
+    }},
+    # small enough for tests on the smoke data set
+    "smoke": {"downsample": [1, 2], "recordings": "all", "approaches": {
+        "assisted": {"voxel_size_m": [0.01]},
+        "kinfu": {"voxel_size_m": [0.01], "icp_iterations": [[5, 3, 2], [10, 6, 4]]},
+    }},
+}
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    recording: str  # NAME of NAME.yaml / NAME.bag in the dataset folder
+    approach: str
+    params: tuple[tuple[str, Any], ...]  # the grid's axes only, sorted; the rest are defaults
+    downsample: int
+
+    @property
+    def key(self) -> str:
+        """Unique over recording + approach + parameters + code version."""
+        text = json.dumps([self.recording, self.approach, list(self.params), self.downsample, __version__])
+        return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+    def make_params(self):
+        params_type, _ = approach_types(self.approach)
+        return make_params(params_type, dict(self.params), f"grid: approaches.{self.approach}")
+
+    def params_dict(self) -> dict:
+        return params_to_dict(self.make_params())
+
+
+def load_grid(grid: str | Path) -> dict:
+    if str(grid) in GRIDS:
+        return GRIDS[str(grid)]
+    data = load_yaml(grid)
+    if not isinstance(data, Mapping) or not isinstance(data.get("approaches"), Mapping):
+        raise ConfigError(f"{grid}: a grid needs an 'approaches' mapping (see shelfscan.sweep.grid)")
+    return dict(data)
+
+
+def _tuple(value):
+    return tuple(value) if isinstance(value, list) else value
+
+
+def expand(grid: Mapping, recordings: list[str]) -> list[RunSpec]:
+    """Every run of the grid over the given recordings (a grid's list, if any, selects among them)."""
+    chosen = grid.get("recordings", "all")
+    if chosen != "all":
+        unknown = sorted(set(chosen) - set(recordings))
+        if unknown:
+            raise ConfigError(f"grid: recordings: '{unknown[0]}' is not in the dataset")
+        recordings = [r for r in recordings if r in chosen]
+    downsamples = grid.get("downsample", [1])
+    runs = []
+    for approach, axes in grid["approaches"].items():
+        approach_types(approach)  # unknown approach -> ConfigError naming it
+        axes = dict(axes or {})
+        names = sorted(axes)
+        for values in itertools.product(*(axes[n] for n in names)):
+            params = tuple((n, _tuple(v)) for n, v in zip(names, values))
+            for recording in recordings:
+                for downsample in downsamples:
+                    spec = RunSpec(recording, approach, params, int(downsample))
+                    spec.make_params()  # a bad value fails here, before any run starts
+                    runs.append(spec)
+    return runs

@@ -1,0 +1,164 @@
+"""Running a grid: a local process pool by default, or Dask distributed. The client alone writes the store.
+
+Workers get a RunSpec and the dataset's path (which they must see), reconstruct, score and write
+the run's artefacts, and return one row; a run that fails returns its error instead. Kernels run
+single-threaded inside a worker, one worker per core.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+import tracemalloc
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from shelfscan import __version__
+from shelfscan.config import load_yaml
+from shelfscan.errors import ConfigError
+from shelfscan.sweep.grid import RunSpec, expand, load_grid
+from shelfscan.sweep.store import Store
+
+
+def dataset_recordings(dataset: Path) -> list[str]:
+    """Names of the recordings in a simulated dataset folder (NAME.yaml with a scene)."""
+    names = []
+    for path in sorted(dataset.glob("*.yaml")):
+        text = path.read_text(errors="replace")
+        if "localisation_estimates:" in text and "scene:" in text:
+            names.append(path.stem)
+    if not names:
+        raise ConfigError(f"{dataset}: no recordings (NAME.yaml from `shelfscan simulate`) here")
+    return names
+
+
+def _reference(dataset: Path, meta: dict, voxel: float, cache: Path) -> Path | None:
+    """The thesis's ground truth (§3.4): the Assisted projection of the ideal recording of the same
+    arrangement and direction at the same voxel size; computed once, shared through the cache.
+    None when the dataset has no such ideal recording."""
+    from shelfscan.config import AssistedParams, load_compartments
+    from shelfscan.pipeline import replay
+
+    name = f"ideal_{meta['direction']}_{meta['arrangement']}"
+    if not (dataset / f"{name}.yaml").exists():
+        return None
+    path = cache / f"{name}-{voxel:g}.npy"
+    if not path.exists():
+        result = replay(dataset / f"{name}.bag", load_compartments(dataset / f"{name}.yaml"), "assisted",
+                        AssistedParams(voxel_size_m=voxel))
+        D = next(iter(result.aggregator.states.values())).model.projection()
+        cache.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
+        np.save(tmp, D)
+        os.replace(tmp, path)  # two workers may race to make it: either whole file wins
+    return path
+
+
+def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
+    """One run, in a worker. Never raises: a failure becomes the row's error."""
+    import numba
+
+    from shelfscan.config import ReplayOptions, load_compartments
+    from shelfscan.evaluation.evaluate import evaluate_run
+    from shelfscan.pipeline import replay, write_outputs
+
+    numba.set_num_threads(1)
+    dataset, artefacts = Path(dataset), Path(artefacts)
+    row = {"key": spec.key, "recording": spec.recording, "approach": spec.approach, "downsample": spec.downsample,
+           "code_version": __version__, "params": dict(spec.params)}
+    start = time.perf_counter()
+    tracemalloc.start()
+    try:
+        meta = load_yaml(dataset / f"{spec.recording}.yaml")
+        row.update(mode=meta["mode"], direction=meta["direction"], arrangement=meta["arrangement"])
+        params = spec.make_params()
+        row["params"] = spec.params_dict()
+        options = ReplayOptions(downsample=spec.downsample)
+        bag = dataset / meta["bag"]
+        result = replay(bag, load_compartments(dataset / f"{spec.recording}.yaml"), spec.approach, params, options)
+        run_dir = artefacts / spec.key
+        summary = next(iter(write_outputs(result, run_dir, options).values()))
+        reference = _reference(dataset, meta, params.voxel_size_m, artefacts / "reference")
+        metrics = next(iter(evaluate_run(run_dir, dataset / f"{spec.recording}.yaml", reference).values()))
+        row.update({k: metrics.get(k) for k in ("ate_thesis_m", "ate_true_m", "mismatch_reference",
+                                                "mismatch_analytic", "travel_estimated_m", "travel_true_m",
+                                                "frames_integrated")})
+        row["frames_skipped"] = sum(summary["frames"]["skipped"].values())
+        row["status"], row["error"] = ("failed", str(result.error)) if result.error else ("ok", None)
+    except Exception as err:  # the sweep goes on: the run is stored with its error
+        row["status"] = "failed"
+        text = str(err).strip().splitlines()
+        row["error"] = f"{type(err).__name__}: {text[0] if text else ''}"
+    finally:
+        row["peak_memory_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+        row["run_time_s"] = time.perf_counter() - start
+    return row
+
+
+@dataclass
+class SweepResult:
+    planned: int
+    skipped_done: int
+    ran: int
+    failed: int
+    wall_s: float
+
+
+class Progress:
+    def __init__(self, total: int, stream=sys.stderr) -> None:
+        self.total, self.done, self.failed, self.start, self.stream = total, 0, 0, time.monotonic(), stream
+
+    def update(self, row: dict) -> None:
+        self.done += 1
+        self.failed += row["status"] != "ok"
+        elapsed = time.monotonic() - self.start
+        eta = elapsed / self.done * (self.total - self.done)
+        width = 30
+        bar = "#" * int(width * self.done / max(self.total, 1))
+        self.stream.write(f"\r[{bar:<{width}}] {self.done}/{self.total} runs, {self.failed} failed, "
+                          f"ETA {int(eta // 60)}:{int(eta % 60):02d} ")
+        if self.done == self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def run_sweep(dataset: Path | str, db: Path | str, grid="thesis", *, workers: int | None = None,
+              scheduler: str | None = None, dask_local: int | None = None, progress: bool = True) -> SweepResult:
+    dataset, store = Path(dataset).resolve(), Store(db)
+    specs = expand(load_grid(grid), dataset_recordings(dataset))
+    done = store.done_keys()
+    todo = [s for s in specs if s.key not in done]
+    bar = Progress(len(todo)) if progress and todo else None
+    start = time.monotonic()
+    failed = 0
+    args = (str(dataset), str(store.artefacts.resolve()))
+    if scheduler or dask_local:
+        from distributed import Client, LocalCluster
+        from distributed import as_completed as dask_completed
+
+        cluster = None if scheduler else LocalCluster(n_workers=dask_local, threads_per_worker=1,
+                                                      processes=True, dashboard_address=None)
+        with Client(scheduler or cluster) as client:
+            futures = client.map(run_one, todo, dataset=args[0], artefacts=args[1], pure=False)
+            for future in dask_completed(futures):
+                row = future.result()
+                store.add(row)
+                failed += row["status"] != "ok"
+                bar and bar.update(row)
+        if cluster is not None:
+            cluster.close()
+    elif todo:
+        with ProcessPoolExecutor(max_workers=workers or os.cpu_count(), mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(run_one, spec, *args) for spec in todo]
+            for future in as_completed(futures):
+                row = future.result()
+                store.add(row)
+                failed += row["status"] != "ok"
+                bar and bar.update(row)
+    return SweepResult(len(specs), len(specs) - len(todo), len(todo), failed, time.monotonic() - start)

@@ -1,0 +1,74 @@
+"""The sweep's SQLite store: one row per finished run, written in one transaction (kill -9 safe)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sqlite3
+import time
+from pathlib import Path
+
+from shelfscan.errors import InputError
+
+METRICS = ("ate_thesis_m", "ate_true_m", "mismatch_reference", "mismatch_analytic", "travel_estimated_m",
+           "travel_true_m", "frames_integrated", "frames_skipped", "run_time_s", "peak_memory_mb")
+BASE_COLUMNS = ("key", "recording", "mode", "direction", "arrangement", "approach", "downsample",
+                "code_version", "status", "error", "params_json", "finished_at")
+
+
+class Store:
+    def __init__(self, path: Path | str) -> None:
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.db = sqlite3.connect(self.path)
+            self.db.execute("PRAGMA journal_mode=WAL")
+            columns = ", ".join(f"{c} TEXT" if c not in ("downsample",) else f"{c} INTEGER"
+                                for c in BASE_COLUMNS[1:])
+            metrics = ", ".join(f"{m} REAL" for m in METRICS)
+            self.db.execute(f"CREATE TABLE IF NOT EXISTS runs (key TEXT PRIMARY KEY, {columns}, {metrics})")
+            self.db.commit()
+        except (sqlite3.DatabaseError, OSError) as err:
+            raise InputError(f"{self.path}: not a usable SQLite results store ({err})") from err
+
+    @property
+    def artefacts(self) -> Path:
+        """Run artefacts live in a folder beside the store: NAME.sqlite -> NAME.artefacts/KEY/."""
+        return self.path.with_suffix(".artefacts")
+
+    def columns(self) -> list[str]:
+        return [row[1] for row in self.db.execute("PRAGMA table_info(runs)")]
+
+    def done_keys(self) -> set[str]:
+        return {row[0] for row in self.db.execute("SELECT key FROM runs")}
+
+    def add(self, row: dict) -> None:
+        """Insert one finished (or failed) run; parameters become param_<name> columns."""
+        row = dict(row)
+        params = row.pop("params", {})
+        row["params_json"] = json.dumps(params, sort_keys=True)
+        row["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+        for name, value in params.items():
+            row[f"param_{name}"] = json.dumps(value) if isinstance(value, (list, tuple, dict)) else value
+        existing = set(self.columns())
+        with self.db:  # one transaction: the row is there whole or not at all
+            for column in row:
+                if column not in existing:
+                    self.db.execute(f'ALTER TABLE runs ADD COLUMN "{column}"')
+            names = ", ".join(f'"{c}"' for c in row)
+            self.db.execute(f"INSERT OR REPLACE INTO runs ({names}) VALUES ({', '.join('?' * len(row))})",
+                            list(row.values()))
+
+    def rows(self) -> list[dict]:
+        cursor = self.db.execute("SELECT * FROM runs ORDER BY recording, approach, params_json, downsample")
+        names = [d[0] for d in cursor.description]
+        return [dict(zip(names, values)) for values in cursor]
+
+    def export_csv(self, path: Path | str) -> int:
+        rows = self.rows()
+        columns = self.columns()
+        with open(path, "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=columns)
+            writer.writeheader()
+            writer.writerows(rows)
+        return len(rows)
