@@ -1,0 +1,111 @@
+"""The sweep: grid sizes, resume after a real kill -9, Dask equals the local pool, failed runs stored."""
+
+import os
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from shelfscan.errors import ConfigError
+from shelfscan.sim.datasets import DATASETS, recording_name
+from shelfscan.sweep.grid import GRIDS, expand
+from shelfscan.sweep.runner import run_sweep
+from shelfscan.sweep.store import Store
+
+ASSISTED_GRID = "downsample: [1, 2]\napproaches:\n  assisted: {voxel_size_m: [0.01, 0.02]}\n"
+SAME = ("key", "recording", "approach", "downsample", "status", "error", "params_json", "ate_thesis_m",
+        "ate_true_m", "mismatch_reference", "mismatch_analytic", "travel_estimated_m", "frames_integrated")
+
+
+def test_thesis_grid_has_the_thesis_run_counts():
+    names = [recording_name(*r) for r in DATASETS["thesis"].recordings]
+    runs = expand(GRIDS["thesis"], names)
+    counts = {a: sum(r.approach == a for r in runs) for a in ("assisted", "kinfu")}
+    assert counts == {"assisted": 448, "kinfu": 1792}
+    assert len({r.key for r in runs}) == len(runs)
+
+
+def test_grid_errors_name_the_problem():
+    with pytest.raises(ConfigError, match="unknown 'magic'"):
+        expand({"approaches": {"magic": {}}}, ["a"])
+    with pytest.raises(ConfigError, match="voxel_size_m"):
+        expand({"approaches": {"assisted": {"voxel_size_m": [-1]}}}, ["a"])
+    with pytest.raises(ConfigError, match="'nope' is not in the dataset"):
+        expand({"recordings": ["nope"], "approaches": {"assisted": {}}}, ["a"])
+
+
+def _rows(db):
+    return {r["key"]: r for r in Store(db).rows()}
+
+
+def test_dask_local_cluster_equals_local_pool(smoke_dir, tmp_path):
+    grid = tmp_path / "grid.yaml"
+    grid.write_text(ASSISTED_GRID)
+    local = run_sweep(smoke_dir, tmp_path / "local.sqlite", grid, workers=2, progress=False)
+    dask = run_sweep(smoke_dir, tmp_path / "dask.sqlite", grid, dask_local=2, progress=False)
+    assert local.ran == dask.ran == 16 and local.failed == dask.failed == 0
+    a, b = _rows(tmp_path / "local.sqlite"), _rows(tmp_path / "dask.sqlite")
+    assert a.keys() == b.keys()
+    for key in a:
+        assert {c: a[key][c] for c in SAME} == {c: b[key][c] for c in SAME}
+    again = run_sweep(smoke_dir, tmp_path / "local.sqlite", grid, workers=2, progress=False)
+    assert again.ran == 0 and again.skipped_done == 16
+
+
+def test_resume_after_kill_9_loses_nothing_and_duplicates_nothing(smoke_dir, tmp_path):
+    db = tmp_path / "results.sqlite"
+    exe = Path(sys.executable).with_name("shelfscan")
+    cmd = [str(exe), "sweep", str(smoke_dir), "--db", str(db), "--grid", "smoke", "--workers", "1"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while True:  # wait for a few finished runs, then kill the sweep and its worker mid-run
+        assert time.monotonic() < deadline and proc.poll() is None, "the sweep ended before it could be killed"
+        if db.exists():
+            try:
+                if sqlite3.connect(db).execute("SELECT COUNT(*) FROM runs").fetchone()[0] >= 3:
+                    break
+            except sqlite3.OperationalError:
+                pass
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    before = _rows(db)
+    assert 3 <= len(before) < 24
+    subprocess.run(cmd, check=True, capture_output=True)
+    after = Store(db).rows()
+    assert len(after) == 24 and len({r["key"] for r in after}) == 24
+    for row in after:  # no half-written row: every one is complete
+        assert row["status"] == "ok" and row["ate_true_m"] is not None and row["finished_at"]
+    for key, row in before.items():  # the finished runs were kept, not redone
+        assert _rows(db)[key]["finished_at"] == row["finished_at"]
+
+
+def test_a_corrupt_recording_becomes_one_failed_row(smoke_dir, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(smoke_dir, data)
+    bag = data / "realistic_left_2-boxes.bag"
+    bag.write_bytes(bag.read_bytes()[:100_000])
+    grid = tmp_path / "grid.yaml"
+    grid.write_text("approaches:\n  assisted: {voxel_size_m: [0.01]}\n")
+    result = run_sweep(data, tmp_path / "r.sqlite", grid, workers=2, progress=False)
+    assert result.ran == 4 and result.failed == 1
+    failed = [r for r in Store(tmp_path / "r.sqlite").rows() if r["status"] == "failed"]
+    assert len(failed) == 1 and failed[0]["recording"] == "realistic_left_2-boxes"
+    assert "realistic_left_2-boxes.bag" in failed[0]["error"] and "\n" not in failed[0]["error"]
+
+
+def test_cli_sweep_exports_csv(smoke_dir, tmp_path):
+    from conftest import run_cli
+
+    grid = tmp_path / "grid.yaml"
+    grid.write_text("approaches:\n  assisted: {voxel_size_m: [0.02]}\n")
+    proc = run_cli("sweep", smoke_dir, "--db", tmp_path / "r.sqlite", "--grid", grid, "--export", tmp_path / "r.csv",
+                   check_rc=0)
+    assert "4 run (0 failed)" in proc.stdout
+    lines = (tmp_path / "r.csv").read_text().splitlines()
+    assert len(lines) == 5 and "param_voxel_size_m" in lines[0]
