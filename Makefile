@@ -23,6 +23,7 @@ ros: $(STAMP)
 	bash ros/setup.sh $(PY)
 
 test: $(STAMP) ros
+	bash tools/system-deps.sh
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 bench: $(STAMP)

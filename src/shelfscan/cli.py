@@ -159,6 +159,13 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def cmd_report(args) -> int:
+    from shelfscan.report.build import build_report
+
+    print(f"report in {build_report(args.db, args.out)}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from shelfscan.demo import run_demo
 
@@ -217,6 +224,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dask-local", type=int, metavar="N", help="start a Dask LocalCluster of N workers")
     p.add_argument("--export", type=Path, help="also write the store as CSV")
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("report", help="an HTML page of a sweep store beside the thesis's chapter 4")
+    p.add_argument("db", type=Path, help="results.sqlite of `shelfscan sweep`")
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("node", help="run the scene_aggregator ROS 1 node (needs ROS; see README)")
     p.add_argument("--config", type=Path, help="YAML with approach, parameters, compartments, topics")

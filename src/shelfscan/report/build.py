@@ -1,0 +1,249 @@
+"""`shelfscan report`: a self-contained HTML page (with PNG figures) of a sweep store, beside the thesis.
+
+Tables 4.1-4.9 with the thesis's rows and columns, ours next to its published numbers, plus a
+column for every further approach in the store; Fig. 4.1, 4.2/4.3, 4.4 and 4.6 redrawn from our
+runs; an automatic summary of where we agree or disagree with the thesis's conclusions.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import shutil
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from shelfscan.errors import InputError
+from shelfscan.report.thesis_tables import ARRANGEMENT_ROWS, AXIS_VALUES, TABLES
+from shelfscan.sweep.store import Store
+
+THESIS_APPROACH = {"AA": "assisted", "KinFu": "kinfu"}
+ATE_BANDS_M = (0.05, 0.10)  # Fig. 4.4: usable < 5 cm, 5-10 cm, unusable > 10 cm
+THESIS_KINFU_BANDS = (0.071, 0.262, 0.667)  # §4: 127, 469 and 1196 of 1792 images
+THESIS_MISMATCH_MEAN, THESIS_MISMATCH_STD = 0.2245, 0.077  # Fig. 4.1
+
+
+def _axis_value(row: dict, axis: str):
+    params = row["params"]
+    if axis == "voxel":
+        return round(float(params.get("voxel_size_m", np.nan)), 6)
+    if axis == "iterations":
+        iterations = params.get("icp_iterations")
+        return list(iterations) if iterations is not None else None
+    return int(row["downsample"])
+
+
+def _fmt(value, metric: str) -> str:
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "–"
+    return f"{100 * value:.1f}%" if metric == "mismatch" else f"{value:.3f}"
+
+
+def _mean(values):
+    values = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(values)) if values else None
+
+
+class Report:
+    def __init__(self, db: Path | str, out_dir: Path | str) -> None:
+        if not Path(db).exists():
+            raise InputError(f"{db}: no such results store")
+        self.store = Store(db)
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.rows = []
+        for row in self.store.rows():
+            if row["status"] == "ok":
+                row["params"] = json.loads(row["params_json"])
+                self.rows.append(row)
+        if not self.rows:
+            raise InputError(f"{db}: holds no successful runs to report")
+        present = {r["approach"] for r in self.rows}
+        self.approaches = [a for a in ("assisted", "kinfu") if a in present] + sorted(present - {"assisted", "kinfu"})
+        self.images: list[str] = []
+
+    # --- tables ---------------------------------------------------------------------------
+    def _ours(self, approach, data, arrangement, axis, value, metric):
+        field = "ate_thesis_m" if metric == "ate" else "mismatch_reference"
+        picked = [r[field] for r in self.rows if r["approach"] == approach and r["mode"] == data
+                  and (arrangement is None or r["arrangement"] == arrangement)
+                  and (_axis_value(r, axis) in (value, None))]  # an approach without the axis: all its runs
+        return _mean(picked)
+
+    def table_html(self, number: str) -> str:
+        t = TABLES[number]
+        axis, metric, data = t["axis"], t["metric"], t["data"]
+        values = AXIS_VALUES[axis]
+        thesis_cols = t["columns"][: len(t["columns"]) // len(values)]
+        label = {"voxel": lambda v: f"{v * 1000:g} mm", "iterations": lambda v: "-".join(map(str, v)),
+                 "downsample": lambda v: f"1 in {v}"}[axis]
+        approaches = self.approaches if metric == "ate" else [a for a in self.approaches if a != "assisted"]
+        head1 = "".join(f'<th colspan="{len(thesis_cols) + len(approaches)}">{label(v)}</th>' for v in values)
+        sub = "".join(f"<th>thesis {c}</th>" for c in thesis_cols) + "".join(f"<th>ours {a}</th>" for a in approaches)
+        body = []
+        for thesis_row, arrangement in [*ARRANGEMENT_ROWS.items(), ("Average", None)]:
+            cells = []
+            for n, value in enumerate(values):
+                published = t["rows"][thesis_row][n * len(thesis_cols):(n + 1) * len(thesis_cols)]
+                cells += [f"<td class='thesis'>{_fmt(v, metric)}</td>" for v in published]
+                for approach in approaches:
+                    if arrangement is None:
+                        ours = _mean([self._ours(approach, data, a, axis, value, metric) for a in ARRANGEMENT_ROWS.values()])
+                    else:
+                        ours = self._ours(approach, data, arrangement, axis, value, metric)
+                    cells.append(f"<td>{_fmt(ours, metric)}</td>")
+            body.append(f"<tr><th>{thesis_row}</th>{''.join(cells)}</tr>")
+        what = "ATE (thesis definition), m" if metric == "ate" else "pixel mismatch against the ideal Assisted projection"
+        return (f"<h3>Table {number}: {html.escape(t['caption'])}</h3>"
+                f"<p class='note'>{what}; our {data} recordings.</p>"
+                f"<table><tr><th rowspan='2'></th>{head1}</tr><tr>{sub}</tr>{''.join(body)}</table>")
+
+    # --- figures --------------------------------------------------------------------------
+    def _figure(self, name: str, draw) -> str:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(7, 3.6), dpi=100)
+        draw(ax)
+        fig.tight_layout()
+        fig.savefig(self.out / name)
+        plt.close(fig)
+        self.images.append(name)
+        return f"<img src='{name}' alt='{name}'>"
+
+    def fig_mismatch(self) -> str:
+        def draw(ax):
+            for approach in self.approaches:
+                if approach == "assisted":
+                    continue
+                values = [r["mismatch_reference"] for r in self.rows if r["approach"] == approach
+                          and r["mode"] == "ideal" and r["mismatch_reference"] is not None]
+                if values:
+                    ax.hist(np.array(values) * 100, bins=20, alpha=0.6, label=f"{approach} (mean {100 * np.mean(values):.1f}%)")
+            ax.axvline(THESIS_MISMATCH_MEAN * 100, color="k", ls="--", label="thesis KinFu mean 22.45%")
+            ax.set_xlabel("pixel mismatch ratio against the ideal Assisted projection [%]")
+            ax.set_ylabel("runs")
+            ax.legend(fontsize=8)
+        return self._figure("fig4_1_mismatch.png", draw)
+
+    def _bands(self, approach):
+        ate = np.array([r["ate_thesis_m"] for r in self.rows if r["approach"] == approach and r["ate_thesis_m"] is not None])
+        if not len(ate):
+            return None
+        lo, hi = ATE_BANDS_M
+        return (np.mean(ate < lo), np.mean((ate >= lo) & (ate <= hi)), np.mean(ate > hi))
+
+    def fig_bands(self) -> str:
+        def draw(ax):
+            labels, shares = ["thesis KinFu"], [THESIS_KINFU_BANDS]
+            for approach in self.approaches:
+                bands = self._bands(approach)
+                if bands:
+                    labels.append(approach)
+                    shares.append(bands)
+            shares = np.array(shares) * 100
+            left = np.zeros(len(labels))
+            for n, (name, colour) in enumerate(zip(("ATE < 5 cm", "5-10 cm", "> 10 cm"), ("#4caf50", "#ffb300", "#e53935"))):
+                ax.barh(labels, shares[:, n], left=left, color=colour, label=name)
+                left += shares[:, n]
+            ax.set_xlabel("share of runs [%]")
+            ax.legend(fontsize=8, loc="lower right")
+        return self._figure("fig4_4_ate_bands.png", draw)
+
+    def fig_ate_histograms(self) -> str:
+        def draw(ax):
+            bins = np.logspace(-4, 0.5, 30)
+            for approach in self.approaches:
+                ate = [r["ate_thesis_m"] for r in self.rows if r["approach"] == approach and r["ate_thesis_m"]]
+                if ate:
+                    ax.hist(ate, bins=bins, alpha=0.6, label=approach)
+            ax.set_xscale("log")
+            ax.set_xlabel("ATE (thesis definition) [m]")
+            ax.set_ylabel("runs")
+            ax.legend(fontsize=8)
+        return self._figure("fig4_6_ate_histograms.png", draw)
+
+    def best_and_worst(self) -> str:
+        parts = []
+        for approach in self.approaches:
+            scored = [r for r in self.rows if r["approach"] == approach and r["mismatch_reference"] is not None]
+            if not scored:
+                continue
+            scored.sort(key=lambda r: r["mismatch_reference"])
+            for which, row in (("best", scored[0]), ("worst", scored[-1])):
+                source = self.store.artefacts / row["key"]
+                pictures = sorted(source.glob("*/projection.png"))
+                if not pictures:
+                    continue
+                name = f"fig4_{'2' if which == 'best' else '3'}_{approach}_{which}.png"
+                shutil.copyfile(pictures[0], self.out / name)
+                self.images.append(name)
+                parts.append(f"<figure><img src='{name}' alt='{name}'><figcaption>{approach}, {which}: "
+                             f"{html.escape(row['recording'])}, {html.escape(row['params_json'][:80])}…, "
+                             f"mismatch {100 * row['mismatch_reference']:.1f}%</figcaption></figure>")
+        return "".join(parts) or "<p>No projections with a reference in this store.</p>"
+
+    # --- summary ----------------------------------------------------------------------------
+    def summary(self) -> str:
+        points = []
+        by = defaultdict(list)
+        for r in self.rows:
+            if r["ate_thesis_m"] is not None:
+                by[r["approach"]].append(r["ate_thesis_m"])
+        if "assisted" in by and "kinfu" in by:
+            ratio = np.median(by["kinfu"]) / max(np.median(by["assisted"]), 1e-9)
+            agree = "agrees" if ratio >= 10 else "disagrees"
+            points.append(f"The thesis found the Assisted ATE below KinectFusion's by one to two orders of magnitude; "
+                          f"here the median KinectFusion ATE is {ratio:.1f}× the Assisted one — this {agree}.")
+        if "kinfu" in by:
+            bands = self._bands("kinfu")
+            points.append(f"Usable KinectFusion runs (ATE < 5 cm): thesis 7.1 %, here {100 * bands[0]:.1f} %.")
+        mismatch = [r["mismatch_reference"] for r in self.rows if r["approach"] == "kinfu" and r["mode"] == "ideal"
+                    and r["mismatch_reference"] is not None]
+        if mismatch:
+            points.append(f"KinectFusion mismatch against the ideal Assisted projection: thesis 22.45 % ± 7.7 %, "
+                          f"here {100 * np.mean(mismatch):.1f} % ± {100 * np.std(mismatch):.1f} %.")
+        for approach in self.approaches:
+            if approach in ("assisted", "kinfu") or "assisted" not in by:
+                continue
+            realistic = lambda a: [r["ate_true_m"] for r in self.rows if r["approach"] == a and r["mode"] == "realistic"  # noqa: E731
+                                   and r["ate_true_m"] is not None]
+            if realistic(approach) and realistic("assisted"):
+                points.append(f"{approach}: mean true ATE on realistic recordings {1e3 * np.mean(realistic(approach)):.2f} mm "
+                              f"against Assisted's {1e3 * np.mean(realistic('assisted')):.2f} mm.")
+        points.append("Fig. 4.7 (artificial tf drift) needs a drift axis in the grid, which this store does not have.")
+        return "<ul>" + "".join(f"<li>{html.escape(p)}</li>" for p in points) + "</ul>"
+
+    def build(self) -> Path:
+        sections = [f"<h2>Summary</h2>{self.summary()}", "<h2>Trajectory error (Tables 4.1–4.6)</h2>"]
+        sections += [self.table_html(n) for n in ("4.1", "4.2", "4.3", "4.4", "4.5", "4.6")]
+        sections += ["<h2>Pixel mismatch (Tables 4.7–4.9, Fig. 4.1)</h2>"]
+        sections += [self.table_html(n) for n in ("4.7", "4.8", "4.9")]
+        sections += [self.fig_mismatch(), "<h2>Best and worst projections (Fig. 4.2, 4.3)</h2>", self.best_and_worst(),
+                     "<h2>Quality classes (Fig. 4.4) and ATE histograms (Fig. 4.6)</h2>", self.fig_bands(),
+                     self.fig_ate_histograms()]
+        counts = ", ".join(f"{sum(r['approach'] == a for r in self.rows)} {a}" for a in self.approaches)
+        page = f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>shelfscan report</title>
+<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto}} table{{border-collapse:collapse;font-size:12px;margin-bottom:1em}}
+td,th{{border:1px solid #ccc;padding:2px 5px;text-align:right}} td.thesis{{color:#777}} .note{{color:#555;font-size:12px}}
+img{{max-width:100%}} figure{{display:inline-block;width:48%;margin:0}}</style></head>
+<body data-images="{len(self.images)}"><h1>shelfscan results beside the thesis's chapter 4</h1>
+<p>{len(self.rows)} successful runs ({counts}) from <code>{html.escape(str(self.store.path))}</code>.
+Grey columns are the thesis's published numbers; ours beside them.</p>
+{''.join(sections)}
+<script>window.addEventListener('load', () => {{
+  const imgs = [...document.images];
+  document.body.dataset.imagesLoaded = imgs.filter(i => i.complete && i.naturalWidth > 0).length;
+}});</script></body></html>"""
+        index = self.out / "index.html"
+        index.write_text(page)
+        return index
+
+
+def build_report(db: Path | str, out_dir: Path | str) -> Path:
+    return Report(db, out_dir).build()

@@ -1,0 +1,52 @@
+"""The report page, rendered by a real headless Chromium: tables and images load."""
+
+import os
+import re
+import shutil
+import subprocess
+
+import pytest
+
+from shelfscan.sweep.runner import run_sweep
+
+CHROMIUM = shutil.which("chromium")
+
+
+@pytest.fixture(scope="module")
+def report(smoke_dir, tmp_path_factory):
+    from conftest import run_cli
+
+    out = tmp_path_factory.mktemp("report")
+    grid = out / "grid.yaml"
+    grid.write_text("approaches:\n  assisted: {voxel_size_m: [0.01]}\n"
+                    "  kinfu: {voxel_size_m: [0.01], icp_iterations: [[10, 6, 4]]}\n")
+    run_sweep(smoke_dir, out / "r.sqlite", grid, workers=2, progress=False)
+    run_cli("report", out / "r.sqlite", "--out", out / "page", check_rc=0)
+    return out / "page" / "index.html"
+
+
+def test_report_has_every_thesis_table_and_figure(report):
+    page = report.read_text()
+    for number in ("4.1", "4.2", "4.3", "4.4", "4.5", "4.6", "4.7", "4.8", "4.9"):
+        assert f"Table {number}:" in page
+    assert page.count("<table>") == 9
+    for figure in ("fig4_1_mismatch.png", "fig4_4_ate_bands.png", "fig4_6_ate_histograms.png",
+                   "fig4_2_kinfu_best.png", "fig4_3_kinfu_worst.png"):
+        assert figure in page and (report.parent / figure).stat().st_size > 1000
+    assert "0.467" in page  # a published number of Table 4.1 (Empty, 2 mm, KinFu)
+    assert "thesis 7.1 %" in page
+
+
+@pytest.mark.skipif(CHROMIUM is None and not os.environ.get("CI"), reason="Debian chromium not installed")
+def test_report_renders_in_headless_chromium(report, tmp_path):
+    assert CHROMIUM, "CI must have Debian's chromium (make test installs it)"
+    proc = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                           f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom", report.as_uri()],
+                          capture_output=True, text=True, timeout=120)
+    body = re.search(r"<body[^>]*>", proc.stdout)
+    assert body, proc.stderr[-2000:]
+    expected = int(re.search(r'data-images="(\d+)"', body.group(0)).group(1))
+    loaded = re.search(r'data-images-loaded="(\d+)"', body.group(0))
+    assert expected >= 5 and loaded and int(loaded.group(1)) == expected
+    assert proc.stdout.count("<table>") == 9
