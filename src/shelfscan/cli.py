@@ -111,21 +111,21 @@ def _reconstruct_tum(args, params, options) -> int:
             intrinsics = ()
         if len(intrinsics) != 4:
             raise ConfigError(f"--intrinsics {args.intrinsics!r}: expected fx,fy,cx,cy")
-    tracker, sequence, stamps, poses, skipped, examples, diagnostics = replay_tum(
-        args.bag, params, volume_size_m=args.volume_size, intrinsics=intrinsics, options=options)
+    run = replay_tum(args.bag, params, volume_size_m=args.volume_size, intrinsics=intrinsics, options=options)
     args.out.mkdir(parents=True, exist_ok=True)
-    tum.write_tum(args.out / "trajectory.tum", stamps, poses)
-    points, normals = tracker.volume.surface_points()
+    tum.write_tum(args.out / "trajectory.tum", run.stamps_ns, run.poses)
+    points, normals = run.tracker.volume.surface_points()
     outputs.write_ply(args.out / "cloud.ply", points, normals=normals)
+    sequence = run.sequence
     outputs.write_json(args.out / "summary.json", {
         "recording": str(args.bag), "approach": args.approach, "parameters": params_to_dict(params),
         "volume_size_m": args.volume_size, "intrinsics": sequence.intrinsics,
-        "frames": {"in_recording": len(sequence.entries), "integrated": len(stamps), "skipped": dict(skipped),
-                   "skip_examples": examples},
+        "frames": {"in_recording": len(sequence.entries), "integrated": len(run.stamps_ns), "skipped": run.skipped,
+                   "skip_examples": run.skip_examples},
         "start": "first ground-truth pose" if sequence.gt_stamps_ns is not None else "identity",
-        "per_frame": [{"stamp_ns": int(s), **d} for s, d in zip(stamps, diagnostics)]})
-    print_table([{"frames": len(sequence.entries), "tracked": len(stamps),
-                  "skipped": ", ".join(f"{k}={v}" for k, v in skipped.items()) or "-"}],
+        "per_frame": [{"stamp_ns": int(s), **d} for s, d in zip(run.stamps_ns, run.diagnostics)]})
+    print_table([{"frames": len(sequence.entries), "tracked": len(run.stamps_ns),
+                  "skipped": ", ".join(f"{k}={v}" for k, v in run.skipped.items()) or "-"}],
                 ["frames", "tracked", "skipped"])
     print(f"trajectory in {args.out / 'trajectory.tum'} (ground-truth frame)")
     return 0

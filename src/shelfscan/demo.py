@@ -11,6 +11,12 @@ from shelfscan.sim.datasets import DATASETS, recording_name, simulate_dataset
 
 # The smoke sensor (160x120) sees the back panel at ~7 mm per pixel: 1 cm voxels keep every voxel row hit.
 DEMO_VOXEL_SIZE_M = 0.01
+DEMO_GRID = f"""downsample: [1]
+approaches:
+  assisted: {{voxel_size_m: [{DEMO_VOXEL_SIZE_M}], update: [hits]}}
+  kinfu: {{voxel_size_m: [{DEMO_VOXEL_SIZE_M}], icp_iterations: [[10, 6, 4]]}}
+  fused: {{voxel_size_m: [{DEMO_VOXEL_SIZE_M}]}}
+"""
 
 
 def run_demo(out_dir: Path) -> list[dict]:
@@ -39,4 +45,13 @@ def run_demo(out_dir: Path) -> list[dict]:
           f"(projections in {out_dir / 'runs'}):")
     print_table(rows, ["recording", "update", "frames", "ATE_thesis_mm", "ATE_true_mm", "mismatch_%",
                        "within_1_voxel_%"], out=sys.stdout)
+    # the testing framework: every approach over the smoke set, into a store, then the report
+    from shelfscan.report.build import build_report
+    from shelfscan.sweep.runner import run_sweep
+
+    grid = out_dir / "demo-grid.yaml"
+    grid.write_text(DEMO_GRID)
+    result = run_sweep(data, out_dir / "results.sqlite", grid)
+    print(f"sweep: {result.ran} runs ({result.failed} failed), {result.skipped_done} already done; "
+          f"report in {build_report(out_dir / 'results.sqlite', out_dir / 'report')}")
     return rows

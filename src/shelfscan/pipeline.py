@@ -108,11 +108,22 @@ def write_outputs(result: ReplayResult, out_dir: Path | str, options: ReplayOpti
     return summaries
 
 
+@dataclass
+class TumResult:
+    tracker: object  # KinfuTracker
+    sequence: object  # TumSequence
+    stamps_ns: np.ndarray
+    poses: np.ndarray  # (N, 4, 4) in the ground truth's frame
+    skipped: dict
+    skip_examples: dict
+    diagnostics: list
+
+
 def replay_tum(folder: Path | str, params, *, volume_size_m: float, intrinsics=None,
-               options: ReplayOptions = ReplayOptions()):
+               options: ReplayOptions = ReplayOptions()) -> TumResult:
     """KinectFusion on a TUM RGB-D folder: a cube of `volume_size_m` in front of the first camera,
     starting from the first ground-truth pose (identity without ground truth), poses in the
-    ground truth's frame. Returns (tracker, stamps, poses, skipped Counter, examples)."""
+    ground truth's frame."""
     from collections import Counter
 
     from shelfscan import geometry
@@ -141,4 +152,5 @@ def replay_tum(folder: Path | str, params, *, volume_size_m: float, intrinsics=N
         stamps.append(item.stamp_ns)
         poses.append(T)
         diagnostics.append(diag)
-    return tracker, sequence, np.array(stamps, np.int64), np.array(poses).reshape(-1, 4, 4), skipped, examples, diagnostics
+    return TumResult(tracker, sequence, np.array(stamps, np.int64), np.array(poses).reshape(-1, 4, 4),
+                     dict(skipped), examples, diagnostics)
