@@ -19,8 +19,7 @@ from scipy.spatial.transform import Rotation
 from shelfscan import geometry
 from shelfscan.config import Compartment, FusedParams
 from shelfscan.errors import FrameSkipped
-from shelfscan.recon.kernels import kinfu as k
-from shelfscan.recon.kinfu import ICP_CHUNKS, KinfuModel, KinfuTracker, _exp
+from shelfscan.recon.kinfu import KinfuModel, KinfuTracker
 
 AXES = ("rx", "ry", "rz", "x", "y", "z")  # u coordinates, in the compartment frame
 
@@ -48,51 +47,37 @@ class FusedTracker(KinfuTracker):
 
     def _track_fused(self, levels, T_prior: np.ndarray, info_prior: np.ndarray):
         p = self.params
-        T = T_prior.copy()
-        T_P_W = geometry.inverse(self.T_W_C)
-        cos_angle = math.cos(math.radians(p.icp_angle_threshold_deg))
-        stats = {"inliers": [], "rmse_m": [], "iterations": []}
-        eig, constrained = np.zeros(6), np.ones(6, bool)
-        for level in reversed(range(p.pyramid_levels)):
-            cam, vertices, normals = levels[level]
-            model_cam, model_vertices, model_normals = self._model[level]
-            inliers, sse, done = 0, 0.0, 0
-            for _ in range(p.icp_iterations[level]):
-                A, b, inliers, sse = k.icp_reduce(vertices, normals, T, model_vertices, model_normals, T_P_W,
-                                                  model_cam.fx, model_cam.fy, model_cam.cx, model_cam.cy,
-                                                  p.icp_distance_threshold_m, cos_angle, ICP_CHUNKS,
-                                                  p.huber_delta_m)
-                done += 1
-                # xi = (omega, tau) -> u = (omega, d), d = tau + omega x c: the camera centre's motion
-                c = T[:3, 3]
-                M_inv = np.eye(6)
-                M_inv[3:, :3] = _skew(c)
-                scale = p.icp_effective_points / (max(inliers, 1) * p.icp_sigma_m ** 2)
-                A_u = M_inv.T @ A @ M_inv * scale
-                b_u = M_inv.T @ b * scale
-                # where the estimate stands relative to the prior, in u
-                offset = np.concatenate([Rotation.from_matrix(T[:3, :3] @ T_prior[:3, :3].T).as_rotvec(),
-                                         c - T_prior[:3, 3]])
-                to_prior = -offset
-                H, g = A_u, b_u
-                if p.use_prior:
-                    H, g = A_u + info_prior, b_u + info_prior @ to_prior
-                eig, vectors = np.linalg.eigh(A_u)
-                prior_along = np.einsum("ij,ik,kj->j", vectors, info_prior, vectors)
-                constrained = eig >= p.degeneracy_factor * prior_along
-                if not p.use_prior and not constrained.any() and inliers < 6:
-                    break
-                step = np.linalg.lstsq(H, g, rcond=None)[0]
-                if p.degeneracy_handling:
-                    P = vectors[:, constrained] @ vectors[:, constrained].T
-                    step = P @ step + (np.eye(6) - P) @ to_prior
-                xi = M_inv @ step
-                T = _exp(xi) @ T
-                if np.abs(xi).max() < p.icp_convergence:
-                    break
-            stats["inliers"].append(int(inliers))
-            stats["rmse_m"].append(math.sqrt(sse / inliers) if inliers else float("nan"))
-            stats["iterations"].append(done)
+        last = {"eig": np.zeros(6), "constrained": np.ones(6, bool)}
+
+        def solve(A, b, inliers, level, T):
+            # xi = (omega, tau) -> u = (omega, d), d = tau + omega x c: the camera centre's motion
+            c = T[:3, 3]
+            M_inv = np.eye(6)
+            M_inv[3:, :3] = _skew(c)
+            scale = p.icp_effective_points / (max(inliers, 1) * p.icp_sigma_m ** 2)
+            A_u = M_inv.T @ A @ M_inv * scale
+            b_u = M_inv.T @ b * scale
+            # where the estimate stands relative to the prior, in u
+            offset = np.concatenate([Rotation.from_matrix(T[:3, :3] @ T_prior[:3, :3].T).as_rotvec(),
+                                     c - T_prior[:3, 3]])
+            to_prior = -offset
+            H, g = A_u, b_u
+            if p.use_prior:
+                H, g = A_u + info_prior, b_u + info_prior @ to_prior
+            eig, vectors = np.linalg.eigh(A_u)
+            prior_along = np.einsum("ij,ik,kj->j", vectors, info_prior, vectors)
+            constrained = eig >= p.degeneracy_factor * prior_along
+            last["eig"], last["constrained"] = eig, constrained
+            if not p.use_prior and inliers < 6:
+                return None
+            step = np.linalg.lstsq(H, g, rcond=None)[0]
+            if p.degeneracy_handling:
+                P = vectors[:, constrained] @ vectors[:, constrained].T
+                step = P @ step + (np.eye(6) - P) @ to_prior
+            return M_inv @ step
+
+        T, stats = self._icp(levels, T_prior.copy(), solve, p.huber_delta_m)
+        eig, constrained = last["eig"], last["constrained"]
         # with a prior, a blinded sensor is no failure: the odometry carries the frame
         turned = self._check(levels, stats, T_prior, T, need_inliers=not p.use_prior, what="depth moved the prior")
         stats.update({

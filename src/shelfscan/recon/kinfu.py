@@ -140,13 +140,13 @@ class KinfuTracker:
             m = s * stride
             self._model.append((_strided(camera, m), vertices[::s, ::s], normals[::s, ::s]))
 
-    def _track(self, levels) -> tuple[np.ndarray, dict]:
+    def _icp(self, levels, T: np.ndarray, solve, huber_delta: float = 0.0) -> tuple[np.ndarray, dict]:
+        """Projective ICP against the model, coarse to fine. solve(A, b, inliers, level, T) returns the
+        update xi, or None to leave the level; iterations also stop once an update is negligible."""
         p = self.params
-        T = self.T_W_C.copy()
         T_P_W = geometry.inverse(self.T_W_C)
         cos_angle = math.cos(math.radians(p.icp_angle_threshold_deg))
         stats = {"inliers": [], "rmse_m": [], "iterations": []}
-        eigenvalues = None
         for level in reversed(range(p.pyramid_levels)):
             cam, vertices, normals = levels[level]
             model_cam, model_vertices, model_normals = self._model[level]
@@ -154,26 +154,38 @@ class KinfuTracker:
             for _ in range(p.icp_iterations[level]):
                 A, b, inliers, sse = k.icp_reduce(vertices, normals, T, model_vertices, model_normals, T_P_W,
                                                   model_cam.fx, model_cam.fy, model_cam.cx, model_cam.cy,
-                                                  p.icp_distance_threshold_m, cos_angle, ICP_CHUNKS)
+                                                  p.icp_distance_threshold_m, cos_angle, ICP_CHUNKS, huber_delta)
                 done += 1
-                if inliers < 6:
+                xi = solve(A, b, inliers, level, T)
+                if xi is None:
                     break
-                eigenvalues = np.linalg.eigvalsh(A)
-                if not eigenvalues[0] > p.min_eigenvalue_ratio * eigenvalues[-1]:
-                    if level == 0:
-                        raise TrackingLost(f"ICP system singular at the finest level (eigenvalues "
-                                           f"{eigenvalues[0]:.3g} ... {eigenvalues[-1]:.3g})",
-                                           reason="tracking_ill_conditioned")
-                    break  # a coarse level that cannot constrain every direction hands over to the finer
-                xi = np.linalg.solve(A, b)
                 T = _exp(xi) @ T
                 if np.abs(xi).max() < p.icp_convergence:
                     break
             stats["inliers"].append(int(inliers))
             stats["rmse_m"].append(math.sqrt(sse / inliers) if inliers else float("nan"))
             stats["iterations"].append(done)
+        return T, stats
+
+    def _track(self, levels) -> tuple[np.ndarray, dict]:
+        p = self.params
+        eigenvalues = []
+
+        def solve(A, b, inliers, level, T):
+            if inliers < 6:
+                return None
+            eigenvalues[:] = np.linalg.eigvalsh(A)
+            if not eigenvalues[0] > p.min_eigenvalue_ratio * eigenvalues[-1]:
+                if level == 0:
+                    raise TrackingLost(f"ICP system singular at the finest level (eigenvalues "
+                                       f"{eigenvalues[0]:.3g} ... {eigenvalues[-1]:.3g})",
+                                       reason="tracking_ill_conditioned")
+                return None  # a coarse level that cannot constrain every direction hands over to the finer
+            return np.linalg.solve(A, b)
+
+        T, stats = self._icp(levels, self.T_W_C.copy(), solve)
         self._check(levels, stats, self.T_W_C, T, need_inliers=True, what="ICP jumped")
-        stats["eigenvalues"] = [float(e) for e in eigenvalues] if eigenvalues is not None else []
+        stats["eigenvalues"] = [float(e) for e in eigenvalues]
         return T, stats
 
     def _check(self, levels, stats, T_from, T, *, need_inliers: bool, what: str) -> float:
