@@ -18,7 +18,8 @@ def report(smoke_dir, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("report")
     grid = out / "grid.yaml"
-    grid.write_text("approaches:\n  assisted: {voxel_size_m: [0.01]}\n"
+    grid.write_text("tf_drift_z_m_per_s: [0.0, 0.02]\n"
+                    "approaches:\n  assisted: {voxel_size_m: [0.01]}\n"
                     "  kinfu: {voxel_size_m: [0.01], icp_iterations: [[10, 6, 4]]}\n")
     run_sweep(smoke_dir, out / "r.sqlite", grid, workers=2, progress=False)
     run_cli("report", out / "r.sqlite", "--out", out / "page", check_rc=0)
@@ -29,12 +30,14 @@ def test_report_has_every_thesis_table_and_figure(report):
     page = report.read_text()
     for number in ("4.1", "4.2", "4.3", "4.4", "4.5", "4.6", "4.7", "4.8", "4.9"):
         assert f"Table {number}:" in page
-    assert page.count("<table>") == 9
+    assert page.count("<table>") == 10  # Tables 4.1-4.9 and the drift table
     for figure in ("fig4_1_mismatch.png", "fig4_4_ate_bands.png", "fig4_6_ate_histograms.png",
-                   "fig4_2_kinfu_best.png", "fig4_3_kinfu_worst.png"):
+                   "fig4_2_kinfu_best.png", "fig4_3_kinfu_worst.png", "fig4_7_drift_ate.png",
+                   "fig4_7_drift_mismatch.png", "fig4_7_assisted_drift.png", "fig4_7_kinfu_drift.png"):
         assert figure in page and (report.parent / figure).stat().st_size > 1000
     assert "0.467" in page  # a published number of Table 4.1 (Empty, 2 mm, KinFu)
     assert "thesis 7.1 %" in page
+    assert "Fig. 4.7: the thesis saw" in page and "20 mm/s" in page
 
 
 @pytest.mark.skipif(CHROMIUM is None and not os.environ.get("CI"), reason="Debian chromium not installed")
@@ -49,4 +52,4 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
     expected = int(re.search(r'data-images="(\d+)"', body.group(0)).group(1))
     loaded = re.search(r'data-images-loaded="(\d+)"', body.group(0))
     assert expected >= 5 and loaded and int(loaded.group(1)) == expected
-    assert proc.stdout.count("<table>") == 9
+    assert proc.stdout.count("<table>") == 10

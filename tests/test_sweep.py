@@ -39,6 +39,39 @@ def test_grid_errors_name_the_problem():
         expand({"recordings": ["nope"], "approaches": {"assisted": {}}}, ["a"])
 
 
+def test_drift_axis_expands_like_any_other_and_keeps_undrifted_keys():
+    names = [recording_name(*r) for r in DATASETS["thesis"].recordings]
+    runs = expand(GRIDS["drift"], names)
+    assert len(runs) == 3 * 3 * 5 and len({r.key for r in runs}) == len(runs)
+    undrifted = [r for r in runs if r.tf_drift_z_m_per_s == 0.0]
+    assert len(undrifted) == 9
+    # a grid without the axis plans the same zero-drift runs under the same keys (nothing re-runs)
+    plain = {k: v for k, v in GRIDS["drift"].items() if k != "tf_drift_z_m_per_s"}
+    assert {r.key for r in expand(plain, names)} == {r.key for r in undrifted}
+    with pytest.raises(ConfigError, match="tf_drift_z_m_per_s"):
+        expand({"tf_drift_z_m_per_s": [float("nan")], "approaches": {"assisted": {}}}, ["a"])
+
+
+def test_tf_drift_raises_the_assisted_trajectory_by_rate_times_time(smoke_dir):
+    from shelfscan.config import AssistedParams, ReplayOptions, load_compartments
+    from shelfscan.pipeline import replay
+
+    name = recording_name("realistic", "left", "2-boxes")
+    compartments = load_compartments(smoke_dir / f"{name}.yaml")
+    rate = 0.02
+    trajectories = []
+    for drift in (0.0, rate):
+        result = replay(smoke_dir / f"{name}.bag", compartments, "assisted", AssistedParams(voxel_size_m=0.01),
+                        ReplayOptions(tf_drift_z_m_per_s=drift))
+        trajectories.append(next(iter(result.aggregator.states.values())).trajectory())
+    (stamps, plain), (stamps_drifted, drifted) = trajectories
+    assert (stamps == stamps_drifted).all() and len(stamps) > 10
+    expected = rate * (stamps - stamps[0]) * 1e-9
+    assert abs(drifted[:, 2, 3] - plain[:, 2, 3] - expected).max() < 1e-9
+    assert abs(drifted[:, :2, :] - plain[:, :2, :]).max() < 1e-12  # nothing but z moves
+    assert expected[-1] > 0.01
+
+
 def _rows(db):
     return {r["key"]: r for r in Store(db).rows()}
 

@@ -66,7 +66,9 @@ def _approach_params(args):
 
 def _replay_options(args) -> ReplayOptions:
     topics = Topics(**{f.name: getattr(args, f"topic_{f.name}") or f.default for f in dataclasses.fields(Topics)})
-    return ReplayOptions(topics=topics, downsample=args.downsample or ReplayOptions().downsample)
+    defaults = ReplayOptions()
+    return ReplayOptions(topics=topics, downsample=args.downsample or defaults.downsample,
+                         tf_drift_z_m_per_s=args.tf_drift_z or defaults.tf_drift_z_m_per_s)
 
 
 def cmd_reconstruct(args) -> int:
@@ -198,6 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--voxel-size", type=float, help=f"metres (default {AssistedParams().voxel_size_m})")
     p.add_argument("--downsample", type=int, help="keep every N-th image (default 1)")
+    p.add_argument("--tf-drift-z", type=float, metavar="M_PER_S",
+                   help="experiments (thesis Fig. 4.7): raise every tf pose by this rate x time since the first image")
     p.add_argument("--update", choices=[u.value for u in UpdateRule], help="assisted: Alg. 1 update (default binary)")
     p.add_argument("--min-hits", type=int, help=f"assisted: points per voxel for --update hits (default {AssistedParams().min_hits})")
     p.add_argument("--params", type=Path, help="YAML mapping of the approach's parameters")

@@ -149,14 +149,19 @@ class FusedParams(KinfuParams):
 
 @dataclass(frozen=True, kw_only=True)
 class ReplayOptions:
-    """How a recording is read: which topics, which images."""
+    """How a recording is read: which topics, which images, and any error injected into its tf."""
 
     topics: Topics = field(default_factory=Topics)
     downsample: int = 1  # keep every N-th image (thesis §3.3)
+    # Fig. 4.7's experiment: every tf pose of the sensor in a compartment is moved up by this rate
+    # times the time since the first image, as a localisation drifting in z would (0 = off)
+    tf_drift_z_m_per_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.downsample < 1:
             raise ConfigError(f"downsample: must be >= 1, got {self.downsample!r}")
+        if not math.isfinite(self.tf_drift_z_m_per_s):
+            raise ConfigError(f"tf_drift_z_m_per_s: must be a finite number, got {self.tf_drift_z_m_per_s!r}")
 
 
 def make_params(cls, values: Any, where: str):

@@ -16,6 +16,7 @@ from shelfscan.errors import FrameError, InputError
 from shelfscan.io import outputs, tum
 from shelfscan.io.bag import BagRecording
 from shelfscan.tf import TfBuffer
+from shelfscan.tf.drift import DriftingTf
 
 # Before anything was integrated these mean the recording itself is wrong (fatal, exit 2);
 # later they are one bad frame among good ones (skipped and counted).
@@ -38,7 +39,8 @@ def replay(path: Path | str, compartments: list[Compartment], approach: str, par
     start = time.perf_counter()
     with BagRecording(path, options.topics) as bag:
         cameras = bag.read_tf_and_camera_info(tf)
-        aggregator = SceneAggregator(compartments, approach, params, tf)
+        view = DriftingTf(tf, options.tf_drift_z_m_per_s) if options.tf_drift_z_m_per_s else tf
+        aggregator = SceneAggregator(compartments, approach, params, view)
         result = ReplayResult(aggregator, path, bag.image_count, 0.0)
         try:
             for item in bag.frames(cameras, downsample=options.downsample):

@@ -2,7 +2,7 @@
 
 Tables 4.1-4.9 with the thesis's rows and columns, ours next to its published numbers, plus a
 column for every further approach in the store; Fig. 4.1, 4.2/4.3, 4.4 and 4.6 redrawn from our
-runs; an automatic summary of where we agree or disagree with the thesis's conclusions.
+runs, Fig. 4.7 from runs with an artificial tf drift; an automatic summary of where we agree or disagree with the thesis's conclusions.
 """
 
 from __future__ import annotations
@@ -35,6 +35,10 @@ def _axis_value(row: dict, axis: str):
     return int(row["downsample"])
 
 
+def _group(row: dict) -> tuple:
+    return row["recording"], row["approach"], row["params_json"], row["downsample"]
+
+
 def _fmt(value, metric: str) -> str:
     if value is None or (isinstance(value, float) and not np.isfinite(value)):
         return "–"
@@ -53,13 +57,19 @@ class Report:
         self.store = Store(db)
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.rows = []
+        ok = []
         for row in self.store.rows():
             if row["status"] == "ok":
                 row["params"] = json.loads(row["params_json"])
-                self.rows.append(row)
-        if not self.rows:
+                row["tf_drift_z_m_per_s"] = float(row.get("tf_drift_z_m_per_s") or 0.0)
+                ok.append(row)
+        if not ok:
             raise InputError(f"{db}: holds no successful runs to report")
+        # the thesis's tables and figures use undisturbed tf; Fig. 4.7 takes every run of a
+        # (recording, approach, parameters) group that was also run with drift
+        self.rows = [r for r in ok if r["tf_drift_z_m_per_s"] == 0.0] or ok
+        drifted = {_group(r) for r in ok if r["tf_drift_z_m_per_s"] != 0.0}
+        self.drift_rows = [r for r in ok if _group(r) in drifted]
         present = {r["approach"] for r in self.rows}
         self.approaches = [a for a in ("assisted", "kinfu") if a in present] + sorted(present - {"assisted", "kinfu"})
         self.images: list[str] = []
@@ -187,6 +197,71 @@ class Report:
                              f"mismatch {100 * row['mismatch_reference']:.1f}%</figcaption></figure>")
         return "".join(parts) or "<p>No projections with a reference in this store.</p>"
 
+    def _drift_curve(self, approach: str, field: str):
+        """(rates, mean of `field` over the recordings at each rate) for one approach."""
+        by_rate = defaultdict(list)
+        for r in self.drift_rows:
+            if r["approach"] == approach and r[field] is not None:
+                by_rate[r["tf_drift_z_m_per_s"]].append(r[field])
+        rates = sorted(by_rate)
+        return rates, [float(np.mean(by_rate[x])) for x in rates]
+
+    def fig_drift(self) -> str:
+        """Fig. 4.7: error against the rate of an artificial upward drift injected into tf."""
+        if not self.drift_rows:
+            return ("<p>This store has no runs with an artificial tf drift; run "
+                    "<code>shelfscan sweep DATASET --grid drift</code> (or add a <code>tf_drift_z_m_per_s</code> "
+                    "axis to a grid) to draw Fig. 4.7.</p>")
+        approaches = [a for a in self.approaches if any(r["approach"] == a for r in self.drift_rows)]
+        parts = []
+        for field, label, name in (("ate_true_m", "true ATE [mm]", "fig4_7_drift_ate.png"),
+                                   ("mismatch_analytic", "pixel mismatch against the analytic projection [%]",
+                                    "fig4_7_drift_mismatch.png")):
+            scale = 1e3 if field == "ate_true_m" else 100.0
+
+            def draw(ax, field=field, label=label, scale=scale):
+                for approach in approaches:
+                    rates, values = self._drift_curve(approach, field)
+                    ax.plot(np.array(rates) * 1e3, np.array(values) * scale, marker="o", label=approach)
+                ax.set_xlabel("tf drift in z [mm/s]")
+                ax.set_ylabel(label)
+                ax.legend(fontsize=8)
+            parts.append(self._figure(name, draw))
+        rates = sorted({r["tf_drift_z_m_per_s"] for r in self.drift_rows})
+        head = "".join(f"<th>{1e3 * x:g} mm/s</th>" for x in rates)
+        body = []
+        for approach in approaches:
+            _, ate = self._drift_curve(approach, "ate_true_m")
+            _, mismatch = self._drift_curve(approach, "mismatch_analytic")
+            cells = "".join(f"<td>{1e3 * a:.1f} mm / {100 * m:.1f}%</td>" for a, m in zip(ate, mismatch))
+            body.append(f"<tr><th>{approach}</th>{cells}</tr>")
+        recordings = sorted({r["recording"] for r in self.drift_rows})
+        parts.append(f"<p class='note'>Mean over {html.escape(', '.join(recordings))}: true ATE / mismatch against "
+                     f"the analytic projection.</p><table><tr><th></th>{head}</tr>{''.join(body)}</table>")
+        worst = max(rates)
+        for approach in approaches:
+            row = next((r for r in self.drift_rows if r["approach"] == approach and r["tf_drift_z_m_per_s"] == worst), None)
+            pictures = sorted((self.store.artefacts / row["key"]).glob("*/projection.png")) if row else []
+            if pictures:
+                name = f"fig4_7_{approach}_drift.png"
+                shutil.copyfile(pictures[0], self.out / name)
+                self.images.append(name)
+                parts.append(f"<figure><img src='{name}' alt='{name}'><figcaption>{approach} at {1e3 * worst:g} mm/s "
+                             f"drift: {html.escape(row['recording'])}</figcaption></figure>")
+        return "".join(parts)
+
+    def _drift_sentence(self) -> str:
+        if not self.drift_rows:
+            return "Fig. 4.7 (artificial tf drift) needs a drift axis in the grid, which this store does not have."
+        words = []
+        for approach in self.approaches:
+            rates, ate = self._drift_curve(approach, "ate_true_m")
+            if len(rates) > 1:
+                words.append(f"{approach} {1e3 * ate[0]:.1f} → {1e3 * ate[-1]:.1f} mm")
+        return (f"Fig. 4.7: the thesis saw the Assisted error grow without bound with tf drift while KinectFusion "
+                f"stayed unaffected; here, true ATE from no drift to {1e3 * max(r['tf_drift_z_m_per_s'] for r in self.drift_rows):g} "
+                f"mm/s: {', '.join(words)}.")
+
     # --- summary ----------------------------------------------------------------------------
     def summary(self) -> str:
         points = []
@@ -215,7 +290,7 @@ class Report:
             if realistic(approach) and realistic("assisted"):
                 points.append(f"{approach}: mean true ATE on realistic recordings {1e3 * np.mean(realistic(approach)):.2f} mm "
                               f"against Assisted's {1e3 * np.mean(realistic('assisted')):.2f} mm.")
-        points.append("Fig. 4.7 (artificial tf drift) needs a drift axis in the grid, which this store does not have.")
+        points.append(self._drift_sentence())
         return "<ul>" + "".join(f"<li>{html.escape(p)}</li>" for p in points) + "</ul>"
 
     def build(self) -> Path:
@@ -225,7 +300,7 @@ class Report:
         sections += [self.table_html(n) for n in ("4.7", "4.8", "4.9")]
         sections += [self.fig_mismatch(), "<h2>Best and worst projections (Fig. 4.2, 4.3)</h2>", self.best_and_worst(),
                      "<h2>Quality classes (Fig. 4.4) and ATE histograms (Fig. 4.6)</h2>", self.fig_bands(),
-                     self.fig_ate_histograms()]
+                     self.fig_ate_histograms(), "<h2>Artificial tf drift (Fig. 4.7)</h2>", self.fig_drift()]
         counts = ", ".join(f"{sum(r['approach'] == a for r in self.rows)} {a}" for a in self.approaches)
         page = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>shelfscan report</title>

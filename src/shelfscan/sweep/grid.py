@@ -3,6 +3,7 @@
 A grid is a mapping (built in, or a YAML file of the same shape):
 
     downsample: [1, 2, 4, 8]
+    tf_drift_z_m_per_s: [0.0]       # optional: Fig. 4.7's artificial tf drift (ReplayOptions)
     recordings: all                 # or a list of recording names
     approaches:
       assisted: {voxel_size_m: [0.002, 0.003, 0.004, 0.005]}
@@ -24,7 +25,7 @@ from typing import Any
 
 from shelfscan import __version__
 from shelfscan.aggregator import approach_types
-from shelfscan.config import load_yaml, make_params, params_to_dict
+from shelfscan.config import ReplayOptions, load_yaml, make_params, params_to_dict
 from shelfscan.errors import ConfigError
 
 VOXELS = [0.002, 0.003, 0.004, 0.005]
@@ -35,6 +36,12 @@ GRIDS: dict[str, dict] = {
         "kinfu": {"voxel_size_m": VOXELS, "icp_iterations": [[5, 3, 2], [10, 6, 4], [15, 9, 6], [20, 12, 8]],
                   "raycast_step_factor": [0.25]},
     }},
+    # Fig. 4.7: the same recordings with a constant upward drift injected into tf (0 to ~19 cm over a
+    # 4.8 s scan at 0.3 m/s), one realistic recording per arrangement class, every approach at 4 mm
+    "drift": {"downsample": [1], "tf_drift_z_m_per_s": [0.0, 0.005, 0.01, 0.02, 0.04],
+              "recordings": ["realistic_left_empty", "realistic_left_2-boxes", "realistic_right_4-stacks"],
+              "approaches": {"assisted": {"voxel_size_m": [0.004]}, "kinfu": {"voxel_size_m": [0.004]},
+                             "fused": {"voxel_size_m": [0.004]}}},
     # small enough for tests on the smoke data set
     "smoke": {"downsample": [1, 2], "recordings": "all", "approaches": {
         "assisted": {"voxel_size_m": [0.01]},
@@ -49,12 +56,18 @@ class RunSpec:
     approach: str
     params: tuple[tuple[str, Any], ...]  # the grid's axes only, sorted; the rest are defaults
     downsample: int
+    tf_drift_z_m_per_s: float = 0.0
 
     @property
     def key(self) -> str:
-        """Unique over recording + approach + parameters + code version."""
-        text = json.dumps([self.recording, self.approach, list(self.params), self.downsample, __version__])
-        return hashlib.sha256(text.encode()).hexdigest()[:20]
+        """Unique over recording + approach + parameters + replay options + code version."""
+        fields = [self.recording, self.approach, list(self.params), self.downsample, __version__]
+        if self.tf_drift_z_m_per_s:  # runs without drift keep the keys they had before the axis existed
+            fields.append(self.tf_drift_z_m_per_s)
+        return hashlib.sha256(json.dumps(fields).encode()).hexdigest()[:20]
+
+    def replay_options(self) -> ReplayOptions:
+        return ReplayOptions(downsample=self.downsample, tf_drift_z_m_per_s=self.tf_drift_z_m_per_s)
 
     def make_params(self):
         params_type, _ = approach_types(self.approach)
@@ -86,6 +99,7 @@ def expand(grid: Mapping, recordings: list[str]) -> list[RunSpec]:
             raise ConfigError(f"grid: recordings: '{unknown[0]}' is not in the dataset")
         recordings = [r for r in recordings if r in chosen]
     downsamples = grid.get("downsample", [1])
+    drifts = grid.get("tf_drift_z_m_per_s", [0.0])
     runs = []
     for approach, axes in grid["approaches"].items():
         approach_types(approach)  # unknown approach -> ConfigError naming it
@@ -93,9 +107,9 @@ def expand(grid: Mapping, recordings: list[str]) -> list[RunSpec]:
         names = sorted(axes)
         for values in itertools.product(*(axes[n] for n in names)):
             params = tuple((n, _tuple(v)) for n, v in zip(names, values))
-            for recording in recordings:
-                for downsample in downsamples:
-                    spec = RunSpec(recording, approach, params, int(downsample))
-                    spec.make_params()  # a bad value fails here, before any run starts
-                    runs.append(spec)
+            for recording, downsample, drift in itertools.product(recordings, downsamples, drifts):
+                spec = RunSpec(recording, approach, params, int(downsample), float(drift))
+                spec.make_params()  # a bad value fails here, before any run starts
+                spec.replay_options()
+                runs.append(spec)
     return runs

@@ -63,14 +63,14 @@ def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
     """One run, in a worker. Never raises: a failure becomes the row's error."""
     import numba
 
-    from shelfscan.config import ReplayOptions, load_compartments
+    from shelfscan.config import load_compartments
     from shelfscan.evaluation.evaluate import evaluate_run
     from shelfscan.pipeline import replay, write_outputs
 
     numba.set_num_threads(1)
     dataset, artefacts = Path(dataset), Path(artefacts)
     row = {"key": spec.key, "recording": spec.recording, "approach": spec.approach, "downsample": spec.downsample,
-           "code_version": __version__, "params": dict(spec.params)}
+           "tf_drift_z_m_per_s": spec.tf_drift_z_m_per_s, "code_version": __version__, "params": dict(spec.params)}
     start = time.perf_counter()
     tracemalloc.start()
     try:
@@ -78,7 +78,7 @@ def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
         row.update(mode=meta["mode"], direction=meta["direction"], arrangement=meta["arrangement"])
         params = spec.make_params()
         row["params"] = spec.params_dict()
-        options = ReplayOptions(downsample=spec.downsample)
+        options = spec.replay_options()
         bag = dataset / meta["bag"]
         result = replay(bag, load_compartments(dataset / f"{spec.recording}.yaml"), spec.approach, params, options)
         run_dir = artefacts / spec.key

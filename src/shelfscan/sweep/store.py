@@ -13,7 +13,7 @@ from shelfscan.errors import InputError
 METRICS = ("ate_thesis_m", "ate_true_m", "mismatch_reference", "mismatch_analytic", "travel_estimated_m",
            "travel_true_m", "frames_integrated", "frames_skipped", "run_time_s", "peak_memory_mb")
 BASE_COLUMNS = ("key", "recording", "mode", "direction", "arrangement", "approach", "downsample",
-                "code_version", "status", "error", "params_json", "finished_at")
+                "tf_drift_z_m_per_s", "code_version", "status", "error", "params_json", "finished_at")
 
 
 class Store:
@@ -23,8 +23,8 @@ class Store:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self.db = sqlite3.connect(self.path)
             self.db.execute("PRAGMA journal_mode=WAL")
-            columns = ", ".join(f"{c} TEXT" if c not in ("downsample",) else f"{c} INTEGER"
-                                for c in BASE_COLUMNS[1:])
+            types = {"downsample": "INTEGER", "tf_drift_z_m_per_s": "REAL"}
+            columns = ", ".join(f"{c} {types.get(c, 'TEXT')}" for c in BASE_COLUMNS[1:])
             metrics = ", ".join(f"{m} REAL" for m in METRICS)
             self.db.execute(f"CREATE TABLE IF NOT EXISTS runs (key TEXT PRIMARY KEY, {columns}, {metrics})")
             self.db.commit()
