@@ -3,7 +3,8 @@
     python bench/fused.py [--only NAME ...] [--voxel-size 0.004] [--work DIR]
 
 Variants: assisted (hits), kinfu, fused without prior (starts from the tf increment, plain ICP),
-fused with the prior but no degeneracy handling, and full fused. Per recording: true ATE, travel
+fused with the prior but neither degeneracy handling nor re-anchoring, fused without re-anchoring
+(anchored at the first tf pose), and full fused. Per recording: true ATE, travel
 ratio, mismatch against the analytic projection, median ms per frame; then the means. Simulates
 the thesis data set's realistic recordings into --work if missing. Writes
 bench/results/fused-ablation.md.
@@ -29,8 +30,10 @@ def variants(voxel: float) -> dict:
     return {
         "assisted": ("assisted", AssistedParams(voxel_size_m=voxel, update=UpdateRule.HITS)),
         "kinfu": ("kinfu", KinfuParams(voxel_size_m=voxel)),
-        "fused, no prior": ("fused", FusedParams(voxel_size_m=voxel, use_prior=False, degeneracy_handling=False)),
-        "fused, prior only": ("fused", FusedParams(voxel_size_m=voxel, degeneracy_handling=False)),
+        "fused, no prior": ("fused", FusedParams(voxel_size_m=voxel, use_prior=False, degeneracy_handling=False,
+                                                 reanchor=False)),
+        "fused, prior only": ("fused", FusedParams(voxel_size_m=voxel, degeneracy_handling=False, reanchor=False)),
+        "fused, no re-anchoring": ("fused", FusedParams(voxel_size_m=voxel, reanchor=False)),
         "fused": ("fused", FusedParams(voxel_size_m=voxel)),
     }
 

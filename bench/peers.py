@@ -6,8 +6,8 @@ Each system runs in its own process (so its peak memory is its own) on the same 
 recording, starting from the first true pose, with KinFu's parameters (truncation 7 voxels, max
 weight 64, raycast step 0.25, ICP 10-5-4 fine -> coarse). Prints median ms per frame (integrate,
 raycast, track, total), peak RSS, true ATE and travel ratio; writes bench/results/peers.md.
-Peers are the optional `peers` extra (opencv-python-headless, open3d-cpu); a missing one is listed
-as such. Known quirks handled as ../shared/docs/peers.md describes: OpenCV gets float32 metres and
+OpenCV is a core dependency (shelfscan's bilateral filter is cv2's), Open3D the optional `peers`
+extra (open3d-cpu); a missing one is listed as such. Known quirks handled as ../shared/docs/peers.md describes: OpenCV gets float32 metres and
 (L, L) iteration counts, and its pose is moved +1 voxel along the volume's z when integrating (its
 surface otherwise sits a voxel too near); Open3D integrates depth into a VoxelBlockGrid and tracks
 point-to-plane against the raycast depth, criteria listed coarsest first.

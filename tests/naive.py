@@ -54,19 +54,24 @@ UNSEEN = -32768
 
 
 def bilateral_filter(depth, kernel_size, sigma_depth, sigma_spatial):
+    """OpenCV's definition: circular window of radius kernel_size // 2, border reflected without
+    repeating the edge (BORDER_REFLECT_101), invalid pixels as depth 0; invalid output stays NaN."""
     h, w = depth.shape
     r = kernel_size // 2
+    filled = np.where(depth > 0, depth, 0.0).astype(np.float64)
+    padded = np.pad(filled, r, mode="reflect")  # numpy's "reflect" is OpenCV's REFLECT_101
     out = np.full_like(depth, np.nan)
+    dv, du = np.mgrid[-r: r + 1, -r: r + 1]
+    inside = du ** 2 + dv ** 2 <= r * r
     for v in range(h):
         for u in range(w):
-            d0 = depth[v, u]
+            d0 = filled[v, u]
             if not d0 > 0:
                 continue
-            win = depth[max(v - r, 0): v + r + 1, max(u - r, 0): u + r + 1].astype(np.float64)
-            dv, du = np.mgrid[max(v - r, 0) - v: min(v + r, h - 1) - v + 1, max(u - r, 0) - u: min(u + r, w - 1) - u + 1]
-            ok = win > 0
+            win = padded[v: v + 2 * r + 1, u: u + 2 * r + 1]
             wgt = np.exp(-(du ** 2 + dv ** 2) / (2 * sigma_spatial ** 2) - (win - d0) ** 2 / (2 * sigma_depth ** 2))
-            out[v, u] = (wgt * np.where(ok, win, 0))[ok].sum() / wgt[ok].sum()
+            wgt = np.where(inside, wgt, 0.0)
+            out[v, u] = (wgt * win).sum() / wgt.sum()
     return out
 
 

@@ -29,8 +29,8 @@ def _noisy_depth(rng, shape=(30, 40), holes=0.2):
 def test_bilateral_matches_naive(seed):
     depth = _noisy_depth(np.random.default_rng(seed))
     fast = k.bilateral_filter(depth, 7, 0.04, 4.5)
-    # the kernel tabulates the weights; the twin evaluates exp() exactly
-    np.testing.assert_allclose(fast, naive.bilateral_filter(depth, 7, 0.04, 4.5), rtol=0, atol=2e-6)
+    # OpenCV tabulates the range weights and sums in float32; the twin evaluates exp() exactly
+    np.testing.assert_allclose(fast, naive.bilateral_filter(depth, 7, 0.04, 4.5), rtol=0, atol=1e-5)
     assert np.isnan(fast[~(depth > 0)]).all()
     assert np.isnan(k.bilateral_filter(np.full((5, 6), np.nan, np.float32), 7, 0.04, 4.5)).all()
 

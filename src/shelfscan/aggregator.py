@@ -19,7 +19,9 @@ from shelfscan.tf import TfBuffer
 
 # approach name -> (parameter record, model class). A new approach registers here and nowhere else.
 # A model has: requires_pose_hint, integrate(frame, T_C_S_hint) -> (T_C_S, diagnostics) (may raise
-# FrameSkipped), projection(), cloud() -> (points, normals | None, scalars), reset().
+# FrameSkipped), projection(), cloud() -> (points, normals | None, scalars), reset(), and optionally
+# T_C_W(): a correction applied to every pose of the trajectory when it is written (a model that
+# re-anchors its world frame in the compartment as it learns more).
 APPROACHES: dict[str, tuple[type, type]] = {
     "assisted": (AssistedParams, AssistedModel),
     "kinfu": (KinfuParams, KinfuModel),
@@ -54,7 +56,10 @@ class CompartmentState:
         self.skip_examples.setdefault(reason, message)
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.asarray(self.stamps_ns, np.int64), np.asarray(self.poses).reshape(-1, 4, 4)
+        poses = np.asarray(self.poses).reshape(-1, 4, 4)
+        if hasattr(self.model, "T_C_W"):
+            poses = self.model.T_C_W() @ poses
+        return np.asarray(self.stamps_ns, np.int64), poses
 
 
 @dataclass(frozen=True)

@@ -87,12 +87,14 @@ class KinfuParams:
     depth_truncation_m: float = 0.0  # drop depth beyond this; 0 keeps all
     volume_margin_m: float = 0.10  # around the compartment, so boards, back panel and pillars are modelled
     # The model is raycast at every model_stride-th pixel for tracking (1 = every pixel, as KinFu on a
-    # GPU); 2 quarters the raycast and ICP associates each frame pixel with its 2x2 block's ray.
-    model_stride: int = 2
+    # GPU); 4 costs a sixteenth and ICP associates each frame pixel with its 4x4 block's ray: on
+    # planar shelf surfaces the point-to-plane residual is the same (measured: same ATE as 1 and 2).
+    model_stride: int = 4
     projection: ProjectionMethod = ProjectionMethod.DIRECT
     # tracking failure: too few correspondences, a (near) singular system, an implausible jump
-    # a level's iterations stop early once an update moves less than this (m and rad)
-    icp_convergence: float = 1e-6
+    # a level's iterations stop early once an update moves less than this (m and rad): 0.1 mm and
+    # 0.006 deg are far below voxel and sensor noise (measured: same ATE as 1e-6, half the iterations)
+    icp_convergence: float = 1e-4
     min_inlier_fraction: float = 0.05  # of the finest level's pixels with a normal
     min_eigenvalue_ratio: float = 1e-12
     max_jump_m: float = 0.10
@@ -145,6 +147,7 @@ class FusedParams(KinfuParams):
     huber_delta_m: float = 0.01  # robust weights against flying pixels and missing returns; 0 = off
     use_prior: bool = True  # ablation switches
     degeneracy_handling: bool = True
+    reanchor: bool = True  # place the model by every frame's tf (their mean offset), not the first's alone
 
 
 @dataclass(frozen=True, kw_only=True)

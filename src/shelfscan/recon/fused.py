@@ -6,7 +6,9 @@ that increment as a prior, in camera-centred coordinates u = (rotation, camera-c
 so rotations and translations are comparable. Every iteration the depth's information matrix is
 eigen-decomposed; along eigen-directions where it is weaker than the prior's (the motion along an
 empty shelf), the step takes the prior's value instead (solution remapping, Zhang, Kaess & Singh,
-ICRA 2016). Residuals are Huber-weighted against flying pixels and missing returns.
+ICRA 2016). Residuals are Huber-weighted against flying pixels and missing returns. The model's
+world frame is re-anchored in the compartment from every frame's tf pose (their mean offset), so
+the first frame's localisation error is averaged out rather than inherited.
 """
 
 from __future__ import annotations
@@ -33,10 +35,29 @@ class FusedTracker(KinfuTracker):
         super().__init__(volume, params)
         self._hint_prev: np.ndarray | None = None
         self._stamp_prev: int | None = None
+        self._anchor_pairs: list[tuple[np.ndarray, np.ndarray]] = []  # (tf pose, tracked pose) per frame
 
     def reset(self) -> None:
         super().reset()
         self._hint_prev = self._stamp_prev = None
+        self._anchor_pairs = []
+
+    def T_C_W(self) -> np.ndarray:
+        """The tracker's world frame W in the compartment frame C, from every integrated frame's tf.
+
+        W is where the first frame's tf pose put it, so it carries that one localisation error. The
+        localisation's later corrections are independent of it, and the tracked poses keep the
+        relative motion right, so the best anchor is the one that fits all frames: the mean of
+        R_tf R_W^T (rotations are small), then the least-squares translation given it. Identity
+        with re-anchoring off or before the second frame."""
+        if not self.params.reanchor or len(self._anchor_pairs) < 2:
+            return np.eye(4)
+        hints = np.array([h for h, _ in self._anchor_pairs])
+        tracked = np.array([t for _, t in self._anchor_pairs])
+        rotation = Rotation.from_matrix(hints[:, :3, :3] @ tracked[:, :3, :3].transpose(0, 2, 1)).mean()
+        R = rotation.as_matrix()
+        t = (hints[:, :3, 3] - tracked[:, :3, 3] @ R.T).mean(axis=0)
+        return geometry.transform(R, t)
 
     def prior_information(self, distance_m: float, dt_s: float) -> np.ndarray:
         p = self.params
@@ -101,6 +122,7 @@ class FusedTracker(KinfuTracker):
             T, diag = self.process(depth, camera, None, tracker=lambda levels: self._track_fused(levels, T_prior,
                                                                                                  info))
         self._hint_prev, self._stamp_prev = T_W_C_hint, stamp_ns
+        self._anchor_pairs.append((np.asarray(T_W_C_hint, float), T))
         return T, diag
 
 
@@ -112,6 +134,9 @@ class FusedModel(KinfuModel):
         self.tracker = FusedTracker(self.tracker.volume, params)
 
     requires_pose_hint = True  # the increment of every frame comes from tf
+
+    def T_C_W(self) -> np.ndarray:
+        return self.tracker.T_C_W()
 
     def integrate(self, frame, T_C_S_hint):
         return self.tracker.process_fused(frame.depth_m, frame.camera, T_C_S_hint, frame.stamp_ns)

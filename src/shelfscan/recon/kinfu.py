@@ -257,18 +257,24 @@ class KinfuModel:
     def integrate(self, frame: DepthFrame, T_C_S_hint: np.ndarray | None):
         return self.tracker.process(frame.depth_m, frame.camera, T_C_S_hint)
 
+    def T_C_W(self) -> np.ndarray:
+        """Where the tracker's world frame sits in the compartment frame: the same frame here (the
+        first tf pose anchors it); the Fused approach re-anchors it from every frame's tf."""
+        return np.eye(4)
+
     def projection(self) -> np.ndarray:
         g = self.grid
         v = g.voxel_size_m
         n_x, n_z = g.projection_shape
         fall_through = np.float32(v * (g.j_max - g.j_min + 1))
         if self.params.projection is ProjectionMethod.POINTS:
-            points, _ = self.tracker.volume.surface_points()
+            points, _ = self.cloud()[:2]
             return project_points(points, g)
         vol = self.tracker.volume
         y_front = (g.j_max + 1) * v
         y_back = g.j_min * v
-        y_hit = k.front_projection(vol.tsdf, vol.voxel, vol.trunc, vol.T_V_W, g.i_min, g.k_min, n_x, n_z,
+        T_V_C = vol.T_V_W @ geometry.inverse(self.T_C_W())
+        y_hit = k.front_projection(vol.tsdf, vol.voxel, vol.trunc, T_V_C, g.i_min, g.k_min, n_x, n_z,
                                    y_front, y_back, v)
         # the cell holding the surface, as Alg. 2 reports it: v * (j_max - j)
         j = np.floor(y_hit / v + 1e-9)
@@ -277,7 +283,8 @@ class KinfuModel:
 
     def cloud(self) -> tuple[np.ndarray, np.ndarray | None, dict]:
         points, normals = self.tracker.volume.surface_points()
-        return points, normals, {}
+        T = self.T_C_W()
+        return points @ T[:3, :3].T + T[:3, 3], normals @ T[:3, :3].T, {}
 
 
 def project_points(points: np.ndarray, grid: VoxelGrid) -> np.ndarray:

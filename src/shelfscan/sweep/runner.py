@@ -61,6 +61,7 @@ def _reference(dataset: Path, meta: dict, voxel: float, cache: Path) -> Path | N
 
 def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
     """One run, in a worker. Never raises: a failure becomes the row's error."""
+    import cv2
     import numba
 
     from shelfscan.config import load_compartments
@@ -68,6 +69,7 @@ def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
     from shelfscan.pipeline import replay, write_outputs
 
     numba.set_num_threads(1)
+    cv2.setNumThreads(1)
     dataset, artefacts = Path(dataset), Path(artefacts)
     row = {"key": spec.key, "recording": spec.recording, "approach": spec.approach, "downsample": spec.downsample,
            "tf_drift_z_m_per_s": spec.tf_drift_z_m_per_s, "code_version": __version__, "params": dict(spec.params)}

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 from numba import njit, prange
 
@@ -25,58 +26,16 @@ REFINE_STEPS = 4  # regula falsi steps after the march brackets a zero crossing
 
 # --- depth preprocessing ------------------------------------------------------------------------
 
-RANGE_LUT_SIZE = 4096  # range weights tabulated over |d - d0| in [0, RANGE_CUTOFF_SIGMAS sigma]
-RANGE_CUTOFF_SIGMAS = 6.0  # beyond, the weight (< 2e-8) is taken as 0
-
-
-@njit(**NJIT_PARALLEL_OPTIONS)
 def bilateral_filter(depth, kernel_size, sigma_depth_m, sigma_spatial_px):
-    """Edge-preserving smoothing for tracking (KinectFusion §3.2); invalid pixels stay invalid.
-
-    Spatial weights come from a table per offset and range weights from a table over |d - d0|
-    (linear interpolation): no exp() per tap. Matches the exact filter to micrometres.
+    """Edge-preserving smoothing for tracking (KinectFusion §3.2), as OpenCV's KinFu does it:
+    cv2.bilateralFilter (circular window of radius kernel_size // 2, reflected border) over depth
+    with 0 for no return. An invalid neighbour's range weight exp(-d0^2 / 2 sigma^2) is below 1e-8
+    for any d0 > 0.25 m at the default sigma, so it takes no part; invalid pixels stay invalid.
+    OpenCV's SIMD filter is ~12x faster here than a numba loop of the same definition.
     """
-    h, w = depth.shape
-    out = np.empty_like(depth)
-    r = kernel_size // 2
-    spatial = np.empty((2 * r + 1, 2 * r + 1))
-    for dv in range(-r, r + 1):
-        for du in range(-r, r + 1):
-            spatial[dv + r, du + r] = math.exp(-(du * du + dv * dv) * 0.5 / (sigma_spatial_px * sigma_spatial_px))
-    cutoff = RANGE_CUTOFF_SIGMAS * sigma_depth_m
-    lut = np.empty(RANGE_LUT_SIZE + 1)
-    for entry in range(RANGE_LUT_SIZE + 1):
-        diff = cutoff * entry / RANGE_LUT_SIZE
-        lut[entry] = math.exp(-diff * diff * 0.5 / (sigma_depth_m * sigma_depth_m))
-    to_index = RANGE_LUT_SIZE / cutoff
-    for v in prange(h):
-        for u in range(w):
-            d0 = depth[v, u]
-            if not (d0 > 0.0):
-                out[v, u] = np.nan
-                continue
-            total = 0.0
-            norm = 0.0
-            for dv in range(-r, r + 1):
-                vv = v + dv
-                if vv < 0 or vv >= h:
-                    continue
-                for du in range(-r, r + 1):
-                    uu = u + du
-                    if uu < 0 or uu >= w:
-                        continue
-                    d = depth[vv, uu]
-                    if not (d > 0.0):
-                        continue
-                    x = abs(d - d0) * to_index
-                    if x >= RANGE_LUT_SIZE:
-                        continue
-                    cell = int(x)
-                    frac = x - cell
-                    wgt = spatial[dv + r, du + r] * (lut[cell] * (1.0 - frac) + lut[cell + 1] * frac)
-                    total += wgt * d
-                    norm += wgt
-            out[v, u] = total / norm
+    zero_filled = np.where(depth > 0.0, depth, 0.0).astype(np.float32)
+    out = cv2.bilateralFilter(zero_filled, int(kernel_size), float(sigma_depth_m), float(sigma_spatial_px))
+    out[~(depth > 0.0)] = np.nan
     return out
 
 
@@ -247,14 +206,25 @@ def _cell(tsdf, x, y, z, voxel):
 
 @njit(**NJIT_OPTIONS)
 def _trilinear(tsdf, x, y, z, voxel):
-    """TSDF at a point of the volume frame from the 8 surrounding voxel centres; NaN if any unseen."""
-    ok, i, j, k, fx_, fy_, fz_ = _cell(tsdf, x, y, z, voxel)
-    if not ok:
+    """TSDF at a point of the volume frame from the 8 surrounding voxel centres; NaN if any unseen.
+
+    Reads each corner once (the raycast's inner loop spends its time here)."""
+    nx, ny, nz = tsdf.shape
+    gx, gy, gz = x / voxel - 0.5, y / voxel - 0.5, z / voxel - 0.5
+    i, j, k = int(math.floor(gx)), int(math.floor(gy)), int(math.floor(gz))
+    if i < 0 or j < 0 or k < 0 or i + 1 >= nx or j + 1 >= ny or k + 1 >= nz:
         return np.nan
-    c00 = tsdf[i, j, k] * (1 - fx_) + tsdf[i + 1, j, k] * fx_
-    c01 = tsdf[i, j, k + 1] * (1 - fx_) + tsdf[i + 1, j, k + 1] * fx_
-    c10 = tsdf[i, j + 1, k] * (1 - fx_) + tsdf[i + 1, j + 1, k] * fx_
-    c11 = tsdf[i, j + 1, k + 1] * (1 - fx_) + tsdf[i + 1, j + 1, k + 1] * fx_
+    v000, v001 = tsdf[i, j, k], tsdf[i, j, k + 1]
+    v010, v011 = tsdf[i, j + 1, k], tsdf[i, j + 1, k + 1]
+    v100, v101 = tsdf[i + 1, j, k], tsdf[i + 1, j, k + 1]
+    v110, v111 = tsdf[i + 1, j + 1, k], tsdf[i + 1, j + 1, k + 1]
+    if min(min(min(v000, v001), min(v010, v011)), min(min(v100, v101), min(v110, v111))) == UNSEEN:
+        return np.nan  # UNSEEN is the smallest int16: one comparison for all eight
+    fx_, fy_, fz_ = gx - i, gy - j, gz - k
+    c00 = v000 * (1 - fx_) + v100 * fx_
+    c01 = v001 * (1 - fx_) + v101 * fx_
+    c10 = v010 * (1 - fx_) + v110 * fx_
+    c11 = v011 * (1 - fx_) + v111 * fx_
     c0 = c00 * (1 - fy_) + c10 * fy_
     c1 = c01 * (1 - fy_) + c11 * fy_
     return (c0 * (1 - fz_) + c1 * fz_) / TSDF_SCALE
@@ -300,7 +270,11 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
     step_min = trunc * step_factor
     ox, oy, oz = T_V_C[0, 3], T_V_C[1, 3], T_V_C[2, 3]
     origin = np.array([ox, oy, oz])
-    for v in prange(h):
+    # rows in interleaved order: a static split of prange then gives every thread rows from the
+    # whole image (rays hitting the near floor are cheap, those reaching the back panel are not)
+    order = np.argsort(np.arange(h) % 8, kind="mergesort")
+    for n in prange(h):
+        v = order[n]
         direction = np.empty(3)
         for u in range(w):
             for a in range(3):
