@@ -244,7 +244,8 @@ def load_yaml(path: Path | str) -> Any:
     except OSError as err:
         raise InputError(f"{path}: cannot read ({err.strerror or err})") from err
     try:
-        return yaml.safe_load(text)
+        # libyaml's loader when present: a recording's YAML parses 10x faster (sweeps read thousands)
+        return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""

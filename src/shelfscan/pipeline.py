@@ -67,8 +67,10 @@ def _stats_ms(seconds: list[float]) -> dict:
             "total": float(ms.sum())}
 
 
-def write_outputs(result: ReplayResult, out_dir: Path | str, options: ReplayOptions) -> dict[str, dict]:
-    """Per compartment: trajectory.tum, projection.npy/.png, cloud.ply, summary.json. Returns the summaries."""
+def write_outputs(result: ReplayResult, out_dir: Path | str, options: ReplayOptions, *,
+                  annotated_png: bool = True) -> dict[str, dict]:
+    """Per compartment: trajectory.tum, projection.npy/.png, cloud.ply, summary.json. Returns the summaries.
+    annotated_png=False writes the bare projection picture (sweeps)."""
     out_dir = Path(out_dir)
     summaries = {}
     agg = result.aggregator
@@ -82,7 +84,8 @@ def write_outputs(result: ReplayResult, out_dir: Path | str, options: ReplayOpti
         projection_s = time.perf_counter() - start
         np.save(folder / "projection.npy", D)
         outputs.save_projection_png(folder / "projection.png", D, state.compartment,
-                                    title=f"{result.recording.name} · {frame_id} · {agg.approach}")
+                                    title=f"{result.recording.name} · {frame_id} · {agg.approach}",
+                                    annotated=annotated_png)
         points, normals, scalars = state.model.cloud()
         outputs.write_ply(folder / "cloud.ply", points, normals=normals, scalars=scalars)
         summary = {

@@ -17,10 +17,25 @@ def front_view(D: np.ndarray) -> np.ndarray:
     return D.T[::-1, ::-1]
 
 
-def save_projection_png(path: Path | str, D: np.ndarray, compartment: Compartment, *, title: str = "") -> None:
+PLAIN_PNG_PIXELS_PER_CELL = 2  # a plain picture shows each projection cell as 2x2 pixels
+
+
+def save_projection_png(path: Path | str, D: np.ndarray, compartment: Compartment, *, title: str = "",
+                        annotated: bool = True) -> None:
+    """The projection as the robot sees it, nearer = brighter (viridis_r over the compartment depth).
+
+    annotated: axes, title and colour bar (a matplotlib figure, ~0.3 s); otherwise the bare image,
+    written in milliseconds, for sweeps that keep thousands of them."""
     import matplotlib
 
     matplotlib.use("Agg")
+    if not annotated:
+        import matplotlib.image
+
+        scale = PLAIN_PNG_PIXELS_PER_CELL
+        view = np.repeat(np.repeat(front_view(D), scale, axis=0), scale, axis=1)
+        matplotlib.image.imsave(path, view, cmap="viridis_r", vmin=0.0, vmax=compartment.depth_m)
+        return
     import matplotlib.pyplot as plt
 
     x_end, y_end, z_end = compartment.half_extents_m

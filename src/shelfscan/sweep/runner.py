@@ -84,7 +84,7 @@ def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
         bag = dataset / meta["bag"]
         result = replay(bag, load_compartments(dataset / f"{spec.recording}.yaml"), spec.approach, params, options)
         run_dir = artefacts / spec.key
-        summary = next(iter(write_outputs(result, run_dir, options).values()))
+        summary = next(iter(write_outputs(result, run_dir, options, annotated_png=False).values()))
         reference = _reference(dataset, meta, params.voxel_size_m, artefacts / "reference")
         metrics = next(iter(evaluate_run(run_dir, dataset / f"{spec.recording}.yaml", reference).values()))
         row.update({k: metrics.get(k) for k in ("ate_thesis_m", "ate_true_m", "mismatch_reference",
