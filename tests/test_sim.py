@@ -73,6 +73,17 @@ def test_recordings_are_deterministic_for_a_seed(tmp_path):
     assert digests[0] == digests[1] != digests[2]
 
 
+@pytest.mark.parametrize("fmt", ["ros1", "ros2"])
+def test_simulating_again_replaces_the_recording(tmp_path, fmt):
+    first = simulate_recording(tmp_path, SMOKE, "realistic", "left", "1-box", fmt=fmt, seed=1)
+    again = simulate_recording(tmp_path, SMOKE, "realistic", "left", "1-box", fmt=fmt, seed=2)
+    assert first == again
+    meta = yaml.safe_load(again.read_text())
+    with AnyReader([tmp_path / meta["bag"]], default_typestore=typestore_for(ros1=fmt == "ros1")) as reader:
+        assert sum(c.msgcount for c in reader.connections if c.topic == "/image_rect") == meta["images"]
+    assert meta["seed"] == 2 and not list(tmp_path.glob("*.partial"))
+
+
 def test_scan_runs_from_pillar_centre_to_pillar_centre(smoke_dir):
     meta = yaml.safe_load((smoke_dir / "ideal_left_2-boxes.yaml").read_text())
     _, poses = tum.read_tum(smoke_dir / meta["ground_truth"])

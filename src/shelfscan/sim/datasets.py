@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
+import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -84,9 +86,13 @@ def simulate_recording(out_dir: Path, spec: DatasetSpec, mode: str, direction: s
     stamps_ns = np.round((capture_s + jitter_s) * 1e9).astype(np.int64)
     lo, hi, _ = scene.as_arrays()
     path = bag_path(out_dir / name, fmt)
+    # written beside, then moved over any earlier recording: re-simulating replaces, and an
+    # interrupted run leaves no half bag under the real name
+    partial = path.with_name(path.name + ".partial")
+    _remove(partial)
     truth = []
     tf_ns = lambda t: int(round(t * 1e9))  # noqa: E731
-    with RecordingWriter(path, fmt, topics) as writer:
+    with RecordingWriter(partial, fmt, topics) as writer:
         t_begin = run.t0_s - rp.lead_in_s
         t_stop = capture_s[-1] + rp.lead_out_s
         writer.write_tf(tf_ns(t_begin), [
@@ -121,6 +127,8 @@ def simulate_recording(out_dir: Path, spec: DatasetSpec, mode: str, direction: s
             truth.append(_write_image(writer, run, scene, spec.sensor, camera, noise, rng, lo, hi, rp,
                                       capture_s[image_index], int(stamps_ns[image_index])))
             image_index += 1
+    _remove(path)
+    os.replace(partial, path)
     true_poses = np.array(truth)
     tum.write_tum(out_dir / f"{name}.gt.tum", stamps_ns, true_poses)
     start_est = run.T_comp_optical_tf(stamps_ns[0] / 1e9)
@@ -150,6 +158,14 @@ def simulate_recording(out_dir: Path, spec: DatasetSpec, mode: str, direction: s
     yaml_path = out_dir / f"{name}.yaml"
     yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False))
     return yaml_path
+
+
+def _remove(path: Path) -> None:
+    """A ROS 1 bag is a file, a ROS 2 bag a folder."""
+    if path.is_dir():
+        shutil.rmtree(path)
+    elif path.exists():
+        path.unlink()
 
 
 def _write_image(writer, run, scene, sensor, camera, noise, rng, lo, hi, rp, t_capture, stamp_ns):

@@ -42,6 +42,10 @@ GRIDS: dict[str, dict] = {
               "recordings": ["realistic_left_empty", "realistic_left_2-boxes", "realistic_right_4-stacks"],
               "approaches": {"assisted": {"voxel_size_m": [0.004]}, "kinfu": {"voxel_size_m": [0.004]},
                              "fused": {"voxel_size_m": [0.004]}}},
+    # the Fused approach's acceptance runs (issue #6): every recording, beside both Assisted update rules
+    "fused": {"downsample": [1], "recordings": "all", "approaches": {
+        "assisted": {"voxel_size_m": [0.004], "update": ["binary", "hits"]},
+        "fused": {"voxel_size_m": [0.004]}}},
     # small enough for tests on the smoke data set
     "smoke": {"downsample": [1, 2], "recordings": "all", "approaches": {
         "assisted": {"voxel_size_m": [0.01]},
