@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench bench-calibration bench-peers bench-sweep venv ros clean
+.PHONY: demo test bench bench-calibration bench-kinfu bench-peers bench-sweep venv ros clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON_SYS) -m venv --system-site-packages $(VENV)
@@ -34,6 +34,10 @@ bench-peers: $(STAMP)
 	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && apt-get install -y -qq libusb-1.0-0 >/dev/null; } || true
 	$(PY) -m pip install -q -e '.[test,peers]'
 	$(PY) bench/peers.py
+
+# where a KinectFusion frame's time goes, kernel by kernel
+bench-kinfu: $(STAMP)
+	$(PY) bench/kinfu_breakdown.py
 
 # a sample of the thesis grid on 1 and 2 Dask workers, extrapolated to the full grid
 bench-sweep: $(STAMP)

@@ -50,3 +50,50 @@ def test_fused_needs_tf_for_every_frame(smoke_dir, tmp_path):
     assert summary["frames"]["integrated"] == 49
     D = np.load(tmp_path / "shelf_1_c2" / "projection.npy")
     assert D.shape == (141, 37)
+
+
+def test_anchor_is_the_least_squares_fit_of_tracked_to_tf_poses():
+    from scipy.spatial.transform import Rotation
+
+    from shelfscan import geometry
+    from shelfscan.recon.fused import FusedTracker
+    from shelfscan.recon.kinfu import TsdfVolume
+
+    rng = np.random.default_rng(3)
+    params = FusedParams(voxel_size_m=0.02)
+    tracker = FusedTracker(TsdfVolume(np.eye(4), (8, 8, 8), params), params)
+    assert np.array_equal(tracker.T_C_W(), np.eye(4))
+    T_C_W_true = geometry.transform(Rotation.from_rotvec([0.002, -0.001, 0.003]).as_matrix(), [0.004, -0.003, 0.001])
+    hints, tracked = [], []
+    for n in range(60):  # a scan along x, tf off by a few mm of zero-mean noise per frame
+        T_W = geometry.transform(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), [-0.7 + 0.02 * n, 0.45, 0.15])
+        noise = geometry.transform(Rotation.from_rotvec(rng.normal(0, 0.0005, 3)).as_matrix(), rng.normal(0, 0.0025, 3))
+        hints.append(noise @ T_C_W_true @ T_W)
+        tracked.append(T_W)
+        tracker._add_anchor_pair(hints[-1], T_W)
+    T = tracker.T_C_W()
+    # the same estimator written out: scipy's rotation mean, then the mean translation residual
+    R = Rotation.from_matrix(np.array([h[:3, :3] @ t[:3, :3].T for h, t in zip(hints, tracked)])).mean().as_matrix()
+    t = np.mean([h[:3, 3] - R @ w[:3, 3] for h, w in zip(hints, tracked)], axis=0)
+    np.testing.assert_allclose(T[:3, :3], R, atol=1e-12)
+    np.testing.assert_allclose(T[:3, 3], t, atol=1e-12)
+    # and it recovers the true offset to about the noise / sqrt(frames)
+    assert np.linalg.norm(T[:3, 3] - T_C_W_true[:3, 3]) < 3 * 0.0025 * np.sqrt(3 / 60)
+    off = FusedTracker(TsdfVolume(np.eye(4), (8, 8, 8), FusedParams(voxel_size_m=0.02, reanchor=False)),
+                       FusedParams(voxel_size_m=0.02, reanchor=False))
+    off._add_anchor_pair(hints[0], tracked[0])
+    off._add_anchor_pair(hints[1], tracked[1])
+    assert np.array_equal(off.T_C_W(), np.eye(4))
+
+
+def test_reanchoring_moves_trajectory_projection_and_cloud_together(tmp_path):
+    """Written outputs all use the anchor: trajectory, projection and cloud agree with each other."""
+    _, state = _travel_ratio(tmp_path, "fused", FusedParams(voxel_size_m=0.01), arrangement="2-boxes")
+    model = state.model
+    T = model.T_C_W()
+    assert not np.allclose(T, np.eye(4))  # realistic tf: the anchor moved
+    _, poses = state.trajectory()
+    np.testing.assert_allclose(poses[-1], T @ model.tracker.T_W_C, atol=1e-12)
+    points, _, _ = model.cloud()
+    raw, _ = model.tracker.volume.surface_points()
+    np.testing.assert_allclose(points, raw @ T[:3, :3].T + T[:3, 3], atol=1e-9)

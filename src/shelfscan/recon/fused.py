@@ -35,12 +35,18 @@ class FusedTracker(KinfuTracker):
         super().__init__(volume, params)
         self._hint_prev: np.ndarray | None = None
         self._stamp_prev: int | None = None
-        self._anchor_pairs: list[tuple[np.ndarray, np.ndarray]] = []  # (tf pose, tracked pose) per frame
+        self._reset_anchor()
+
+    def _reset_anchor(self) -> None:
+        self._anchor_quat_outer = np.zeros((4, 4))
+        self._anchor_hint_sum = np.zeros(3)
+        self._anchor_tracked_sum = np.zeros(3)
+        self._anchor_count = 0
 
     def reset(self) -> None:
         super().reset()
         self._hint_prev = self._stamp_prev = None
-        self._anchor_pairs = []
+        self._reset_anchor()
 
     def T_C_W(self) -> np.ndarray:
         """The tracker's world frame W in the compartment frame C, from every integrated frame's tf.
@@ -48,16 +54,23 @@ class FusedTracker(KinfuTracker):
         W is where the first frame's tf pose put it, so it carries that one localisation error. The
         localisation's later corrections are independent of it, and the tracked poses keep the
         relative motion right, so the best anchor is the one that fits all frames: the mean of
-        R_tf R_W^T (rotations are small), then the least-squares translation given it. Identity
-        with re-anchoring off or before the second frame."""
-        if not self.params.reanchor or len(self._anchor_pairs) < 2:
+        R_tf R_W^T (the chordal mean: the principal eigenvector of the summed quaternion outer
+        products), then the least-squares translation given it. Kept as running sums, so a node
+        running for hours holds 4x4 + 2x3 numbers. Identity with re-anchoring off or before the
+        second frame."""
+        if not self.params.reanchor or self._anchor_count < 2:
             return np.eye(4)
-        hints = np.array([h for h, _ in self._anchor_pairs])
-        tracked = np.array([t for _, t in self._anchor_pairs])
-        rotation = Rotation.from_matrix(hints[:, :3, :3] @ tracked[:, :3, :3].transpose(0, 2, 1)).mean()
-        R = rotation.as_matrix()
-        t = (hints[:, :3, 3] - tracked[:, :3, 3] @ R.T).mean(axis=0)
+        _, vectors = np.linalg.eigh(self._anchor_quat_outer)
+        R = Rotation.from_quat(vectors[:, -1]).as_matrix()
+        t = (self._anchor_hint_sum - R @ self._anchor_tracked_sum) / self._anchor_count
         return geometry.transform(R, t)
+
+    def _add_anchor_pair(self, T_hint: np.ndarray, T_tracked: np.ndarray) -> None:
+        q = Rotation.from_matrix(T_hint[:3, :3] @ T_tracked[:3, :3].T).as_quat()
+        self._anchor_quat_outer += np.outer(q, q)  # sign-free: q and -q give the same outer product
+        self._anchor_hint_sum += T_hint[:3, 3]
+        self._anchor_tracked_sum += T_tracked[:3, 3]
+        self._anchor_count += 1
 
     def prior_information(self, distance_m: float, dt_s: float) -> np.ndarray:
         p = self.params
@@ -122,7 +135,7 @@ class FusedTracker(KinfuTracker):
             T, diag = self.process(depth, camera, None, tracker=lambda levels: self._track_fused(levels, T_prior,
                                                                                                  info))
         self._hint_prev, self._stamp_prev = T_W_C_hint, stamp_ns
-        self._anchor_pairs.append((np.asarray(T_W_C_hint, float), T))
+        self._add_anchor_pair(np.asarray(T_W_C_hint, float), T)
         return T, diag
 
 

@@ -1,0 +1,94 @@
+"""Where a KinectFusion frame's time goes: every kernel timed per frame on one simulated scan.
+
+    python bench/kinfu_breakdown.py [--recording realistic_left_4-boxes] [--voxel-size 0.004] [--set NAME=VALUE ...]
+
+Wraps each numba/OpenCV kernel the tracker calls with a timer (the kernels themselves are
+unchanged), runs the scan from its first true pose, and prints the median total per frame, each
+kernel's mean ms per frame (compilation excluded: the scan runs twice, the first to warm up), the
+ICP iterations per level and the true ATE. Same recording and parameters as `make bench-peers`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+sys.path.insert(0, str(Path(__file__).parent))
+from peers import ICP_ITERATIONS, load_sequence  # noqa: E402
+
+KERNELS = ("bilateral_filter", "pyramid_down", "vertex_normal_maps", "icp_reduce", "raycast", "mark_blocks",
+           "integrate_blocks")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--recording", default="realistic_left_4-boxes")
+    parser.add_argument("--voxel-size", type=float, default=0.004)
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
+    parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "shelfscan-peers")
+    args = parser.parse_args()
+
+    from shelfscan.config import KinfuParams, make_params
+    from shelfscan.evaluation.metrics import ate_true
+    from shelfscan.io import tum
+    from shelfscan.recon.kernels import kinfu as kernels
+    from shelfscan.recon.kinfu import KinfuModel
+
+    recording = args.work / args.recording
+    if not recording.with_suffix(".yaml").exists():
+        from shelfscan.sim.datasets import simulate_dataset
+
+        simulate_dataset(args.work, "thesis", only=[args.recording])
+    values = {"voxel_size_m": args.voxel_size, "icp_iterations": ICP_ITERATIONS}
+    for item in args.set:
+        name, _, text = item.partition("=")
+        values[name] = yaml.safe_load(text)
+    params = make_params(KinfuParams, values, "--set")
+    compartment, frames, first = load_sequence(recording, None)
+
+    spent = defaultdict(float)
+    for name in KERNELS:
+        kernel = getattr(kernels, name)
+
+        def timed(*a, _kernel=kernel, _name=name, **kw):
+            start = time.perf_counter()
+            result = _kernel(*a, **kw)
+            spent[_name] += time.perf_counter() - start
+            return result
+        setattr(kernels, name, timed)
+
+    for run in ("warm-up", "measured"):
+        spent.clear()
+        model = KinfuModel(compartment, params)
+        totals, poses, diagnostics = [], [], []
+        for n, frame in enumerate(frames):
+            start = time.perf_counter()
+            pose, diag = model.integrate(frame, first if n == 0 else None)
+            totals.append(time.perf_counter() - start)
+            poses.append(pose)
+            diagnostics.append(diag)
+    gt_stamps, gt_poses = tum.read_tum(recording.with_suffix(".gt.tum"))
+    stamps = np.array([f.stamp_ns for f in frames])
+    n = len(frames)
+    print(f"{args.recording}, {args.voxel_size * 1e3:g} mm, {n} frames; parameters {values}")
+    print(f"median total {1e3 * statistics.median(totals):.1f} ms per frame "
+          f"(sum of kernels {1e3 * sum(spent.values()) / n:.1f} ms, the rest is Python)")
+    for name in KERNELS:
+        print(f"  {name:20s} {1e3 * spent[name] / n:6.2f} ms per frame")
+    tracked = [d["iterations"] for d in diagnostics[1:] if "iterations" in d]
+    per_level = np.mean(tracked, axis=0)[::-1]  # stored coarse first
+    print("ICP iterations per frame, fine -> coarse:", " / ".join(f"{x:.2f}" for x in per_level))
+    print(f"true ATE {1e3 * ate_true(stamps, np.array(poses), gt_stamps, gt_poses):.2f} mm")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
