@@ -70,7 +70,7 @@ def test_anchor_is_the_least_squares_fit_of_tracked_to_tf_poses():
         noise = geometry.transform(Rotation.from_rotvec(rng.normal(0, 0.0005, 3)).as_matrix(), rng.normal(0, 0.0025, 3))
         hints.append(noise @ T_C_W_true @ T_W)
         tracked.append(T_W)
-        tracker._add_anchor_pair(hints[-1], T_W)
+        tracker._add_anchor_pair(int(n * 33e6), hints[-1], T_W)
     T = tracker.T_C_W()
     # the same estimator written out: scipy's rotation mean, then the mean translation residual
     R = Rotation.from_matrix(np.array([h[:3, :3] @ t[:3, :3].T for h, t in zip(hints, tracked)])).mean().as_matrix()
@@ -79,10 +79,19 @@ def test_anchor_is_the_least_squares_fit_of_tracked_to_tf_poses():
     np.testing.assert_allclose(T[:3, 3], t, atol=1e-12)
     # and it recovers the true offset to about the noise / sqrt(frames)
     assert np.linalg.norm(T[:3, 3] - T_C_W_true[:3, 3]) < 3 * 0.0025 * np.sqrt(3 / 60)
+    # a tf drifting up at 2 cm/s (4 cm over the 2 s): z keeps the first frame's offset, x and y still average
+    drifting = FusedTracker(TsdfVolume(np.eye(4), (8, 8, 8), params), params)
+    for n, (h, w) in enumerate(zip(hints, tracked)):
+        up = geometry.transform(None, [0.0, 0.0, 0.02 * n * 0.033])
+        drifting._add_anchor_pair(int(n * 33e6), up @ h, w)
+    D = drifting.T_C_W()
+    np.testing.assert_allclose(D[:2, 3], T[:2, 3], atol=1e-3)  # the drift's lever arm through R only
+    assert abs(D[2, 3] - T_C_W_true[2, 3]) < 3 * 2 * 0.0025 / np.sqrt(60)  # the trend line's intercept
+    assert abs(T[2, 3] - T_C_W_true[2, 3]) < 3 * 0.0025 / np.sqrt(60)  # (the undrifted anchor, for scale)
     off = FusedTracker(TsdfVolume(np.eye(4), (8, 8, 8), FusedParams(voxel_size_m=0.02, reanchor=False)),
                        FusedParams(voxel_size_m=0.02, reanchor=False))
-    off._add_anchor_pair(hints[0], tracked[0])
-    off._add_anchor_pair(hints[1], tracked[1])
+    off._add_anchor_pair(0, hints[0], tracked[0])
+    off._add_anchor_pair(33_000_000, hints[1], tracked[1])
     assert np.array_equal(off.T_C_W(), np.eye(4))
 
 

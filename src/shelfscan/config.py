@@ -148,6 +148,9 @@ class FusedParams(KinfuParams):
     use_prior: bool = True  # ablation switches
     degeneracy_handling: bool = True
     reanchor: bool = True  # place the model by every frame's tf (their mean offset), not the first's alone
+    # ... except along an axis where tf's offset from the tracked poses trends by more than this
+    # over the scan: there tf is drifting and the first frame's offset is kept
+    reanchor_max_trend_m: float = 0.01
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -12,6 +12,7 @@ from shelfscan.sim.datasets import DATASETS, recording_name, simulate_dataset
 # The smoke sensor (160x120) sees the back panel at ~7 mm per pixel: 1 cm voxels keep every voxel row hit.
 DEMO_VOXEL_SIZE_M = 0.01
 DEMO_GRID = f"""downsample: [1]
+tf_drift_z_m_per_s: [0.0, 0.02]  # Fig. 4.7: undisturbed tf, and tf drifting up at 2 cm/s
 approaches:
   assisted: {{voxel_size_m: [{DEMO_VOXEL_SIZE_M}], update: [hits]}}
   kinfu: {{voxel_size_m: [{DEMO_VOXEL_SIZE_M}], icp_iterations: [[10, 6, 4]]}}

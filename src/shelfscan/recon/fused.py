@@ -38,10 +38,14 @@ class FusedTracker(KinfuTracker):
         self._reset_anchor()
 
     def _reset_anchor(self) -> None:
+        # running sums over frames of: quaternion outer products, tf and tracked positions, and
+        # those times t (s since the first frame); the first stamp
         self._anchor_quat_outer = np.zeros((4, 4))
-        self._anchor_hint_sum = np.zeros(3)
-        self._anchor_tracked_sum = np.zeros(3)
+        self._anchor_sums = {key: np.zeros(3) for key in ("hint", "tracked", "t_hint", "t_tracked")}
+        self._anchor_t = np.zeros(2)  # sum of t, of t^2
         self._anchor_count = 0
+        self._anchor_first_ns: int | None = None
+        self._anchor_last_s = 0.0
 
     def reset(self) -> None:
         super().reset()
@@ -53,24 +57,44 @@ class FusedTracker(KinfuTracker):
 
         W is where the first frame's tf pose put it, so it carries that one localisation error. The
         localisation's later corrections are independent of it, and the tracked poses keep the
-        relative motion right, so the best anchor is the one that fits all frames: the mean of
+        relative motion right, so the anchor is the one that fits all frames: the mean of
         R_tf R_W^T (the chordal mean: the principal eigenvector of the summed quaternion outer
-        products), then the least-squares translation given it. Kept as running sums, so a node
-        running for hours holds 4x4 + 2x3 numbers. Identity with re-anchoring off or before the
-        second frame."""
-        if not self.params.reanchor or self._anchor_count < 2:
+        products), then, per axis, the mean of the residuals r = t_tf - R t_W. Unless tf drifts:
+        where r trends by more than `reanchor_max_trend_m` over the scan (a localisation that fixes
+        itself every second or so does not; one that has lost itself does, Fig. 4.7), that axis
+        keeps the trend line's value at the first frame, as KinectFusion keeps its first pose.
+        Kept as running sums: a node running for hours holds a few dozen numbers. Identity with
+        re-anchoring off or before the second frame."""
+        n = self._anchor_count
+        if not self.params.reanchor or n < 2:
             return np.eye(4)
         _, vectors = np.linalg.eigh(self._anchor_quat_outer)
         R = Rotation.from_quat(vectors[:, -1]).as_matrix()
-        t = (self._anchor_hint_sum - R @ self._anchor_tracked_sum) / self._anchor_count
+        sums = self._anchor_sums
+        sum_r = sums["hint"] - R @ sums["tracked"]
+        sum_tr = sums["t_hint"] - R @ sums["t_tracked"]
+        sum_t, sum_tt = self._anchor_t
+        spread = n * sum_tt - sum_t ** 2
+        slope = (n * sum_tr - sum_t * sum_r) / spread if spread > 0 else np.zeros(3)
+        mean_r, mean_t = sum_r / n, sum_t / n
+        drifting = np.abs(slope * self._anchor_last_s) > self.params.reanchor_max_trend_m
+        t = np.where(drifting, mean_r - slope * mean_t, mean_r)
         return geometry.transform(R, t)
 
-    def _add_anchor_pair(self, T_hint: np.ndarray, T_tracked: np.ndarray) -> None:
+    def _add_anchor_pair(self, stamp_ns: int, T_hint: np.ndarray, T_tracked: np.ndarray) -> None:
+        if self._anchor_first_ns is None:
+            self._anchor_first_ns = stamp_ns
+        t = (stamp_ns - self._anchor_first_ns) * 1e-9
         q = Rotation.from_matrix(T_hint[:3, :3] @ T_tracked[:3, :3].T).as_quat()
         self._anchor_quat_outer += np.outer(q, q)  # sign-free: q and -q give the same outer product
-        self._anchor_hint_sum += T_hint[:3, 3]
-        self._anchor_tracked_sum += T_tracked[:3, 3]
+        sums = self._anchor_sums
+        sums["hint"] += T_hint[:3, 3]
+        sums["tracked"] += T_tracked[:3, 3]
+        sums["t_hint"] += t * T_hint[:3, 3]
+        sums["t_tracked"] += t * T_tracked[:3, 3]
+        self._anchor_t += (t, t * t)
         self._anchor_count += 1
+        self._anchor_last_s = t
 
     def prior_information(self, distance_m: float, dt_s: float) -> np.ndarray:
         p = self.params
@@ -135,7 +159,7 @@ class FusedTracker(KinfuTracker):
             T, diag = self.process(depth, camera, None, tracker=lambda levels: self._track_fused(levels, T_prior,
                                                                                                  info))
         self._hint_prev, self._stamp_prev = T_W_C_hint, stamp_ns
-        self._add_anchor_pair(np.asarray(T_W_C_hint, float), T)
+        self._add_anchor_pair(stamp_ns, np.asarray(T_W_C_hint, float), T)
         return T, diag
 
 

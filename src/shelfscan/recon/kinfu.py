@@ -268,8 +268,7 @@ class KinfuModel:
         n_x, n_z = g.projection_shape
         fall_through = np.float32(v * (g.j_max - g.j_min + 1))
         if self.params.projection is ProjectionMethod.POINTS:
-            points, _ = self.cloud()[:2]
-            return project_points(points, g)
+            return project_points(self.cloud()[0], g)
         vol = self.tracker.volume
         y_front = (g.j_max + 1) * v
         y_back = g.j_min * v

@@ -2,7 +2,8 @@
 
 Tables 4.1-4.9 with the thesis's rows and columns, ours next to its published numbers, plus a
 column for every further approach in the store; Fig. 4.1, 4.2/4.3, 4.4 and 4.6 redrawn from our
-runs, Fig. 4.7 from runs with an artificial tf drift; an automatic summary of where we agree or disagree with the thesis's conclusions.
+runs, Fig. 4.7 from runs with an artificial tf drift; an automatic summary of where we agree or
+disagree with the thesis's conclusions.
 """
 
 from __future__ import annotations
