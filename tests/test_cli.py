@@ -64,6 +64,19 @@ def test_true_ate_equals_evo_ape(smoke_dir, tmp_path):
     assert abs(ours - evo_rmse) < 1e-6
 
 
+def test_reconstruct_tf_drift_option_raises_the_assisted_trajectory(smoke_dir, tmp_path):
+    name = "realistic_left_2-boxes"
+    for label, extra in (("plain", ()), ("drift", ("--tf-drift-z", "0.03"))):
+        run_cli("reconstruct", smoke_dir / f"{name}.bag", "--compartments", smoke_dir / f"{name}.yaml",
+                "--out", tmp_path / label, "--voxel-size", "0.01", *extra, check_rc=0)
+    stamps, plain = tum.read_tum(tmp_path / "plain" / "shelf_1_c2" / "trajectory.tum")
+    _, drifted = tum.read_tum(tmp_path / "drift" / "shelf_1_c2" / "trajectory.tum")
+    rise = drifted[:, 2, 3] - plain[:, 2, 3]
+    np.testing.assert_allclose(rise, 0.03 * (stamps - stamps[0]) * 1e-9, atol=1e-6)  # TUM text precision
+    summary = json.loads((tmp_path / "drift" / "shelf_1_c2" / "summary.json").read_text())
+    assert summary["replay"]["tf_drift_z_m_per_s"] == 0.03
+
+
 # --- bad input --------------------------------------------------------------------------------
 
 def _reconstruct(bag, compartments, out, *extra):

@@ -7,8 +7,9 @@ so rotations and translations are comparable. Every iteration the depth's inform
 eigen-decomposed; along eigen-directions where it is weaker than the prior's (the motion along an
 empty shelf), the step takes the prior's value instead (solution remapping, Zhang, Kaess & Singh,
 ICRA 2016). Residuals are Huber-weighted against flying pixels and missing returns. The model's
-world frame is re-anchored in the compartment from every frame's tf pose (their mean offset), so
-the first frame's localisation error is averaged out rather than inherited.
+world frame is re-anchored in the compartment from every frame's tf pose (their mean offset, but
+the first frame's along an axis where tf drifts), so the first frame's localisation error is
+averaged out rather than inherited.
 """
 
 from __future__ import annotations

@@ -37,7 +37,7 @@ GRIDS: dict[str, dict] = {
                   "raycast_step_factor": [0.25]},
     }},
     # Fig. 4.7: the same recordings with a constant upward drift injected into tf (0 to ~19 cm over a
-    # 4.8 s scan at 0.3 m/s), one realistic recording per arrangement class, every approach at 4 mm
+    # 4.8 s scan at 0.3 m/s), on an empty, a sparse and a full realistic recording, every approach at 4 mm
     "drift": {"downsample": [1], "tf_drift_z_m_per_s": [0.0, 0.005, 0.01, 0.02, 0.04],
               "recordings": ["realistic_left_empty", "realistic_left_2-boxes", "realistic_right_4-stacks"],
               "approaches": {"assisted": {"voxel_size_m": [0.004]}, "kinfu": {"voxel_size_m": [0.004]},
