@@ -145,3 +145,11 @@ def test_cli_kinfu_with_parameters(smoke_dir, tmp_path):
     proc = run_cli("reconstruct", smoke_dir / f"{name}.bag", "--compartments", smoke_dir / f"{name}.yaml",
                    "--approach", "kinfu", "--set", "icp_iteration=5", "--out", tmp_path)
     assert proc.returncode == 2 and "icp_iteration: unknown field" in proc.stderr
+    # YAML reads 3e-4 as a string: still a number; a word is refused in one line naming the field
+    run_cli("reconstruct", smoke_dir / f"{name}.bag", "--compartments", smoke_dir / f"{name}.yaml",
+            "--approach", "kinfu", "--voxel-size", "0.01", "--set", "icp_convergence=3e-4", "--out", tmp_path, check_rc=0)
+    assert json.loads((tmp_path / "shelf_1_c2" / "summary.json").read_text())["parameters"]["icp_convergence"] == 3e-4
+    proc = run_cli("reconstruct", smoke_dir / f"{name}.bag", "--compartments", smoke_dir / f"{name}.yaml",
+                   "--approach", "kinfu", "--set", "max_weight=lots", "--out", tmp_path)
+    assert proc.returncode == 2 and "max_weight: expected a number, got 'lots'" in proc.stderr
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1

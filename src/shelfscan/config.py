@@ -182,15 +182,40 @@ def make_params(cls, values: Any, where: str):
         raise ConfigError(f"{where}.{unknown[0]}: unknown field (known: {', '.join(sorted(names))})")
     values = dict(values)
     for f in dataclasses.fields(cls):
-        value = values.get(f.name)
+        if f.name not in values:
+            continue
+        value = values[f.name]
         if isinstance(value, str) and "tuple" in str(f.type) and "," in value:
             values[f.name] = tuple(yaml.safe_load(v) for v in value.split(","))  # "10,5,4"
+        elif str(f.type) in ("float", "int", "bool"):
+            values[f.name] = _scalar(value, str(f.type), f"{where}.{f.name}")
     try:
         return cls(**values)
     except ConfigError:
         raise
     except (TypeError, ValueError) as err:
         raise ConfigError(f"{where}: {err}") from err
+
+
+def _scalar(value: Any, kind: str, where: str):
+    """A float/int/bool field's value; YAML 1.1 reads 3e-4 (no dot) as a string, so numbers in
+    strings are accepted."""
+    if kind == "bool":
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    if isinstance(value, str):
+        try:
+            value = float(value)
+        except ValueError:
+            raise ConfigError(f"{where}: expected a number, got {value!r}") from None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{where}: expected a number, got {value!r}")
+    if kind == "int":
+        if value != int(value):
+            raise ConfigError(f"{where}: expected a whole number, got {value!r}")
+        return int(value)
+    return float(value)
 
 
 def params_to_dict(params: Any) -> dict[str, Any]:
