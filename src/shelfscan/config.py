@@ -92,9 +92,10 @@ class KinfuParams:
     model_stride: int = 4
     projection: ProjectionMethod = ProjectionMethod.DIRECT
     # tracking failure: too few correspondences, a (near) singular system, an implausible jump
-    # a level's iterations stop early once an update moves less than this (m and rad): 0.1 mm and
-    # 0.006 deg are far below voxel and sensor noise (measured: same ATE as 1e-6, half the iterations)
-    icp_convergence: float = 1e-4
+    # a level's iterations stop early once an update moves less than this (m and rad): 0.3 mm and
+    # 0.017 deg are far below voxel and sensor noise, and the update is applied before stopping
+    # (measured, realistic 4-boxes: ATE 2.84 mm at 1e-6, 1e-4 and 3e-4; 14.2 -> 7.4 -> 6.0 iterations)
+    icp_convergence: float = 3e-4
     min_inlier_fraction: float = 0.05  # of the finest level's pixels with a normal
     min_eigenvalue_ratio: float = 1e-12
     max_jump_m: float = 0.10
