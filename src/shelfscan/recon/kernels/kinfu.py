@@ -21,6 +21,7 @@ from shelfscan._numba import NJIT_OPTIONS, NJIT_PARALLEL_OPTIONS
 TSDF_SCALE = 32767.0
 UNSEEN = -32768  # TSDF value of a voxel never updated: interpolation needs no weight look-up
 BLOCK = 8  # voxels per block edge: the unit of allocation-free empty-space bookkeeping
+GROUP = 4  # blocks per group edge: the raycast crosses an unseen group in one jump
 REFINE_STEPS = 4  # regula falsi steps after the march brackets a zero crossing
 
 
@@ -154,20 +155,21 @@ def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, max_weight, blo
     for b in prange(blocks.shape[0]):  # blocks are disjoint: no two threads touch one voxel
         updated = 0
         i0, j0, k0 = blocks[b, 0] * BLOCK, blocks[b, 1] * BLOCK, blocks[b, 2] * BLOCK
-        for i in range(i0, min(i0 + BLOCK, nx)):
-            x = (i + 0.5) * voxel
+        # i innermost: the volume is stored with x fastest
+        for k in range(k0, min(k0 + BLOCK, nz)):
+            z = (k + 0.5) * voxel
             for j in range(j0, min(j0 + BLOCK, ny)):
                 y = (j + 0.5) * voxel
-                bx = T_C_V[0, 0] * x + T_C_V[0, 1] * y + T_C_V[0, 3]
-                by = T_C_V[1, 0] * x + T_C_V[1, 1] * y + T_C_V[1, 3]
-                bz = T_C_V[2, 0] * x + T_C_V[2, 1] * y + T_C_V[2, 3]
-                for k in range(k0, min(k0 + BLOCK, nz)):
-                    z = (k + 0.5) * voxel
-                    pz = bz + T_C_V[2, 2] * z
+                bx = T_C_V[0, 2] * z + T_C_V[0, 1] * y + T_C_V[0, 3]
+                by = T_C_V[1, 2] * z + T_C_V[1, 1] * y + T_C_V[1, 3]
+                bz = T_C_V[2, 2] * z + T_C_V[2, 1] * y + T_C_V[2, 3]
+                for i in range(i0, min(i0 + BLOCK, nx)):
+                    x = (i + 0.5) * voxel
+                    pz = bz + T_C_V[2, 0] * x
                     if pz <= 0.0:
                         continue
-                    px = bx + T_C_V[0, 2] * z
-                    py = by + T_C_V[1, 2] * z
+                    px = bx + T_C_V[0, 0] * x
+                    py = by + T_C_V[1, 0] * x
                     u = int(math.floor(fx * px / pz + cx + 0.5))
                     v = int(math.floor(fy * py / pz + cy + 0.5))
                     if u < 0 or u >= w or v < 0 or v >= h:
@@ -270,6 +272,15 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
     step_min = trunc * step_factor
     ox, oy, oz = T_V_C[0, 3], T_V_C[1, 3], T_V_C[2, 3]
     origin = np.array([ox, oy, oz])
+    # groups of GROUP^3 blocks, marked when any of their blocks is: empty space is crossed a group at a time
+    gx, gy, gz = block_mask.shape
+    group_mask = np.zeros(((gx + GROUP - 1) // GROUP, (gy + GROUP - 1) // GROUP, (gz + GROUP - 1) // GROUP), np.uint8)
+    for a in range(gx):
+        for b in range(gy):
+            for c in range(gz):
+                if block_mask[a, b, c]:
+                    group_mask[a // GROUP, b // GROUP, c // GROUP] = 1
+    group_m = GROUP * block_m
     # rows in interleaved order: a static split of prange then gives every thread rows from the
     # whole image (rays hitting the near floor are cheap, those reaching the back panel are not)
     order = np.argsort(np.arange(h) % 8, kind="mergesort")
@@ -303,14 +314,17 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
                 if bi >= block_mask.shape[0] or bj >= block_mask.shape[1] or bk >= block_mask.shape[2]:
                     break
                 if block_mask[bi, bj, bk] == 0:
-                    # jump to where the ray leaves this block
+                    # jump to where the ray leaves this block, or its whole group if that is unseen
+                    cell_m, ci, cj, ck = block_m, bi, bj, bk
+                    if group_mask[bi // GROUP, bj // GROUP, bk // GROUP] == 0:
+                        cell_m, ci, cj, ck = group_m, bi // GROUP, bj // GROUP, bk // GROUP
                     t_exit = t_far
                     if direction[0] != 0.0:
-                        t_exit = min(t_exit, ((bi + (direction[0] > 0.0)) * block_m - ox) / direction[0])
+                        t_exit = min(t_exit, ((ci + (direction[0] > 0.0)) * cell_m - ox) / direction[0])
                     if direction[1] != 0.0:
-                        t_exit = min(t_exit, ((bj + (direction[1] > 0.0)) * block_m - oy) / direction[1])
+                        t_exit = min(t_exit, ((cj + (direction[1] > 0.0)) * cell_m - oy) / direction[1])
                     if direction[2] != 0.0:
-                        t_exit = min(t_exit, ((bk + (direction[2] > 0.0)) * block_m - oz) / direction[2])
+                        t_exit = min(t_exit, ((ck + (direction[2] > 0.0)) * cell_m - oz) / direction[2])
                     t = max(t_exit, t) + 1e-6
                     f_prev = np.nan
                     continue
