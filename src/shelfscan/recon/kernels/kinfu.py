@@ -34,9 +34,10 @@ def bilateral_filter(depth, kernel_size, sigma_depth_m, sigma_spatial_px):
     for any d0 > 0.25 m at the default sigma, so it takes no part; invalid pixels stay invalid.
     OpenCV's SIMD filter is ~12x faster here than a numba loop of the same definition.
     """
-    zero_filled = np.where(depth > 0.0, depth, 0.0).astype(np.float32)
+    invalid = ~(depth > 0.0)  # NaN and 0 alike
+    zero_filled = np.where(invalid, np.float32(0.0), depth.astype(np.float32, copy=False))
     out = cv2.bilateralFilter(zero_filled, int(kernel_size), float(sigma_depth_m), float(sigma_spatial_px))
-    out[~(depth > 0.0)] = np.nan
+    np.copyto(out, np.float32(np.nan), where=invalid)
     return out
 
 
