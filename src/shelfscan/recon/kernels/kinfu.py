@@ -274,13 +274,14 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
     ox, oy, oz = T_V_C[0, 3], T_V_C[1, 3], T_V_C[2, 3]
     origin = np.array([ox, oy, oz])
     # groups of GROUP^3 blocks, marked when any of their blocks is: empty space is crossed a group at a time
-    gx, gy, gz = block_mask.shape
-    group_mask = np.zeros(((gx + GROUP - 1) // GROUP, (gy + GROUP - 1) // GROUP, (gz + GROUP - 1) // GROUP), np.uint8)
-    for a in range(gx):
-        for b in range(gy):
-            for c in range(gz):
-                if block_mask[a, b, c]:
-                    group_mask[a // GROUP, b // GROUP, c // GROUP] = 1
+    nbx, nby, nbz = block_mask.shape
+    group_mask = np.zeros(((nbx + GROUP - 1) // GROUP, (nby + GROUP - 1) // GROUP, (nbz + GROUP - 1) // GROUP),
+                          np.uint8)
+    for block_i in range(nbx):  # names of their own: nothing here is shared with the prange body
+        for block_j in range(nby):
+            for block_k in range(nbz):
+                if block_mask[block_i, block_j, block_k]:
+                    group_mask[block_i // GROUP, block_j // GROUP, block_k // GROUP] = 1
     group_m = GROUP * block_m
     # rows in interleaved order: a static split of prange then gives every thread rows from the
     # whole image (rays hitting the near floor are cheap, those reaching the back panel are not)
