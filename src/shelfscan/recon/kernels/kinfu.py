@@ -1,10 +1,11 @@
-"""Numba kernels of the KinectFusion approach (Newcombe et al., ISMAR 2011), NaN-aware.
+"""Kernels of the KinectFusion approach (Newcombe et al., ISMAR 2011), NaN-aware: numba, and
+OpenCV's bilateral filter.
 
 Conventions: a volume voxel (i, j, k) has its centre at ((i + .5) v, (j + .5) v, (k + .5) v) in
 the volume frame V, and that same point is used by integration, interpolation and raycasting, so the
 surface is not shifted by half a voxel anywhere. TSDF values are stored as int16 (value / 32767 is
 the signed distance in units of the truncation distance; UNSEEN marks a voxel never updated),
-weights as uint8: 3 bytes a voxel.
+weights as uint8: 3 bytes a voxel; the kernels take any memory order (TsdfVolume keeps x fastest).
 Depth images are float32 metres, NaN = no return. Pixel (u, v) centres sit at integer coordinates.
 """
 
