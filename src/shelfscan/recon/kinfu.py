@@ -194,10 +194,14 @@ class KinfuTracker:
         """Tracking failure: too few correspondences at the finest level, or an implausible jump
         from T_from; returns the rotation of that step in degrees."""
         p = self.params
-        with_normal = int(np.count_nonzero(~np.isnan(levels[0][2][..., 0])))
-        if need_inliers and stats["inliers"][-1] < max(6, p.min_inlier_fraction * with_normal):
-            raise TrackingLost(f"ICP found {stats['inliers'][-1]} correspondences for {with_normal} pixels",
-                               reason="tracking_too_few_correspondences")
+        inliers = stats["inliers"][-1]
+        normals = levels[0][2]
+        # counting the pixels with a normal costs a pass over the image: only when it can matter
+        if need_inliers and inliers < max(6, p.min_inlier_fraction * normals.shape[0] * normals.shape[1]):
+            with_normal = int(np.count_nonzero(~np.isnan(normals[..., 0])))
+            if inliers < max(6, p.min_inlier_fraction * with_normal):
+                raise TrackingLost(f"ICP found {inliers} correspondences for {with_normal} pixels",
+                                   reason="tracking_too_few_correspondences")
         step = geometry.inverse(T_from) @ T
         moved = float(np.linalg.norm(step[:3, 3]))
         turned = float(np.degrees(Rotation.from_matrix(step[:3, :3]).magnitude()))
