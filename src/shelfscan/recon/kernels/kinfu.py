@@ -77,8 +77,9 @@ def vertex_normal_maps(depth, fx, fy, cx, cy):
     A normal needs all four neighbours; it is oriented towards the camera. Missing -> NaN.
     """
     h, w = depth.shape
-    vertices = np.full((h, w, 3), np.nan, np.float32)
-    normals = np.full((h, w, 3), np.nan, np.float32)
+    # every element is written once below (NaN where missing): no separate fill pass
+    vertices = np.empty((h, w, 3), np.float32)
+    normals = np.empty((h, w, 3), np.float32)
     for v in prange(h):
         for u in range(w):
             d = depth[v, u]
@@ -86,8 +87,13 @@ def vertex_normal_maps(depth, fx, fy, cx, cy):
                 vertices[v, u, 0] = d * (u - cx) / fx
                 vertices[v, u, 1] = d * (v - cy) / fy
                 vertices[v, u, 2] = d
-    for v in prange(1, h - 1):
-        for u in range(1, w - 1):
+            else:
+                vertices[v, u, 0] = vertices[v, u, 1] = vertices[v, u, 2] = np.nan
+    for v in prange(h):
+        for u in range(w):
+            normals[v, u, 0] = normals[v, u, 1] = normals[v, u, 2] = np.nan
+            if v == 0 or v == h - 1 or u == 0 or u == w - 1:
+                continue
             if not (depth[v, u] > 0.0 and depth[v, u - 1] > 0.0 and depth[v, u + 1] > 0.0
                     and depth[v - 1, u] > 0.0 and depth[v + 1, u] > 0.0):
                 continue
