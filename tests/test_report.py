@@ -38,6 +38,10 @@ def test_report_has_every_thesis_table_and_figure(report):
     assert "0.467" in page  # a published number of Table 4.1 (Empty, 2 mm, KinFu)
     assert "thesis 7.1 %" in page
     assert "Fig. 4.7: the thesis saw" in page and "20 mm/s" in page
+    # the drift table comes from the runs: Assisted's error grows with the drift, KinectFusion's does not
+    ate = {name: [float(x) for x in re.findall(r"<td>([\d.]+) mm / ", row)]
+           for name, row in re.findall(r"<tr><th>(assisted|kinfu)</th>(.*?)</tr>", page)}
+    assert ate["assisted"][1] > ate["assisted"][0] + 3 and ate["kinfu"][1] == ate["kinfu"][0]
 
 
 @pytest.mark.skipif(CHROMIUM is None and not os.environ.get("CI"), reason="Debian chromium not installed")
