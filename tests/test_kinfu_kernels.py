@@ -177,8 +177,13 @@ def test_surface_points_and_front_projection_of_a_plane():
     assert len(points) > 100
     np.testing.assert_allclose(points[:, 1], -0.123, atol=0.01 * 0.1)
     np.testing.assert_allclose(normals[:, 1], 1.0, atol=1e-3)  # out of the wall, towards the camera
-    y_hit = k.front_projection(volume.tsdf, volume.voxel, volume.trunc, volume.T_V_W, -10, -10, 20, 20, 0.25,
-                               -0.25, 0.01)
+    y_hit = k.front_projection(volume.tsdf, volume.blocks_seen, volume.voxel, volume.trunc, volume.T_V_W, -10, -10,
+                               20, 20, 0.25, -0.25, 0.01)
     seen = np.isfinite(y_hit)
     assert seen.mean() > 0.5
     np.testing.assert_allclose(y_hit[seen], -0.123, atol=0.001)
+    # jumping over unseen blocks changes nothing: the same as marching every sample (all blocks "seen")
+    every = k.front_projection(volume.tsdf, np.ones_like(volume.blocks_seen), volume.voxel, volume.trunc,
+                               volume.T_V_W, -10, -10, 20, 20, 0.25, -0.25, 0.01)
+    np.testing.assert_array_equal(y_hit, every)
+    assert volume.blocks_seen.mean() < 0.5  # there were unseen blocks to jump

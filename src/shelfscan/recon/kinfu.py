@@ -279,7 +279,7 @@ class KinfuModel:
         y_front = (g.j_max + 1) * v
         y_back = g.j_min * v
         T_V_C = vol.T_V_W @ geometry.inverse(self.T_C_W())
-        y_hit = k.front_projection(vol.tsdf, vol.voxel, vol.trunc, T_V_C, g.i_min, g.k_min, n_x, n_z,
+        y_hit = k.front_projection(vol.tsdf, vol.blocks_seen, vol.voxel, vol.trunc, T_V_C, g.i_min, g.k_min, n_x, n_z,
                                    y_front, y_back, v)
         # the cell holding the surface, as Alg. 2 reports it: v * (j_max - j)
         j = np.floor(y_hit / v + 1e-9)

@@ -511,16 +511,40 @@ def extract_surface_points(tsdf, voxel):
 
 
 @njit(**NJIT_OPTIONS)
-def _march_front(tsdf, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m):
-    """y of the first surface on the line (x, z) marched from y_front along -y, or NaN."""
+def _march_front(tsdf, block_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m):
+    """y of the first surface on the line (x, z) marched from y_front along -y, or NaN.
+
+    Every sample inside an unseen block is NaN (all its voxels are unseen), so the march jumps to
+    the first sample of its step grid beyond the block: the same samples, the same answer."""
     f_prev = np.nan
     y_prev = y_front_m
     y_close = np.nan
-    for s in range(n_steps):
+    block_m = BLOCK * voxel
+    # the line in the volume frame: p(s) = start - s * step * direction
+    dx, dy, dz = T_V_P[0, 1], T_V_P[1, 1], T_V_P[2, 1]
+    s = 0
+    while s < n_steps:
         y = y_front_m - s * step
         px = T_V_P[0, 0] * x + T_V_P[0, 1] * y + T_V_P[0, 2] * z + T_V_P[0, 3]
         py = T_V_P[1, 0] * x + T_V_P[1, 1] * y + T_V_P[1, 2] * z + T_V_P[1, 3]
         pz = T_V_P[2, 0] * x + T_V_P[2, 1] * y + T_V_P[2, 2] * z + T_V_P[2, 3]
+        bi, bj, bk = int(math.floor(px / block_m)), int(math.floor(py / block_m)), int(math.floor(pz / block_m))
+        if (0 <= bi < block_mask.shape[0] and 0 <= bj < block_mask.shape[1] and 0 <= bk < block_mask.shape[2]
+                and block_mask[bi, bj, bk] == 0):
+            # metres along the march (direction -d) until the point leaves this block
+            left = 1e30
+            if dx != 0.0:
+                left = min(left, ((bi + (dx < 0.0)) * block_m - px) / -dx)
+            if dy != 0.0:
+                left = min(left, ((bj + (dy < 0.0)) * block_m - py) / -dy)
+            if dz != 0.0:
+                left = min(left, ((bk + (dz < 0.0)) * block_m - pz) / -dz)
+            skip = max(1, int(math.floor(left / step)))
+            if not math.isnan(y_close) and y_close - (y_front_m - (s + skip - 1) * step) > cell_m:
+                return y_close  # the stepping march would have stopped in here
+            f_prev, y_prev = np.nan, y_front_m - (s + skip - 1) * step
+            s += skip
+            continue
         f = _trilinear(tsdf, px, py, pz, voxel)
         if not math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and f <= 0.0:
             return y_prev + (y - y_prev) * f_prev / (f_prev - f)
@@ -529,11 +553,12 @@ def _march_front(tsdf, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_
         if not math.isnan(y_close) and y_close - y > cell_m:
             return y_close  # close to a surface for a whole cell, never through it
         f_prev, y_prev = f, y
+        s += 1
     return y_close
 
 
 @njit(**NJIT_PARALLEL_OPTIONS)
-def front_projection(tsdf, voxel, trunc, T_V_P, i_min, k_min, n_x, n_z, y_front_m, y_back_m, cell_m):
+def front_projection(tsdf, block_mask, voxel, trunc, T_V_P, i_min, k_min, n_x, n_z, y_front_m, y_back_m, cell_m):
     """Orthographic projection of the TSDF from the compartment's front side (the direct method).
 
     Each projection cell (i', j') is the column x in [(i' + i_min) c, (i' + i_min + 1) c), z likewise,
@@ -554,7 +579,7 @@ def front_projection(tsdf, voxel, trunc, T_V_P, i_min, k_min, n_x, n_z, y_front_
             for o in range(offsets.shape[0]):
                 x = (ii + i_min + 0.5 + offsets[o, 0]) * cell_m
                 z = (kk + k_min + 0.5 + offsets[o, 1]) * cell_m
-                y = _march_front(tsdf, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m)
+                y = _march_front(tsdf, block_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m)
                 if not math.isnan(y) and (math.isnan(best) or y > best):
                     best = y
             y_hit[ii, kk] = best
