@@ -263,6 +263,20 @@ def _gradient(tsdf, x, y, z, voxel):
     return True, gx / norm, gy / norm, gz / norm
 
 
+@njit(**NJIT_OPTIONS)
+def _cell_exit(ox, oy, oz, dx, dy, dz, ci, cj, ck, cell_m):
+    """Parameter t at which o + t d leaves the axis-aligned cell (ci, cj, ck) of edge cell_m
+    (from the origin o: an exit behind o is negative); 1e30 if d is zero."""
+    t_exit = 1e30
+    if dx != 0.0:
+        t_exit = min(t_exit, ((ci + (dx > 0.0)) * cell_m - ox) / dx)
+    if dy != 0.0:
+        t_exit = min(t_exit, ((cj + (dy > 0.0)) * cell_m - oy) / dy)
+    if dz != 0.0:
+        t_exit = min(t_exit, ((ck + (dz > 0.0)) * cell_m - oz) / dz)
+    return t_exit
+
+
 @njit(**NJIT_PARALLEL_OPTIONS)
 def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_factor, max_range_m):
     """March each pixel's ray to the first + -> - zero crossing of the TSDF (KinectFusion §3.5).
@@ -327,13 +341,8 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
                     cell_m, ci, cj, ck = block_m, bi, bj, bk
                     if group_mask[bi // GROUP, bj // GROUP, bk // GROUP] == 0:
                         cell_m, ci, cj, ck = group_m, bi // GROUP, bj // GROUP, bk // GROUP
-                    t_exit = t_far
-                    if direction[0] != 0.0:
-                        t_exit = min(t_exit, ((ci + (direction[0] > 0.0)) * cell_m - ox) / direction[0])
-                    if direction[1] != 0.0:
-                        t_exit = min(t_exit, ((cj + (direction[1] > 0.0)) * cell_m - oy) / direction[1])
-                    if direction[2] != 0.0:
-                        t_exit = min(t_exit, ((ck + (direction[2] > 0.0)) * cell_m - oz) / direction[2])
+                    t_exit = min(t_far, _cell_exit(ox, oy, oz, direction[0], direction[1], direction[2],
+                                                   ci, cj, ck, cell_m))
                     t = max(t_exit, t) + 1e-6
                     f_prev = np.nan
                     continue
@@ -532,13 +541,7 @@ def _march_front(tsdf, block_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_
         if (0 <= bi < block_mask.shape[0] and 0 <= bj < block_mask.shape[1] and 0 <= bk < block_mask.shape[2]
                 and block_mask[bi, bj, bk] == 0):
             # metres along the march (direction -d) until the point leaves this block
-            left = 1e30
-            if dx != 0.0:
-                left = min(left, ((bi + (dx < 0.0)) * block_m - px) / -dx)
-            if dy != 0.0:
-                left = min(left, ((bj + (dy < 0.0)) * block_m - py) / -dy)
-            if dz != 0.0:
-                left = min(left, ((bk + (dz < 0.0)) * block_m - pz) / -dz)
+            left = _cell_exit(px, py, pz, -dx, -dy, -dz, bi, bj, bk, block_m)
             skip = max(1, int(math.floor(left / step)))
             if not math.isnan(y_close) and y_close - (y_front_m - (s + skip - 1) * step) > cell_m:
                 return y_close  # the stepping march would have stopped in here
