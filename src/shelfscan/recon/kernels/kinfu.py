@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
-from shelfscan._numba import NJIT_OPTIONS, NJIT_PARALLEL_OPTIONS
+from shelfscan._numba import NJIT_FAST_OPTIONS, NJIT_FAST_PARALLEL_OPTIONS, NJIT_OPTIONS, NJIT_PARALLEL_OPTIONS
 
 TSDF_SCALE = 32767.0
 UNSEEN = -32768  # TSDF value of a voxel never updated: interpolation needs no weight look-up
@@ -28,25 +28,46 @@ REFINE_STEPS = 4  # regula falsi steps after the march brackets a zero crossing
 
 # --- depth preprocessing ------------------------------------------------------------------------
 
-def bilateral_filter(depth, kernel_size, sigma_depth_m, sigma_spatial_px):
+def bilateral_filter(depth, kernel_size, sigma_depth_m, sigma_spatial_px, out=None, scratch=None):
     """Edge-preserving smoothing for tracking (KinectFusion §3.2), as OpenCV's KinFu does it:
     cv2.bilateralFilter (circular window of radius kernel_size // 2, reflected border) over depth
     with 0 for no return. An invalid neighbour's range weight exp(-d0^2 / 2 sigma^2) is below 1e-8
     for any d0 > 0.25 m at the default sigma, so it takes no part; invalid pixels stay invalid.
     OpenCV's SIMD filter is ~12x faster here than a numba loop of the same definition.
+    out, scratch: float32 arrays of depth's shape to reuse (a frame loop then allocates nothing).
     """
-    invalid = ~(depth > 0.0)  # NaN and 0 alike
-    zero_filled = np.where(invalid, np.float32(0.0), depth.astype(np.float32, copy=False))
-    out = cv2.bilateralFilter(zero_filled, int(kernel_size), float(sigma_depth_m), float(sigma_spatial_px))
-    np.copyto(out, np.float32(np.nan), where=invalid)
+    if out is None:
+        out = np.empty(depth.shape, np.float32)
+    if scratch is None:
+        scratch = np.empty(depth.shape, np.float32)
+    _zero_filled(depth, scratch)
+    cv2.bilateralFilter(scratch, int(kernel_size), float(sigma_depth_m), float(sigma_spatial_px), dst=out)
+    _restore_invalid(depth, out)
     return out
 
 
 @njit(**NJIT_OPTIONS)
-def pyramid_down(depth, max_diff_m):
+def _zero_filled(depth, out):
+    for v in range(depth.shape[0]):
+        for u in range(depth.shape[1]):
+            d = depth[v, u]
+            out[v, u] = d if d > 0.0 else np.float32(0.0)
+
+
+@njit(**NJIT_OPTIONS)
+def _restore_invalid(depth, out):
+    for v in range(depth.shape[0]):
+        for u in range(depth.shape[1]):
+            if not (depth[v, u] > 0.0):
+                out[v, u] = np.nan
+
+
+@njit(**NJIT_OPTIONS)
+def pyramid_down(depth, max_diff_m, out=None):
     """Half resolution: each 2x2 block -> mean of its valid depths within max_diff of the nearest one."""
     h, w = depth.shape[0] // 2, depth.shape[1] // 2
-    out = np.empty((h, w), depth.dtype)
+    if out is None:
+        out = np.empty((h, w), depth.dtype)
     for v in range(h):
         for u in range(w):
             nearest = np.inf
@@ -71,15 +92,18 @@ def pyramid_down(depth, max_diff_m):
 
 
 @njit(**NJIT_PARALLEL_OPTIONS)
-def vertex_normal_maps(depth, fx, fy, cx, cy):
+def vertex_normal_maps(depth, fx, fy, cx, cy, vertices=None, normals=None):
     """Back-projected points (eq. 2.2) and normals from neighbour differences, camera frame.
 
     A normal needs all four neighbours; it is oriented towards the camera. Missing -> NaN.
+    vertices, normals: (h, w, 3) float32 arrays to fill instead of new ones.
     """
     h, w = depth.shape
     # every element is written once below (NaN where missing): no separate fill pass
-    vertices = np.empty((h, w, 3), np.float32)
-    normals = np.empty((h, w, 3), np.float32)
+    if vertices is None:
+        vertices = np.empty((h, w, 3), np.float32)
+    if normals is None:
+        normals = np.empty((h, w, 3), np.float32)
     for v in prange(h):
         for u in range(w):
             d = depth[v, u]
@@ -150,7 +174,7 @@ def mark_blocks(depth, x_over_z, y_over_z, T_V_C, voxel, trunc, stride, block_ma
     return marked
 
 
-@njit(**NJIT_PARALLEL_OPTIONS)
+@njit(**NJIT_FAST_PARALLEL_OPTIONS)
 def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, max_weight, blocks, tsdf, weight):
     """Projective TSDF update (KinectFusion eq. 6-11) of every voxel of the listed blocks.
 
@@ -198,7 +222,7 @@ def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, max_weight, blo
     return per_block.sum()
 
 
-@njit(**NJIT_OPTIONS)
+@njit(**NJIT_FAST_OPTIONS)
 def _cell(tsdf, x, y, z, voxel):
     """The 8 voxel centres around a point: (ok, i, j, k, fractions); not ok outside or if any is unseen."""
     nx, ny, nz = tsdf.shape
@@ -214,7 +238,7 @@ def _cell(tsdf, x, y, z, voxel):
     return True, i, j, k, gx - i, gy - j, gz - k
 
 
-@njit(**NJIT_OPTIONS)
+@njit(**NJIT_FAST_OPTIONS)
 def _trilinear(tsdf, x, y, z, voxel):
     """TSDF at a point of the volume frame from the 8 surrounding voxel centres; NaN if any unseen.
 
@@ -240,7 +264,7 @@ def _trilinear(tsdf, x, y, z, voxel):
     return (c0 * (1 - fz_) + c1 * fz_) / TSDF_SCALE
 
 
-@njit(**NJIT_OPTIONS)
+@njit(**NJIT_FAST_OPTIONS)
 def _gradient(tsdf, x, y, z, voxel):
     """(ok, unit gradient of the trilinear interpolant at the point): the cell's own derivative."""
     ok, i, j, k, fx_, fy_, fz_ = _cell(tsdf, x, y, z, voxel)
@@ -263,7 +287,7 @@ def _gradient(tsdf, x, y, z, voxel):
     return True, gx / norm, gy / norm, gz / norm
 
 
-@njit(**NJIT_OPTIONS)
+@njit(**NJIT_FAST_OPTIONS)
 def _cell_exit(ox, oy, oz, dx, dy, dz, ci, cj, ck, cell_m):
     """Parameter t at which o + t d leaves the axis-aligned cell (ci, cj, ck) of edge cell_m
     (from the origin o: an exit behind o is negative); 1e30 if d is zero."""
@@ -277,7 +301,7 @@ def _cell_exit(ox, oy, oz, dx, dy, dz, ci, cj, ck, cell_m):
     return t_exit
 
 
-@njit(**NJIT_PARALLEL_OPTIONS)
+@njit(**NJIT_FAST_PARALLEL_OPTIONS)
 def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_factor, max_range_m):
     """March each pixel's ray to the first + -> - zero crossing of the TSDF (KinectFusion §3.5).
 
@@ -423,12 +447,15 @@ def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, f
     return A, total[21:27].copy(), int(total[27]), total[28]
 
 
-@njit(**NJIT_OPTIONS)
+@njit(**NJIT_FAST_OPTIONS)
 def _icp_rows(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
               dist_thresh, cos_angle_thresh, huber_delta, row_start, row_stop, out):
     w = vertices.shape[1]
     mh, mw = model_vertices.shape[0], model_vertices.shape[1]
-    J = np.empty(6)
+    # scalar accumulators: LLVM keeps them in registers (sums into `out` went through memory)
+    a00 = a01 = a02 = a03 = a04 = a05 = a11 = a12 = a13 = a14 = a15 = 0.0
+    a22 = a23 = a24 = a25 = a33 = a34 = a35 = a44 = a45 = a55 = 0.0
+    b0 = b1 = b2 = b3 = b4 = b5 = inliers = sse = 0.0
     for v in range(row_start, row_stop):
         for u in range(w):
             if math.isnan(normals[v, u, 0]):
@@ -458,21 +485,30 @@ def _icp_rows(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx
             if rnx * nx + rny * ny + rnz * nz < cos_angle_thresh:
                 continue
             r = nx * dx + ny * dy + nz * dz
-            J[0] = py * nz - pz * ny
-            J[1] = pz * nx - px * nz
-            J[2] = px * ny - py * nx
-            J[3], J[4], J[5] = nx, ny, nz
+            j0 = py * nz - pz * ny
+            j1 = pz * nx - px * nz
+            j2 = px * ny - py * nx
             wgt = 1.0
             if huber_delta > 0.0 and abs(r) > huber_delta:
                 wgt = huber_delta / abs(r)
-            n = 0
-            for a in range(6):
-                for c in range(a, 6):
-                    out[n] += wgt * J[a] * J[c]
-                    n += 1
-                out[21 + a] += wgt * J[a] * r
-            out[27] += 1.0
-            out[28] += r * r
+            w0, w1, w2, w3, w4, w5 = wgt * j0, wgt * j1, wgt * j2, wgt * nx, wgt * ny, wgt * nz
+            a00 += w0 * j0; a01 += w0 * j1; a02 += w0 * j2
+            a03 += w0 * nx; a04 += w0 * ny; a05 += w0 * nz
+            a11 += w1 * j1; a12 += w1 * j2; a13 += w1 * nx
+            a14 += w1 * ny; a15 += w1 * nz
+            a22 += w2 * j2; a23 += w2 * nx; a24 += w2 * ny
+            a25 += w2 * nz
+            a33 += w3 * nx; a34 += w3 * ny; a35 += w3 * nz
+            a44 += w4 * ny; a45 += w4 * nz
+            a55 += w5 * nz
+            b0 += w0 * r; b1 += w1 * r; b2 += w2 * r; b3 += w3 * r; b4 += w4 * r; b5 += w5 * r
+            inliers += 1.0
+            sse += r * r
+    n = 0
+    for value in (a00, a01, a02, a03, a04, a05, a11, a12, a13, a14, a15, a22, a23, a24, a25, a33, a34, a35, a44, a45, a55,
+                  b0, b1, b2, b3, b4, b5, inliers, sse):
+        out[n] = value
+        n += 1
 
 
 # --- surface output ---------------------------------------------------------------------------
