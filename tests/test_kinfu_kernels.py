@@ -35,6 +35,23 @@ def test_bilateral_matches_naive(seed):
     assert np.isnan(k.bilateral_filter(np.full((5, 6), np.nan, np.float32), 7, 0.04, 4.5)).all()
 
 
+def test_bilateral_strips_equal_one_pass():
+    """The filter splits rows into one strip per numba thread; the seams must not show."""
+    import numba
+
+    depth = _noisy_depth(np.random.default_rng(7), shape=(97, 50))
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        whole = k.bilateral_filter(depth, 7, 0.04, 4.5)
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        assert numba.get_num_threads() > 1, "needs two numba threads"
+        split = k.bilateral_filter(depth, 7, 0.04, 4.5)
+    finally:
+        numba.set_num_threads(before)
+    np.testing.assert_array_equal(split, whole)
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_pyramid_matches_naive(seed):
     depth = _noisy_depth(np.random.default_rng(seed), shape=(31, 40))

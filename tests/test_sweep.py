@@ -142,3 +142,21 @@ def test_cli_sweep_exports_csv(smoke_dir, tmp_path):
     assert "4 run (0 failed)" in proc.stdout
     lines = (tmp_path / "r.csv").read_text().splitlines()
     assert len(lines) == 5 and "param_voxel_size_m" in lines[0]
+
+
+def test_peak_memory_is_the_runs_own_peak_resident_memory():
+    """Each run's peak_memory_mb is the worker's peak RSS since that run started, not since the
+    worker started (a worker runs many)."""
+    import numpy as np
+
+    from shelfscan.sweep.runner import _peak_rss_mb, _reset_peak_rss
+
+    if not _reset_peak_rss():
+        pytest.skip("this kernel cannot reset the peak RSS")
+    baseline = _peak_rss_mb()
+    block = np.ones(300 * 2**20 // 8)  # 300 MB, touched
+    grown = _peak_rss_mb()
+    del block
+    assert grown > baseline + 250
+    _reset_peak_rss()
+    assert _peak_rss_mb() < grown - 250

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import os
 import sys
+import resource
 import time
-import tracemalloc
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -59,6 +59,28 @@ def _reference(dataset: Path, meta: dict, voxel: float, cache: Path) -> Path | N
     return path
 
 
+def _reset_peak_rss() -> bool:
+    """Start a new peak-RSS interval (Linux: writing 5 to clear_refs resets VmHWM); False if unsupported."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _peak_rss_mb() -> float:
+    """The worker's peak resident memory since the last reset (since it started, where no reset)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
     """One run, in a worker. Never raises: a failure becomes the row's error."""
     import cv2
@@ -74,7 +96,8 @@ def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
     row = {"key": spec.key, "recording": spec.recording, "approach": spec.approach, "downsample": spec.downsample,
            "tf_drift_z_m_per_s": spec.tf_drift_z_m_per_s, "code_version": __version__, "params": dict(spec.params)}
     start = time.perf_counter()
-    tracemalloc.start()
+    # peak RSS, not tracemalloc: tracing every allocation cost ~10 % of a KinectFusion run
+    _reset_peak_rss()
     try:
         meta = load_yaml(dataset / f"{spec.recording}.yaml")
         row.update(mode=meta["mode"], direction=meta["direction"], arrangement=meta["arrangement"])
@@ -97,8 +120,7 @@ def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
         text = str(err).strip().splitlines()
         row["error"] = f"{type(err).__name__}: {text[0] if text else ''}"
     finally:
-        row["peak_memory_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
-        tracemalloc.stop()
+        row["peak_memory_mb"] = _peak_rss_mb()
         row["run_time_s"] = time.perf_counter() - start
     return row
 

@@ -12,8 +12,10 @@ Depth images are float32 metres, NaN = no return. Pixel (u, v) centres sit at in
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -41,9 +43,33 @@ def bilateral_filter(depth, kernel_size, sigma_depth_m, sigma_spatial_px, out=No
     if scratch is None:
         scratch = np.empty(depth.shape, np.float32)
     _zero_filled(depth, scratch)
-    cv2.bilateralFilter(scratch, int(kernel_size), float(sigma_depth_m), float(sigma_spatial_px), dst=out)
+    radius = int(kernel_size) // 2
+    h = depth.shape[0]
+    # OpenCV runs this filter on one thread: split the rows into one strip per numba thread, each
+    # read with `radius` rows of its neighbours so its output rows are exactly the whole image's
+    n_strips = max(1, min(numba.get_num_threads(), h // max(1, 4 * radius)))
+
+    def strip(n):
+        start, stop = n * h // n_strips, (n + 1) * h // n_strips
+        lo, hi = max(0, start - radius), min(h, stop + radius)
+        part = cv2.bilateralFilter(scratch[lo:hi], int(kernel_size), float(sigma_depth_m), float(sigma_spatial_px))
+        out[start:stop] = part[start - lo:stop - lo]
+
+    if n_strips == 1:
+        cv2.bilateralFilter(scratch, int(kernel_size), float(sigma_depth_m), float(sigma_spatial_px), dst=out)
+    else:
+        list(_strip_pool(n_strips).map(strip, range(n_strips)))
     _restore_invalid(depth, out)
     return out
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _strip_pool(n_threads: int) -> ThreadPoolExecutor:
+    if n_threads not in _POOLS:
+        _POOLS[n_threads] = ThreadPoolExecutor(n_threads, thread_name_prefix="bilateral")
+    return _POOLS[n_threads]
 
 
 @njit(**NJIT_OPTIONS)
