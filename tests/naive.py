@@ -175,3 +175,23 @@ def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, m
     r = np.sum(mn * diff, 1)
     w = np.ones_like(r) if huber_delta <= 0 else np.minimum(1.0, huber_delta / np.maximum(np.abs(r), 1e-300))
     return J.T @ (w[:, None] * J), J.T @ (w * r), len(r), float(r @ r)
+
+
+def mark_seen_in_front(depth, camera, T_V_C, voxel, trunc, stride, blocks_seen, block=8):
+    """Twin of the carving marks: every seen block a sampled ray meets at half-block steps before d - trunc."""
+    marks = np.zeros_like(blocks_seen)
+    x_over_z, y_over_z = camera.rays()
+    step = 0.5 * block * voxel
+    for v in range(0, depth.shape[0], stride):
+        for u in range(0, depth.shape[1], stride):
+            d = depth[v, u]
+            if not d > 0:
+                continue
+            t = np.arange(1, int(np.ceil((d - trunc) / step)) + 1) * step
+            t = t[t < d - trunc]
+            ray = T_V_C[:3, :3] @ np.array([x_over_z[u], y_over_z[v], 1.0])
+            idx = np.floor((T_V_C[:3, 3] + t[:, None] * ray) / (block * voxel)).astype(int)
+            idx = idx[np.all((idx >= 0) & (idx < blocks_seen.shape), axis=1)]
+            idx = idx[blocks_seen[idx[:, 0], idx[:, 1], idx[:, 2]] > 0]
+            marks[idx[:, 0], idx[:, 1], idx[:, 2]] = 1
+    return marks

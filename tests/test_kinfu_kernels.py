@@ -100,6 +100,49 @@ def test_integrate_blocks_matches_naive():
     assert np.abs(a_t.astype(int) - b_t).max() <= 1  # rounding of the int16 mean
 
 
+def test_carving_marks_match_naive():
+    volume, (T,), (depth,) = _scene_volume()
+    depth[::3, ::2] = np.nan
+    T_V_C = volume.T_V_W @ T
+    rng = np.random.default_rng(3)
+    seen = (rng.random(volume.blocks_seen.shape) < 0.5).astype(np.uint8)
+    xz, yz = CAM.rays()
+    for stride in (1, 3):
+        marks = np.zeros_like(seen)
+        n = k.mark_seen_in_front(depth, xz, yz, T_V_C, volume.voxel, volume.trunc, stride, seen, marks)
+        expected = naive.mark_seen_in_front(depth, CAM, T_V_C, volume.voxel, volume.trunc, stride, seen)
+        np.testing.assert_array_equal(marks, expected)
+        assert n == expected.sum() > 0
+    marks = np.zeros_like(seen)  # no return, or nothing seen yet: nothing to carve
+    assert k.mark_seen_in_front(np.full_like(depth, np.nan), xz, yz, T_V_C, volume.voxel, volume.trunc, 1,
+                                seen, marks) == 0
+    assert k.mark_seen_in_front(depth, xz, yz, T_V_C, volume.voxel, volume.trunc, 1, np.zeros_like(seen),
+                                marks) == 0
+
+
+@pytest.mark.parametrize("carving", [False, True])
+def test_free_space_carving_removes_a_spurious_surface(carving):
+    """A patch of flying pixels 0.25 m in front of the scene (beyond any later surface band) is
+    integrated once, then the true depth three times: with carving its surface is gone, without it
+    the raycast still hits it."""
+    volume, (T,), (depth,) = _scene_volume()
+    volume.params = KinfuParams(voxel_size_m=volume.voxel, free_space_carving=carving)
+    volume.integrate(depth, CAM, T)
+    spurious = depth.copy()
+    patch = (slice(10, 20), slice(15, 25))
+    spurious[patch] -= 0.25
+    volume.integrate(spurious, CAM, T)
+    for _ in range(3):
+        volume.integrate(depth, CAM, T)
+    seen, _, _ = volume.raycast(CAM, T)
+    on_spurious = np.abs(seen[patch] - spurious[patch]) < volume.voxel  # (part of the patch lies outside the volume)
+    if carving:
+        assert not on_spurious.any()
+        assert np.nanmedian(np.abs(seen[patch] - depth[patch])) < volume.voxel
+    else:
+        assert on_spurious.mean() > 0.2
+
+
 def test_integrate_empty_view_touches_nothing():
     volume, (T,), (depth,) = _scene_volume()
     away = T @ geometry.from_euler(pitch=math.pi)  # turned round: the volume is behind the camera

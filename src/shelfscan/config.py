@@ -86,6 +86,11 @@ class KinfuParams:
     bilateral_sigma_spatial_px: float = 4.5
     depth_truncation_m: float = 0.0  # drop depth beyond this; 0 keeps all
     volume_margin_m: float = 0.10  # around the compartment, so boards, back panel and pillars are modelled
+    # Also update the seen blocks a ray crosses in front of its surface, as a dense volume (OpenCV's)
+    # updates every voxel in view; without it a spurious surface (flying pixels) in a block no later
+    # surface band reaches stays for good (measured, 4 mm: mismatch Fused 1.99 -> 1.77 %, KinectFusion
+    # 3.08 -> 2.65 % on 5 and 3 thesis recordings, ATE unchanged, ~1 ms a frame)
+    free_space_carving: bool = True
     # The model is raycast at every model_stride-th pixel for tracking (1 = every pixel, as KinFu on a
     # GPU); 4 costs a sixteenth and ICP associates each frame pixel with its 4x4 block's ray: on
     # planar shelf surfaces the point-to-plane residual is the same (measured: same ATE as 1 and 2).

@@ -71,6 +71,9 @@ class TsdfVolume:
         # a pixel every ~half a block at 1 m is enough to find every block the band crosses
         stride = max(1, int(0.5 * k.BLOCK * self.voxel * camera.fx / 1.0))
         k.mark_blocks(depth, x_over_z, y_over_z, T_V_C, self.voxel, self.trunc, min(stride, 4), frame_blocks)
+        if self.params.free_space_carving:
+            k.mark_seen_in_front(depth, x_over_z, y_over_z, T_V_C, self.voxel, self.trunc, 2 * min(stride, 4),
+                                 self.blocks_seen, frame_blocks)
         blocks = np.argwhere(frame_blocks)
         self.blocks_seen |= frame_blocks
         return k.integrate_blocks(depth, camera.fx, camera.fy, camera.cx, camera.cy, geometry.inverse(T_V_C),

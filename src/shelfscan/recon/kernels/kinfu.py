@@ -200,6 +200,40 @@ def mark_blocks(depth, x_over_z, y_over_z, T_V_C, voxel, trunc, stride, block_ma
     return marked
 
 
+@njit(**NJIT_OPTIONS)
+def mark_seen_in_front(depth, x_over_z, y_over_z, T_V_C, voxel, trunc, stride, blocks_seen, block_mask):
+    """Free-space carving: set block_mask for every already-seen block a sampled pixel's ray crosses
+    in front of its band [d - trunc, ...]. Integration then averages +1 into their voxels, so a
+    surface that is not there (a flying pixel's, or one integrated at a wrong pose) fades as a dense
+    volume's would; without this such blocks are never revisited. Returns the blocks newly marked."""
+    h, w = depth.shape
+    nbx, nby, nbz = block_mask.shape
+    block_m = BLOCK * voxel
+    step = 0.5 * block_m
+    ox, oy, oz = T_V_C[0, 3], T_V_C[1, 3], T_V_C[2, 3]
+    marked = 0
+    for v in range(0, h, stride):
+        for u in range(0, w, stride):
+            d = depth[v, u]
+            if not (d > 0.0):
+                continue
+            rx, ry = x_over_z[u], y_over_z[v]
+            dx = T_V_C[0, 0] * rx + T_V_C[0, 1] * ry + T_V_C[0, 2]
+            dy = T_V_C[1, 0] * rx + T_V_C[1, 1] * ry + T_V_C[1, 2]
+            dz = T_V_C[2, 0] * rx + T_V_C[2, 1] * ry + T_V_C[2, 2]
+            t = step
+            while t < d - trunc:
+                bi = int(math.floor((ox + t * dx) / block_m))
+                bj = int(math.floor((oy + t * dy) / block_m))
+                bk = int(math.floor((oz + t * dz) / block_m))
+                t += step
+                if 0 <= bi < nbx and 0 <= bj < nby and 0 <= bk < nbz and blocks_seen[bi, bj, bk] \
+                        and block_mask[bi, bj, bk] == 0:
+                    block_mask[bi, bj, bk] = 1
+                    marked += 1
+    return marked
+
+
 @njit(**NJIT_FAST_PARALLEL_OPTIONS)
 def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, max_weight, blocks, tsdf, weight):
     """Projective TSDF update (KinectFusion eq. 6-11) of every voxel of the listed blocks.
