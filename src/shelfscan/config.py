@@ -89,7 +89,7 @@ class KinfuParams:
     # Also update the seen blocks a ray crosses in front of its surface, as a dense volume (OpenCV's)
     # updates every voxel in view; without it a spurious surface (flying pixels) in a block no later
     # surface band reaches stays for good (measured, 4 mm: mismatch Fused 1.99 -> 1.77 %, KinectFusion
-    # 3.08 -> 2.65 % on 5 and 3 thesis recordings, ATE unchanged, ~1 ms a frame)
+    # 3.08 -> 2.65 % on 5 and 3 thesis recordings, ATE unchanged; ~2 ms a frame)
     free_space_carving: bool = True
     # The model is raycast at every model_stride-th pixel for tracking (1 = every pixel, as KinFu on a
     # GPU); 4 costs a sixteenth and ICP associates each frame pixel with its 4x4 block's ray: on

@@ -83,8 +83,8 @@ class TsdfVolume:
     def raycast(self, camera: PinholeCamera, T_W_C: np.ndarray, max_range_m: float = 10.0):
         """(depth, vertices, normals) seen from T_W_C; vertices and normals in the world frame."""
         x_over_z, y_over_z = camera.rays()
-        depth, vertices, normals = k.raycast(self.T_V_W @ T_W_C, x_over_z, y_over_z, self.tsdf, self.blocks_seen, self.voxel, self.trunc,
-                                             self.params.raycast_step_factor, max_range_m)
+        depth, vertices, normals = k.raycast(self.T_V_W @ T_W_C, x_over_z, y_over_z, self.tsdf, self.blocks_seen,
+                                             self.voxel, self.trunc, self.params.raycast_step_factor, max_range_m)
         R, t = self.T_W_V[:3, :3].astype(np.float32), self.T_W_V[:3, 3].astype(np.float32)
         return depth, vertices @ R.T + t, normals @ R.T
 

@@ -8,8 +8,8 @@ single-threaded inside a worker, one worker per core.
 from __future__ import annotations
 
 import os
-import sys
 import resource
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass

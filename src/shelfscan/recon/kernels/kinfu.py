@@ -552,21 +552,38 @@ def _icp_rows(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx
             if huber_delta > 0.0 and abs(r) > huber_delta:
                 wgt = huber_delta / abs(r)
             w0, w1, w2, w3, w4, w5 = wgt * j0, wgt * j1, wgt * j2, wgt * nx, wgt * ny, wgt * nz
-            a00 += w0 * j0; a01 += w0 * j1; a02 += w0 * j2
-            a03 += w0 * nx; a04 += w0 * ny; a05 += w0 * nz
-            a11 += w1 * j1; a12 += w1 * j2; a13 += w1 * nx
-            a14 += w1 * ny; a15 += w1 * nz
-            a22 += w2 * j2; a23 += w2 * nx; a24 += w2 * ny
+            a00 += w0 * j0
+            a01 += w0 * j1
+            a02 += w0 * j2
+            a03 += w0 * nx
+            a04 += w0 * ny
+            a05 += w0 * nz
+            a11 += w1 * j1
+            a12 += w1 * j2
+            a13 += w1 * nx
+            a14 += w1 * ny
+            a15 += w1 * nz
+            a22 += w2 * j2
+            a23 += w2 * nx
+            a24 += w2 * ny
             a25 += w2 * nz
-            a33 += w3 * nx; a34 += w3 * ny; a35 += w3 * nz
-            a44 += w4 * ny; a45 += w4 * nz
+            a33 += w3 * nx
+            a34 += w3 * ny
+            a35 += w3 * nz
+            a44 += w4 * ny
+            a45 += w4 * nz
             a55 += w5 * nz
-            b0 += w0 * r; b1 += w1 * r; b2 += w2 * r; b3 += w3 * r; b4 += w4 * r; b5 += w5 * r
+            b0 += w0 * r
+            b1 += w1 * r
+            b2 += w2 * r
+            b3 += w3 * r
+            b4 += w4 * r
+            b5 += w5 * r
             inliers += 1.0
             sse += r * r
     n = 0
-    for value in (a00, a01, a02, a03, a04, a05, a11, a12, a13, a14, a15, a22, a23, a24, a25, a33, a34, a35, a44, a45, a55,
-                  b0, b1, b2, b3, b4, b5, inliers, sse):
+    for value in (a00, a01, a02, a03, a04, a05, a11, a12, a13, a14, a15, a22, a23, a24, a25, a33, a34, a35,
+                  a44, a45, a55, b0, b1, b2, b3, b4, b5, inliers, sse):
         out[n] = value
         n += 1
 
