@@ -4,7 +4,8 @@
 
 Variants: assisted (hits), kinfu, fused without prior (starts from the tf increment, plain ICP),
 fused with the prior but neither degeneracy handling nor re-anchoring, fused without re-anchoring
-(anchored at the first tf pose), and full fused. Per recording: true ATE, travel
+(anchored at the first tf pose), fused without the structure anchor (tf re-anchoring only), and
+full fused. Per recording: true ATE, travel
 ratio, mismatch against the analytic projection, median ms per frame; then the means. Simulates
 the thesis data set's realistic recordings into --work if missing. Writes
 bench/results/fused-ablation.md.
@@ -31,9 +32,11 @@ def variants(voxel: float) -> dict:
         "assisted": ("assisted", AssistedParams(voxel_size_m=voxel, update=UpdateRule.HITS)),
         "kinfu": ("kinfu", KinfuParams(voxel_size_m=voxel)),
         "fused, no prior": ("fused", FusedParams(voxel_size_m=voxel, use_prior=False, degeneracy_handling=False,
-                                                 reanchor=False)),
-        "fused, prior only": ("fused", FusedParams(voxel_size_m=voxel, degeneracy_handling=False, reanchor=False)),
-        "fused, no re-anchoring": ("fused", FusedParams(voxel_size_m=voxel, reanchor=False)),
+                                                 reanchor=False, structure_anchor=False)),
+        "fused, prior only": ("fused", FusedParams(voxel_size_m=voxel, degeneracy_handling=False, reanchor=False,
+                                                   structure_anchor=False)),
+        "fused, no re-anchoring": ("fused", FusedParams(voxel_size_m=voxel, reanchor=False, structure_anchor=False)),
+        "fused, no structure anchor": ("fused", FusedParams(voxel_size_m=voxel, structure_anchor=False)),
         "fused": ("fused", FusedParams(voxel_size_m=voxel)),
     }
 

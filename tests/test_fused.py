@@ -6,7 +6,7 @@ import numpy as np
 import yaml
 
 from conftest import run_cli
-from shelfscan.config import FusedParams, KinfuParams, load_compartments
+from shelfscan.config import Compartment, FusedParams, KinfuParams, load_compartments
 from shelfscan.evaluation import metrics
 from shelfscan.pipeline import replay
 from shelfscan.sim.datasets import DATASETS, simulate_recording
@@ -106,3 +106,66 @@ def test_reanchoring_moves_trajectory_projection_and_cloud_together(tmp_path):
     points, _, _ = model.cloud()
     raw, _ = model.tracker.volume.surface_points()
     np.testing.assert_allclose(points, raw @ T[:3, :3].T + T[:3, 3], atol=1e-9)
+
+
+def _face_points(compartment, offset, rng, n=400):
+    """Points on the compartment's faces moved by `offset` (a model placed that far off), normals facing
+    in, plus distractors: box faces inside the compartment and a face just outside the window."""
+    from shelfscan.recon.fused import compartment_faces
+
+    points, normals = [], []
+    w, d, h = compartment.half_extents_m
+    for axis, coord, sign in compartment_faces(compartment):
+        p = rng.uniform([-w, -d, -h], [w, d, h], (n, 3))
+        p[:, axis] = coord
+        nrm = np.zeros((n, 3))
+        nrm[:, axis] = sign
+        points.append(p + offset + rng.normal(0, 0.0005, (n, 3)))
+        normals.append(nrm)
+    box = rng.uniform([-0.3, -0.1, -h], [0.3, 0.1, 0.0], (n, 3))  # box fronts: +y normals, far from the back
+    box[:, 1] = 0.1
+    points.append(box)
+    normals.append(np.tile([0.0, 1.0, 0.0], (n, 1)))
+    side = rng.uniform([-w, -d, -h], [w, d, h], (n, 3))  # a box side 3 cm in from a pillar: outside the window
+    side[:, 0] = -w + 0.03
+    points.append(side)
+    normals.append(np.tile([1.0, 0.0, 0.0], (n, 1)))
+    return np.concatenate(points), np.concatenate(normals)
+
+
+def test_structure_offset_puts_the_model_faces_on_the_compartment():
+    from shelfscan.recon.fused import structure_offset
+
+    compartment = Compartment("shelf_1_c2", 1.4, 0.5, 0.36)  # the thesis compartment
+    rng = np.random.default_rng(0)
+    offset = np.array([0.004, -0.003, 0.002])
+    points, normals = _face_points(compartment, offset, rng)
+    found, counts = structure_offset(points, normals, compartment, 0.015, 200)
+    np.testing.assert_allclose(found, -offset, atol=2e-4)
+    assert min(counts) >= 400
+    # an axis with too few votes (no pillar in view) keeps the tf anchor's value
+    no_pillars = np.abs(normals[:, 0]) < 0.5
+    found, counts = structure_offset(points[no_pillars], normals[no_pillars], compartment, 0.015, 200)
+    assert found[0] == 0.0 and counts[0] == 0
+    np.testing.assert_allclose(found[1:], -offset[1:], atol=2e-4)
+    # nothing seen: no correction
+    found, counts = structure_offset(np.zeros((0, 3)), np.zeros((0, 3)), compartment, 0.015, 200)
+    assert not found.any() and counts == [0, 0, 0]
+
+
+def test_structure_anchor_moves_every_output_and_is_reported(tmp_path):
+    """With the structure anchor the trajectory, projection and cloud still agree, and summary.json
+    says how far the compartment's faces moved the model."""
+    y = simulate_recording(tmp_path, DATASETS["smoke"], "realistic", "left", "2-boxes")
+    runs = {}
+    for on in (False, True):
+        out = tmp_path / f"out-{on}"
+        assert run_cli("reconstruct", str(tmp_path / f"{y.stem}.bag"), "--compartments", str(y), "--approach",
+                       "fused", "--voxel-size", "0.01", "--set", f"structure_anchor={str(on).lower()}",
+                       "--out", str(out)).returncode == 0
+        runs[on] = json.loads((out / "shelf_1_c2" / "summary.json").read_text())["model"]["anchor"]
+    assert "structure_offset_m" not in runs[False]
+    offset = np.array(runs[True]["structure_offset_m"])
+    assert 0 < np.abs(offset).max() < 0.01 and min(runs[True]["structure_points"]) >= 200
+    T_off, T_on = np.array(runs[False]["T_C_W"]), np.array(runs[True]["T_C_W"])
+    np.testing.assert_allclose(T_on[:3, 3], T_off[:3, 3] + offset, atol=1e-12)

@@ -157,6 +157,14 @@ class FusedParams(KinfuParams):
     # ... except along an axis where tf's offset from the tracked poses trends by more than this
     # over the scan: there tf is drifting and the first frame's offset is kept
     reanchor_max_trend_m: float = 0.01
+    # The compartment's own faces as the absolute reference: after re-anchoring, the model is moved
+    # so that its pillar faces, back panel, floor and ceiling lie where the compartment says they are
+    # (x = +-width/2, y = -depth/2, z = +-height/2). Surface points within the window of a face,
+    # normal facing into the compartment, vote per axis (median); an axis with fewer votes keeps
+    # the tf anchor. Assumes the compartment definition matches the shelf to a millimetre.
+    structure_anchor: bool = True
+    structure_window_m: float = 0.015
+    structure_min_points: int = 200
 
 
 @dataclass(frozen=True, kw_only=True)

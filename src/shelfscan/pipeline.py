@@ -108,6 +108,8 @@ def write_outputs(result: ReplayResult, out_dir: Path | str, options: ReplayOpti
             "error": str(result.error) if result.error else None,
             "per_frame": [{"stamp_ns": s, **d} for s, d in zip(state.stamps_ns, state.diagnostics)],
         }
+        if hasattr(state.model, "summary"):
+            summary["model"] = state.model.summary()
         outputs.write_json(folder / "summary.json", summary)
         summaries[frame_id] = summary
     return summaries

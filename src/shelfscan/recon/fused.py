@@ -9,7 +9,8 @@ empty shelf), the step takes the prior's value instead (solution remapping, Zhan
 ICRA 2016). Residuals are Huber-weighted against flying pixels and missing returns. The model's
 world frame is re-anchored in the compartment from every frame's tf pose (their mean offset, but
 the first frame's along an axis where tf drifts), so the first frame's localisation error is
-averaged out rather than inherited.
+averaged out rather than inherited; then the compartment's own faces (pillars, back panel, floor,
+ceiling) seen in the model fix its position absolutely, where tf's average over a scan cannot.
 """
 
 from __future__ import annotations
@@ -52,6 +53,11 @@ class FusedTracker(KinfuTracker):
         super().reset()
         self._hint_prev = self._stamp_prev = None
         self._reset_anchor()
+
+    @property
+    def anchor_frames(self) -> int:
+        """Frames whose (tf, tracked) pose pair the anchor holds."""
+        return self._anchor_count
 
     def T_C_W(self) -> np.ndarray:
         """The tracker's world frame W in the compartment frame C, from every integrated frame's tf.
@@ -164,17 +170,66 @@ class FusedTracker(KinfuTracker):
         return T, diag
 
 
+def compartment_faces(compartment: Compartment) -> list[tuple[int, float, int]]:
+    """The faces bounding a compartment, as (axis, coordinate, sign of the normal facing into it)."""
+    w, d, h = compartment.half_extents_m
+    return [(0, -w, +1), (0, w, -1), (1, -d, +1), (2, -h, +1), (2, h, -1)]  # the front (+y) is open
+
+
+def structure_offset(points_C: np.ndarray, normals_C: np.ndarray, compartment: Compartment, window_m: float,
+                     min_points: int, min_cos: float = 0.9) -> tuple[np.ndarray, list[int]]:
+    """Translation that puts the model's compartment faces onto the compartment's: per axis, the
+    median of (face coordinate - point coordinate) over the surface points within window_m of a face
+    of that axis whose normal is within acos(min_cos) of the face's; 0 for an axis with fewer than
+    min_points such points. Returns (offset, points per axis)."""
+    offset, counts = np.zeros(3), []
+    for axis in range(3):
+        votes = [coord - points_C[sel, axis] for a, coord, sign in compartment_faces(compartment) if a == axis
+                 for sel in [(np.abs(points_C[:, axis] - coord) < window_m) & (normals_C[:, axis] * sign > min_cos)]]
+        votes = np.concatenate(votes) if votes else np.zeros(0)
+        counts.append(int(len(votes)))
+        if len(votes) >= min_points:
+            offset[axis] = float(np.median(votes))
+    return offset, counts
+
+
 class FusedModel(KinfuModel):
     name = "fused"
 
     def __init__(self, compartment: Compartment, params: FusedParams) -> None:
         super().__init__(compartment, params)
         self.tracker = FusedTracker(self.tracker.volume, params)
+        self._anchor_cache: tuple[int, np.ndarray, dict] | None = None
 
     requires_pose_hint = True  # the increment of every frame comes from tf
 
+    def reset(self) -> None:
+        super().reset()
+        self._anchor_cache = None
+
+    def _anchor(self) -> tuple[np.ndarray, dict]:
+        """(T_C_W, what fixed it); computed once per integrated frame count (outputs ask three times)."""
+        n = self.tracker.anchor_frames
+        if self._anchor_cache is None or self._anchor_cache[0] != n:
+            T = self.tracker.T_C_W()
+            info = {"frames": n}
+            p = self.params
+            if p.structure_anchor and n:
+                points, normals = self.tracker.volume.surface_points()
+                offset, counts = structure_offset(points @ T[:3, :3].T + T[:3, 3], normals @ T[:3, :3].T,
+                                                  self.compartment, p.structure_window_m, p.structure_min_points)
+                T = geometry.transform(None, offset) @ T
+                info.update(structure_offset_m=offset.tolist(), structure_points=counts)
+            info["T_C_W"] = T.tolist()
+            self._anchor_cache = (n, T, info)
+        return self._anchor_cache[1], self._anchor_cache[2]
+
     def T_C_W(self) -> np.ndarray:
-        return self.tracker.T_C_W()
+        return self._anchor()[0]
+
+    def summary(self) -> dict:
+        """Model-level diagnostics for summary.json: where the anchor put the model, and why."""
+        return {"anchor": self._anchor()[1]}
 
     def integrate(self, frame, T_C_S_hint):
         return self.tracker.process_fused(frame.depth_m, frame.camera, T_C_S_hint, frame.stamp_ns)
