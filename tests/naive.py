@@ -100,7 +100,7 @@ def vertex_normal_maps(depth, camera):
     return vertices, normals
 
 
-def integrate_blocks(depth, camera, T_C_V, voxel, trunc, max_weight, blocks, tsdf, weight, block=8):
+def integrate_blocks(depth, camera, T_C_V, voxel, trunc, max_weight, blocks, tsdf, weight, block=8, trunc_behind=None):
     for bi, bj, bk in blocks:
         idx = np.stack(np.meshgrid(*[np.arange(b * block, min((b + 1) * block, n)) for b, n in
                                      zip((bi, bj, bk), tsdf.shape)], indexing="ij"), -1).reshape(-1, 3)
@@ -113,7 +113,7 @@ def integrate_blocks(depth, camera, T_C_V, voxel, trunc, max_weight, blocks, tsd
         idx, p, u, v = idx[inside], p[inside], u[inside].astype(int), v[inside].astype(int)
         d = depth[v, u].astype(np.float64)
         sdf = d - p[:, 2]
-        use = (d > 0) & (sdf >= -trunc)
+        use = (d > 0) & (sdf >= -(trunc if trunc_behind is None else trunc_behind))
         idx, value = idx[use], np.minimum(1.0, sdf[use] / trunc)
         i, j, k = idx.T
         w_old = np.where(tsdf[i, j, k] == UNSEEN, 0, weight[i, j, k]).astype(np.float64)

@@ -169,3 +169,28 @@ def test_structure_anchor_moves_every_output_and_is_reported(tmp_path):
     assert 0 < np.abs(offset).max() < 0.01 and min(runs[True]["structure_points"]) >= 200
     T_off, T_on = np.array(runs[False]["T_C_W"]), np.array(runs[True]["T_C_W"])
     np.testing.assert_allclose(T_on[:3, 3], T_off[:3, 3] + offset, atol=1e-12)
+
+
+def test_structure_prior_fills_only_unobserved_wall_cells(tmp_path):
+    """A cell the scan never observed shows the empty compartment: distance 0 in the outermost rows
+    and columns (boards and pillars), the back panel elsewhere; observed cells keep what was seen."""
+    import dataclasses
+
+    from shelfscan.recon.fused import FusedModel
+
+    compartment = Compartment("shelf_1_c2", 1.4, 0.5, 0.36)
+    blank = FusedModel(compartment, FusedParams(voxel_size_m=0.01))  # nothing integrated: nothing observed
+    D = blank.projection()
+    ring = np.zeros(D.shape, bool)
+    ring[[0, -1], :] = ring[:, [0, -1]] = True
+    assert (D[ring] == 0).all() and (D[~ring] == D.max()).all() and D.max() > 0.5
+    blank.params = dataclasses.replace(blank.params, structure_prior=False)
+    assert (blank.projection() == D.max()).all()  # without the prior: the fall-through everywhere
+
+    _, state = _travel_ratio(tmp_path, "fused", FusedParams(voxel_size_m=0.01), arrangement="2-boxes")
+    model = state.model
+    with_prior = model.projection()
+    model.params = dataclasses.replace(model.params, structure_prior=False)
+    without = model.projection()
+    changed = with_prior != without
+    assert not (changed & ~ring).any() and (with_prior[changed] == 0).all()

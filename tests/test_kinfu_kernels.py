@@ -81,23 +81,29 @@ def _scene_volume(voxel=0.01, frames=1, seed=0):
     return volume, poses, depths
 
 
-def test_integrate_blocks_matches_naive():
+@pytest.mark.parametrize("behind_fraction", [1.0, 0.5])
+def test_integrate_blocks_matches_naive(behind_fraction):
     volume, (T,), (depth,) = _scene_volume()
     depth[::3, ::2] = np.nan
     T_V_C = volume.T_V_W @ T
+    behind = behind_fraction * volume.trunc
     marks = np.zeros_like(volume.blocks_seen)
     xz, yz = CAM.rays()
-    assert k.mark_blocks(depth, xz, yz, T_V_C, volume.voxel, volume.trunc, 1, marks) > 0
+    assert k.mark_blocks(depth, xz, yz, T_V_C, volume.voxel, volume.trunc, behind, 1, marks) > 0
     blocks = np.argwhere(marks)
     a_t, a_w = volume.tsdf.copy(), np.zeros_like(volume.weight)
     b_t, b_w = volume.tsdf.copy(), np.zeros_like(volume.weight)
     for _ in range(3):  # repeated updates exercise the running mean and the weight cap
         k.integrate_blocks(depth, CAM.fx, CAM.fy, CAM.cx, CAM.cy, geometry.inverse(T_V_C), volume.voxel,
-                           volume.trunc, 2.0, blocks, a_t, a_w)
-        naive.integrate_blocks(depth, CAM, geometry.inverse(T_V_C), volume.voxel, volume.trunc, 2, blocks, b_t, b_w)
+                           volume.trunc, behind, 2.0, blocks, a_t, a_w)
+        naive.integrate_blocks(depth, CAM, geometry.inverse(T_V_C), volume.voxel, volume.trunc, 2, blocks, b_t, b_w,
+                               trunc_behind=behind)
     np.testing.assert_array_equal(a_w, b_w)
     assert a_w.max() == 2 and np.count_nonzero(a_w) > 1000
     assert np.abs(a_t.astype(int) - b_t).max() <= 1  # rounding of the int16 mean
+    seen = a_t != k.UNSEEN
+    # nothing is more than trunc_behind behind the surface (values are sdf / trunc)
+    assert a_t[seen].min() / k.TSDF_SCALE >= -behind_fraction - 1e-4
 
 
 def test_carving_marks_match_naive():
@@ -237,13 +243,20 @@ def test_surface_points_and_front_projection_of_a_plane():
     assert len(points) > 100
     np.testing.assert_allclose(points[:, 1], -0.123, atol=0.01 * 0.1)
     np.testing.assert_allclose(normals[:, 1], 1.0, atol=1e-3)  # out of the wall, towards the camera
-    y_hit = k.front_projection(volume.tsdf, volume.blocks_seen, volume.voxel, volume.trunc, volume.T_V_W, -10, -10,
-                               20, 20, 0.25, -0.25, 0.01)
+    y_hit, observed = k.front_projection(volume.tsdf, volume.blocks_seen, volume.voxel, volume.trunc, volume.T_V_W,
+                                         -10, -10, 20, 20, 0.25, -0.25, 0.01)
     seen = np.isfinite(y_hit)
     assert seen.mean() > 0.5
     np.testing.assert_allclose(y_hit[seen], -0.123, atol=0.001)
+    assert observed[seen].all()  # a surface found is a cell observed
     # jumping over unseen blocks changes nothing: the same as marching every sample (all blocks "seen")
-    every = k.front_projection(volume.tsdf, np.ones_like(volume.blocks_seen), volume.voxel, volume.trunc,
-                               volume.T_V_W, -10, -10, 20, 20, 0.25, -0.25, 0.01)
+    every, observed_every = k.front_projection(volume.tsdf, np.ones_like(volume.blocks_seen), volume.voxel,
+                                               volume.trunc, volume.T_V_W, -10, -10, 20, 20, 0.25, -0.25, 0.01)
     np.testing.assert_array_equal(y_hit, every)
+    np.testing.assert_array_equal(observed, observed_every)
     assert volume.blocks_seen.mean() < 0.5  # there were unseen blocks to jump
+    # cells whose lines never meet a seen voxel are reported unobserved: all of an empty volume
+    empty = TsdfVolume(geometry.transform(None, (-0.3, -0.3, -0.3)), (60, 60, 60), params)
+    y_none, observed_none = k.front_projection(empty.tsdf, empty.blocks_seen, empty.voxel, empty.trunc, empty.T_V_W,
+                                               -10, -10, 20, 20, 0.25, -0.25, 0.01)
+    assert np.isnan(y_none).all() and not observed_none.any()

@@ -76,6 +76,9 @@ class KinfuParams:
 
     voxel_size_m: float = 0.004
     truncation_voxels: float = 7.0  # truncation distance = 7 voxels
+    # Voxels are updated up to this share of the truncation distance behind the surface
+    # (KinectFusion and OpenCV: 1, symmetric)
+    truncation_behind_fraction: float = 1.0
     max_weight: int = 64
     raycast_step_factor: float = 0.25  # raycast step = truncation distance x factor
     icp_iterations: tuple[int, ...] = (10, 5, 4)  # per pyramid level, fine -> coarse (3 levels)
@@ -110,6 +113,8 @@ class KinfuParams:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.voxel_size_m) and self.voxel_size_m > 0):
             raise ConfigError(f"voxel_size_m: must be a positive number of metres, got {self.voxel_size_m!r}")
+        if not 0.0 < self.truncation_behind_fraction <= 1.0:
+            raise ConfigError(f"truncation_behind_fraction: must be in (0, 1], got {self.truncation_behind_fraction!r}")
         object.__setattr__(self, "projection", ProjectionMethod(self.projection))
         iterations = tuple(int(n) for n in self.icp_iterations)
         if not iterations or min(iterations) < 0:
@@ -157,6 +162,11 @@ class FusedParams(KinfuParams):
     # ... except along an axis where tf's offset from the tracked poses trends by more than this
     # over the scan: there tf is drifting and the first frame's offset is kept
     reanchor_max_trend_m: float = 0.01
+    # Half the band behind the surface: a box's corner lies behind the box in oblique views, and a
+    # full-depth negative band there outvotes the views that see past it, so the projection grew
+    # every box by 1-3 cells (measured on 6 realistic scans at 4 mm: mismatch 1.86 -> 1.27 %, true
+    # ATE 1.56 -> 1.70 mm; 0.35: 1.20 % / 1.78 mm, 0.7: 1.53 % / 1.63 mm)
+    truncation_behind_fraction: float = 0.5
     # The compartment's own faces as the absolute reference: after re-anchoring, the model is moved
     # so that its pillar faces, back panel, floor and ceiling lie where the compartment says they are
     # (x = +-width/2, y = -depth/2, z = +-height/2). Surface points within the window of a face,
@@ -165,6 +175,9 @@ class FusedParams(KinfuParams):
     structure_anchor: bool = True
     structure_window_m: float = 0.015
     structure_min_points: int = 200
+    # A projection cell the scan never observed shows the empty compartment: its boards and pillars
+    # (distance 0) in the outermost rows and columns, the back panel elsewhere
+    structure_prior: bool = True
 
 
 @dataclass(frozen=True, kw_only=True)

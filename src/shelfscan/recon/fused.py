@@ -227,6 +227,20 @@ class FusedModel(KinfuModel):
     def T_C_W(self) -> np.ndarray:
         return self._anchor()[0]
 
+    def _unobserved_prior(self, D: np.ndarray, observed: np.ndarray) -> np.ndarray:
+        """A cell where the scan observed neither a surface nor free space (its lines met only unseen
+        voxels, or the inside of a solid) shows the empty compartment, as the structure anchor assumes
+        it: the projection's outermost rows and columns touch the boards and pillars (the grid's cells
+        [i v, (i + 1) v) put the faces at -x_end, -z_end on their lower edges and x_end, z_end inside
+        the last ones), which reach the front side: distance 0 there; the back panel elsewhere. The
+        boards' and pillars' front faces are often out of every view (measured: 0.64 % of the
+        realistic projections, the larger half of the mismatch)."""
+        if not self.params.structure_prior:
+            return D
+        ring = np.zeros(D.shape, bool)
+        ring[[0, -1], :] = ring[:, [0, -1]] = True
+        return np.where(ring & ~observed, 0.0, D)
+
     def summary(self) -> dict:
         """Model-level diagnostics for summary.json: where the anchor put the model, and why."""
         return {"anchor": self._anchor()[1]}

@@ -40,6 +40,7 @@ class TsdfVolume:
         self.params = params
         self.voxel = params.voxel_size_m
         self.trunc = params.truncation_distance_m
+        self.trunc_behind = params.truncation_behind_fraction * self.trunc
         self.T_W_V = np.asarray(T_W_V, float)
         self.T_V_W = geometry.inverse(self.T_W_V)
         dims = tuple(int(n) for n in dims)
@@ -70,15 +71,16 @@ class TsdfVolume:
         frame_blocks = np.zeros_like(self.blocks_seen)
         # a pixel every ~half a block at 1 m is enough to find every block the band crosses
         stride = max(1, int(0.5 * k.BLOCK * self.voxel * camera.fx / 1.0))
-        k.mark_blocks(depth, x_over_z, y_over_z, T_V_C, self.voxel, self.trunc, min(stride, 4), frame_blocks)
+        k.mark_blocks(depth, x_over_z, y_over_z, T_V_C, self.voxel, self.trunc, self.trunc_behind, min(stride, 4),
+                      frame_blocks)
         if self.params.free_space_carving:
             k.mark_seen_in_front(depth, x_over_z, y_over_z, T_V_C, self.voxel, self.trunc, 2 * min(stride, 4),
                                  self.blocks_seen, frame_blocks)
         blocks = np.argwhere(frame_blocks)
         self.blocks_seen |= frame_blocks
         return k.integrate_blocks(depth, camera.fx, camera.fy, camera.cx, camera.cy, geometry.inverse(T_V_C),
-                                  self.voxel, self.trunc, float(self.params.max_weight), blocks, self.tsdf,
-                                  self.weight)
+                                  self.voxel, self.trunc, self.trunc_behind, float(self.params.max_weight), blocks,
+                                  self.tsdf, self.weight)
 
     def raycast(self, camera: PinholeCamera, T_W_C: np.ndarray, max_range_m: float = 10.0):
         """(depth, vertices, normals) seen from T_W_C; vertices and normals in the world frame."""
@@ -296,12 +298,16 @@ class KinfuModel:
         y_front = (g.j_max + 1) * v
         y_back = g.j_min * v
         T_V_C = vol.T_V_W @ geometry.inverse(self.T_C_W())
-        y_hit = k.front_projection(vol.tsdf, vol.blocks_seen, vol.voxel, vol.trunc, T_V_C, g.i_min, g.k_min, n_x, n_z,
-                                   y_front, y_back, v)
+        y_hit, observed = k.front_projection(vol.tsdf, vol.blocks_seen, vol.voxel, vol.trunc, T_V_C, g.i_min, g.k_min,
+                                             n_x, n_z, y_front, y_back, v)
         # the cell holding the surface, as Alg. 2 reports it: v * (j_max - j)
         j = np.floor(y_hit / v + 1e-9)
         D = np.where(np.isnan(y_hit), fall_through, v * (g.j_max - j))
-        return D.astype(np.float32)
+        return self._unobserved_prior(D, observed).astype(np.float32)
+
+    def _unobserved_prior(self, D: np.ndarray, observed: np.ndarray) -> np.ndarray:
+        """What a cell the scan never observed shows: nothing up to the back (the fall-through)."""
+        return D
 
     def cloud(self) -> tuple[np.ndarray, np.ndarray | None, dict]:
         points, normals = self.tracker.volume.surface_points()

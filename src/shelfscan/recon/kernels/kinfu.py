@@ -170,12 +170,12 @@ def vertex_normal_maps(depth, fx, fy, cx, cy, vertices=None, normals=None):
 # --- TSDF volume ----------------------------------------------------------------------------------
 
 @njit(**NJIT_OPTIONS)
-def mark_blocks(depth, x_over_z, y_over_z, T_V_C, voxel, trunc, stride, block_mask):
-    """Set block_mask for every block the band [d - trunc, d + trunc] of a sampled pixel crosses."""
+def mark_blocks(depth, x_over_z, y_over_z, T_V_C, voxel, trunc, trunc_behind, stride, block_mask):
+    """Set block_mask for every block the band [d - trunc, d + trunc_behind] of a sampled pixel crosses."""
     h, w = depth.shape
     nbx, nby, nbz = block_mask.shape
     block_m = BLOCK * voxel
-    n_steps = int(math.ceil(2.0 * trunc / (0.5 * block_m))) + 1
+    n_steps = int(math.ceil((trunc + trunc_behind) / (0.5 * block_m))) + 1
     marked = 0
     for v in range(0, h, stride):
         for u in range(0, w, stride):
@@ -184,7 +184,7 @@ def mark_blocks(depth, x_over_z, y_over_z, T_V_C, voxel, trunc, stride, block_ma
                 continue
             rx, ry = x_over_z[u], y_over_z[v]
             for s in range(n_steps):
-                t = d - trunc + 2.0 * trunc * s / (n_steps - 1)
+                t = d - trunc + (trunc + trunc_behind) * s / (n_steps - 1)
                 if t <= 0.0:
                     continue
                 cx_, cy_, cz_ = t * rx, t * ry, t
@@ -235,11 +235,12 @@ def mark_seen_in_front(depth, x_over_z, y_over_z, T_V_C, voxel, trunc, stride, b
 
 
 @njit(**NJIT_FAST_PARALLEL_OPTIONS)
-def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, max_weight, blocks, tsdf, weight):
+def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, trunc_behind, max_weight, blocks, tsdf, weight):
     """Projective TSDF update (KinectFusion eq. 6-11) of every voxel of the listed blocks.
 
-    sdf = D(pixel) - z (projective distance along the optical axis), nearest pixel; voxels more than
-    `trunc` behind the surface are left alone; the running weighted mean is capped at max_weight.
+    sdf = D(pixel) - z (projective distance along the optical axis), nearest pixel, in units of
+    `trunc` (clipped at 1 in front); voxels more than `trunc_behind` behind the surface are left
+    alone (KinectFusion: trunc_behind = trunc); the running weighted mean is capped at max_weight.
     """
     h, w = depth.shape
     nx, ny, nz = tsdf.shape
@@ -270,7 +271,7 @@ def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, max_weight, blo
                     if not (d > 0.0):
                         continue
                     sdf = d - pz
-                    if sdf < -trunc:
+                    if sdf < -trunc_behind:
                         continue
                     value = min(1.0, sdf / trunc)
                     w_old = 0.0 if tsdf[i, j, k] == UNSEEN else np.float64(weight[i, j, k])
@@ -634,13 +635,15 @@ def extract_surface_points(tsdf, voxel):
 
 @njit(**NJIT_OPTIONS)
 def _march_front(tsdf, block_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m):
-    """y of the first surface on the line (x, z) marched from y_front along -y, or NaN.
+    """(y of the first surface on the line (x, z) marched from y_front along -y, or NaN; whether the
+    march met a surface or free space — a seen voxel in front of any surface — before it stopped).
 
     Every sample inside an unseen block is NaN (all its voxels are unseen), so the march jumps to
     the first sample of its step grid beyond the block: the same samples, the same answer."""
     f_prev = np.nan
     y_prev = y_front_m
     y_close = np.nan
+    seen = False
     block_m = BLOCK * voxel
     # the line in the volume frame: p(s) = start - s * step * direction
     dx, dy, dz = T_V_P[0, 1], T_V_P[1, 1], T_V_P[2, 1]
@@ -657,20 +660,21 @@ def _march_front(tsdf, block_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_
             left = _cell_exit(px, py, pz, -dx, -dy, -dz, bi, bj, bk, block_m)
             skip = max(1, int(math.floor(left / step)))
             if not math.isnan(y_close) and y_close - (y_front_m - (s + skip - 1) * step) > cell_m:
-                return y_close  # the stepping march would have stopped in here
+                return y_close, seen  # the stepping march would have stopped in here
             f_prev, y_prev = np.nan, y_front_m - (s + skip - 1) * step
             s += skip
             continue
         f = _trilinear(tsdf, px, py, pz, voxel)
         if not math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and f <= 0.0:
-            return y_prev + (y - y_prev) * f_prev / (f_prev - f)
+            return y_prev + (y - y_prev) * f_prev / (f_prev - f), True
         if not math.isnan(f) and abs(f) <= near and math.isnan(y_close):
             y_close = y
         if not math.isnan(y_close) and y_close - y > cell_m:
-            return y_close  # close to a surface for a whole cell, never through it
+            return y_close, True  # close to a surface for a whole cell, never through it
+        seen = seen or f > 0.0  # (NaN > 0 is False)
         f_prev, y_prev = f, y
         s += 1
-    return y_close
+    return y_close, seen
 
 
 @njit(**NJIT_PARALLEL_OPTIONS)
@@ -682,9 +686,12 @@ def front_projection(tsdf, block_mask, voxel, trunc, T_V_P, i_min, k_min, n_x, n
     centre and 0.45 c towards each side in x and z); on each, the surface is where it first crosses
     + -> -, or where it first comes within half a cell of a surface it never crosses (a board lying
     on the cell's face, as the floor does at z = -z_end). The front-most of the five is the cell's
-    first surface, as Alg. 2 counts a voxel that holds any surface point. Returns its y (NaN: none).
+    first surface, as Alg. 2 counts a voxel that holds any surface point. Returns its y (NaN: none)
+    and whether any of the five lines met a surface or free space (False: the scan never observed the
+    cell, or saw only the inside of a solid there).
     """
     y_hit = np.full((n_x, n_z), np.nan)
+    observed = np.zeros((n_x, n_z), np.bool_)
     step = 0.5 * voxel
     near = 0.5 * cell_m / trunc  # half a cell, in TSDF units
     n_steps = int(math.ceil((y_front_m - y_back_m) / step)) + 1
@@ -695,8 +702,9 @@ def front_projection(tsdf, block_mask, voxel, trunc, T_V_P, i_min, k_min, n_x, n
             for o in range(offsets.shape[0]):
                 x = (ii + i_min + 0.5 + offsets[o, 0]) * cell_m
                 z = (kk + k_min + 0.5 + offsets[o, 1]) * cell_m
-                y = _march_front(tsdf, block_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m)
+                y, seen = _march_front(tsdf, block_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m)
+                observed[ii, kk] = observed[ii, kk] or seen
                 if not math.isnan(y) and (math.isnan(best) or y > best):
                     best = y
             y_hit[ii, kk] = best
-    return y_hit
+    return y_hit, observed
