@@ -660,7 +660,7 @@ def _march_front(tsdf, block_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_
             left = _cell_exit(px, py, pz, -dx, -dy, -dz, bi, bj, bk, block_m)
             skip = max(1, int(math.floor(left / step)))
             if not math.isnan(y_close) and y_close - (y_front_m - (s + skip - 1) * step) > cell_m:
-                return y_close, seen  # the stepping march would have stopped in here
+                return y_close, True  # the stepping march would have stopped in here
             f_prev, y_prev = np.nan, y_front_m - (s + skip - 1) * step
             s += skip
             continue
@@ -674,7 +674,7 @@ def _march_front(tsdf, block_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_
         seen = seen or f > 0.0  # (NaN > 0 is False)
         f_prev, y_prev = f, y
         s += 1
-    return y_close, seen
+    return y_close, seen or not math.isnan(y_close)
 
 
 @njit(**NJIT_PARALLEL_OPTIONS)
