@@ -55,6 +55,8 @@ class TsdfVolume:
         self.tsdf = np.full(dims[::-1], k.UNSEEN, np.int16).T
         self.weight = np.zeros(dims[::-1], np.uint8).T
         self.blocks_seen = np.zeros(tuple(-(-n // k.BLOCK) for n in dims), np.uint8)
+        self._updates = 0  # integrations and resets so far: what the surface cache is valid for
+        self._surface: tuple[int, np.ndarray, np.ndarray] | None = None
 
     @property
     def nbytes(self) -> int:
@@ -64,8 +66,10 @@ class TsdfVolume:
         self.tsdf[:] = k.UNSEEN
         self.weight[:] = 0
         self.blocks_seen[:] = 0
+        self._updates += 1
 
     def integrate(self, depth: np.ndarray, camera: PinholeCamera, T_W_C: np.ndarray) -> int:
+        self._updates += 1
         T_V_C = self.T_V_W @ T_W_C
         x_over_z, y_over_z = camera.rays()
         frame_blocks = np.zeros_like(self.blocks_seen)
@@ -91,9 +95,15 @@ class TsdfVolume:
         return depth, vertices @ R.T + t, normals @ R.T
 
     def surface_points(self) -> tuple[np.ndarray, np.ndarray]:
-        """Zero crossings (world frame) with unit normals pointing out of the surface."""
-        points, normals = k.extract_surface_points(self.tsdf, self.voxel)
-        return points @ self.T_W_V[:3, :3].T + self.T_W_V[:3, 3], normals @ self.T_W_V[:3, :3].T
+        """Zero crossings (world frame) with unit normals pointing out of the surface; extracted once
+        per state of the volume (the Fused anchor and the cloud both ask; read-only arrays)."""
+        if self._surface is None or self._surface[0] != self._updates:
+            points, normals = k.extract_surface_points(self.tsdf, self.voxel)
+            points = points @ self.T_W_V[:3, :3].T + self.T_W_V[:3, 3]
+            normals = normals @ self.T_W_V[:3, :3].T
+            points.flags.writeable = normals.flags.writeable = False
+            self._surface = (self._updates, points, normals)
+        return self._surface[1], self._surface[2]
 
 
 class TrackingLost(FrameSkipped):

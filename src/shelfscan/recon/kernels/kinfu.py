@@ -170,10 +170,16 @@ def vertex_normal_maps(depth, fx, fy, cx, cy, vertices=None, normals=None):
 # --- TSDF volume ----------------------------------------------------------------------------------
 
 @njit(**NJIT_OPTIONS)
+def _block_of(px, py, pz, block_m, shape):
+    """(inside, bi, bj, bk): the block holding a volume-frame point, and whether the grid has it."""
+    bi, bj, bk = int(math.floor(px / block_m)), int(math.floor(py / block_m)), int(math.floor(pz / block_m))
+    return 0 <= bi < shape[0] and 0 <= bj < shape[1] and 0 <= bk < shape[2], bi, bj, bk
+
+
+@njit(**NJIT_OPTIONS)
 def mark_blocks(depth, x_over_z, y_over_z, T_V_C, voxel, trunc, trunc_behind, stride, block_mask):
     """Set block_mask for every block the band [d - trunc, d + trunc_behind] of a sampled pixel crosses."""
     h, w = depth.shape
-    nbx, nby, nbz = block_mask.shape
     block_m = BLOCK * voxel
     n_steps = int(math.ceil((trunc + trunc_behind) / (0.5 * block_m))) + 1
     marked = 0
@@ -191,10 +197,8 @@ def mark_blocks(depth, x_over_z, y_over_z, T_V_C, voxel, trunc, trunc_behind, st
                 px = T_V_C[0, 0] * cx_ + T_V_C[0, 1] * cy_ + T_V_C[0, 2] * cz_ + T_V_C[0, 3]
                 py = T_V_C[1, 0] * cx_ + T_V_C[1, 1] * cy_ + T_V_C[1, 2] * cz_ + T_V_C[1, 3]
                 pz = T_V_C[2, 0] * cx_ + T_V_C[2, 1] * cy_ + T_V_C[2, 2] * cz_ + T_V_C[2, 3]
-                bi = int(math.floor(px / block_m))
-                bj = int(math.floor(py / block_m))
-                bk = int(math.floor(pz / block_m))
-                if 0 <= bi < nbx and 0 <= bj < nby and 0 <= bk < nbz and block_mask[bi, bj, bk] == 0:
+                inside, bi, bj, bk = _block_of(px, py, pz, block_m, block_mask.shape)
+                if inside and block_mask[bi, bj, bk] == 0:
                     block_mask[bi, bj, bk] = 1
                     marked += 1
     return marked
@@ -207,7 +211,6 @@ def mark_seen_in_front(depth, x_over_z, y_over_z, T_V_C, voxel, trunc, stride, b
     surface that is not there (a flying pixel's, or one integrated at a wrong pose) fades as a dense
     volume's would; without this such blocks are never revisited. Returns the blocks newly marked."""
     h, w = depth.shape
-    nbx, nby, nbz = block_mask.shape
     block_m = BLOCK * voxel
     step = 0.5 * block_m
     ox, oy, oz = T_V_C[0, 3], T_V_C[1, 3], T_V_C[2, 3]
@@ -223,12 +226,9 @@ def mark_seen_in_front(depth, x_over_z, y_over_z, T_V_C, voxel, trunc, stride, b
             dz = T_V_C[2, 0] * rx + T_V_C[2, 1] * ry + T_V_C[2, 2]
             t = step
             while t < d - trunc:
-                bi = int(math.floor((ox + t * dx) / block_m))
-                bj = int(math.floor((oy + t * dy) / block_m))
-                bk = int(math.floor((oz + t * dz) / block_m))
+                inside, bi, bj, bk = _block_of(ox + t * dx, oy + t * dy, oz + t * dz, block_m, block_mask.shape)
                 t += step
-                if 0 <= bi < nbx and 0 <= bj < nby and 0 <= bk < nbz and blocks_seen[bi, bj, bk] \
-                        and block_mask[bi, bj, bk] == 0:
+                if inside and blocks_seen[bi, bj, bk] and block_mask[bi, bj, bk] == 0:
                     block_mask[bi, bj, bk] = 1
                     marked += 1
     return marked
