@@ -148,6 +148,14 @@ def test_structure_offset_puts_the_model_faces_on_the_compartment():
     found, counts = structure_offset(points[no_pillars], normals[no_pillars], compartment, 0.015, 200)
     assert found[0] == 0.0 and counts[0] == 0
     np.testing.assert_allclose(found[1:], -offset[1:], atol=2e-4)
+    # the two pillars seen 4 mm apart (by different stretches of the scan), one by three times the
+    # points: the axis takes the mean of the faces, not the majority's
+    left = normals[:, 0] > 0.5
+    right = np.concatenate([points[normals[:, 0] < -0.5] + [0.004, 0, 0]] * 3)
+    found, _ = structure_offset(np.concatenate([points[left], right]),
+                                np.concatenate([normals[left], np.tile([-1.0, 0, 0], (len(right), 1))]),
+                                compartment, 0.015, 200)
+    assert abs(found[0] - (-offset[0] - 0.002)) < 2e-4
     # nothing seen: no correction
     found, counts = structure_offset(np.zeros((0, 3)), np.zeros((0, 3)), compartment, 0.015, 200)
     assert not found.any() and counts == [0, 0, 0]
@@ -194,3 +202,29 @@ def test_structure_prior_fills_only_unobserved_wall_cells(tmp_path):
     without = model.projection()
     changed = with_prior != without
     assert not (changed & ~ring).any() and (with_prior[changed] == 0).all()
+
+
+def test_structure_anchor_weighs_each_axis_by_what_the_depth_constrained(tmp_path):
+    """In an empty compartment the depth cannot see motion along the shelf between the pillars: that
+    axis is degenerate there, and the faces' offset along it gets the constrained share of weight;
+    across the shelf and vertically the depth constrains every frame and the faces decide."""
+    import dataclasses
+
+    shares = {}
+    for arrangement in ("empty", "4-boxes"):
+        _, state = _travel_ratio(tmp_path / arrangement, "fused", FusedParams(voxel_size_m=0.01), arrangement)
+        tracker = state.model.tracker
+        per_frame = np.array([d["degenerate_xyz"] for d in state.diagnostics if "degenerate_xyz" in d])
+        assert len(per_frame) == 48 and ((per_frame >= 0) & (per_frame <= 1 + 1e-9)).all()
+        np.testing.assert_allclose(tracker.degenerate_share, per_frame.mean(axis=0), atol=1e-3)
+        shares[arrangement] = tracker.degenerate_share
+        info = state.model.summary()["anchor"]
+        np.testing.assert_allclose(info["structure_weight"], 1 - tracker.degenerate_share)
+        # the reported offset is the weighted one: unweighted, it is the faces' offset alone
+        state.model.params = dataclasses.replace(state.model.params, structure_weight_by_constraint=False)
+        raw = state.model.summary()["anchor"]
+        np.testing.assert_allclose(info["structure_offset_m"],
+                                   np.array(raw["structure_offset_m"]) * info["structure_weight"], atol=1e-12)
+    # the smoke compartment is narrow: its pillars leave x to tf in a quarter of the frames
+    assert shares["empty"][0] > 0.1 and shares["4-boxes"][0] < 0.05
+    assert (shares["empty"][1:] < 0.05).all()

@@ -155,6 +155,10 @@ class FusedParams(KinfuParams):
     # A direction is degenerate when the depth's information along it is below this many times the
     # prior's: there the prior's value is taken instead of the ICP solution.
     degeneracy_factor: float = 0.1
+    # ... and a translation axis is degenerate where less than this share of the model's surface in
+    # view faces along it (normal within ~32 deg; measured: 0.0-0.3 % between the pillars of an empty
+    # compartment, 4-20 % with a pillar's or a box's side in view)
+    facing_min_fraction: float = 0.01
     huber_delta_m: float = 0.01  # robust weights against flying pixels and missing returns; 0 = off
     use_prior: bool = True  # ablation switches
     degeneracy_handling: bool = True
@@ -175,6 +179,9 @@ class FusedParams(KinfuParams):
     structure_anchor: bool = True
     structure_window_m: float = 0.015
     structure_min_points: int = 200
+    # ... weighted, per axis, by the share of frames whose depth constrained that axis (the rest of the
+    # weight stays with tf's mean): in an empty compartment the pillars fix only the frames seeing them
+    structure_weight_by_constraint: bool = True
     # A projection cell the scan never observed shows the empty compartment: its boards and pillars
     # (distance 0) in the outermost rows and columns, the back panel elsewhere
     structure_prior: bool = True

@@ -26,6 +26,7 @@ from shelfscan.errors import FrameSkipped
 from shelfscan.recon.kinfu import KinfuModel, KinfuTracker
 
 AXES = ("rx", "ry", "rz", "x", "y", "z")  # u coordinates, in the compartment frame
+FACING_COS = 0.85  # a surface faces along an axis when its normal is within ~32 deg of it
 
 
 def _skew(c: np.ndarray) -> np.ndarray:
@@ -48,6 +49,9 @@ class FusedTracker(KinfuTracker):
         self._anchor_count = 0
         self._anchor_first_ns: int | None = None
         self._anchor_last_s = 0.0
+        # per translation axis: the summed share of it that lay in the depth's degenerate directions
+        self._degenerate_sum = np.zeros(3)
+        self._tracked_with_prior = 0
 
     def reset(self) -> None:
         super().reset()
@@ -58,6 +62,12 @@ class FusedTracker(KinfuTracker):
     def anchor_frames(self) -> int:
         """Frames whose (tf, tracked) pose pair the anchor holds."""
         return self._anchor_count
+
+    @property
+    def degenerate_share(self) -> np.ndarray:
+        """Per translation axis (x, y, z): the mean over the frames tracked with a prior of how much
+        of that axis lay in directions the depth could not constrain (1 = always taken from tf)."""
+        return self._degenerate_sum / max(self._tracked_with_prior, 1)
 
     def T_C_W(self) -> np.ndarray:
         """The tracker's world frame W in the compartment frame C, from every integrated frame's tf.
@@ -110,9 +120,24 @@ class FusedTracker(KinfuTracker):
                                    + p.odom_sigma_deg_per_s * dt_s))
         return np.diag([sigma_r ** -2] * 3 + [sigma_t ** -2] * 3)
 
+    def facing_shares(self) -> np.ndarray:
+        """Per world axis: the share of the model's surface in view (the last raycast) whose normal
+        lies within acos(FACING_COS) of that axis; 0 where nothing is in view."""
+        normals = self._model[0][2]
+        valid = ~np.isnan(normals[..., 0])
+        seen = int(np.count_nonzero(valid))
+        if not seen:
+            return np.zeros(3)
+        return np.count_nonzero(np.abs(normals[valid]) > FACING_COS, axis=0) / seen
+
     def _track_fused(self, levels, T_prior: np.ndarray, info_prior: np.ndarray):
         p = self.params
-        last = {"eig": np.zeros(6), "constrained": np.ones(6, bool)}
+        last = {"eig": np.zeros(6), "constrained": np.ones(6, bool), "remapped": np.zeros((6, 6))}
+        # Translation axes no surface in view faces: the Hessian cannot tell them (noisy normals of the
+        # surfaces parallel to them give it spurious information, and ICP slid ~1 mm a frame along an
+        # empty shelf), so the step along them is the prior's whatever the eigenvalues say.
+        facing = self.facing_shares()
+        unseen_axes = [np.eye(6)[:, 3 + a] for a in range(3) if facing[a] < p.facing_min_fraction]
 
         def solve(A, b, inliers, level, T):
             # xi = (omega, tau) -> u = (omega, d), d = tau + omega x c: the camera centre's motion
@@ -132,25 +157,36 @@ class FusedTracker(KinfuTracker):
             eig, vectors = np.linalg.eigh(A_u)
             prior_along = np.einsum("ij,ik,kj->j", vectors, info_prior, vectors)
             constrained = eig >= p.degeneracy_factor * prior_along
-            last["eig"], last["constrained"] = eig, constrained
+            # the projection onto the directions that take the prior's value
+            weak = np.column_stack([vectors[:, ~constrained]] + unseen_axes) if (~constrained).any() or unseen_axes \
+                else np.zeros((6, 0))
+            basis, singular, _ = np.linalg.svd(weak, full_matrices=False)
+            basis = basis[:, singular > 1e-9]
+            remapped = basis @ basis.T
+            last.update(eig=eig, constrained=constrained, remapped=remapped)
             if not p.use_prior and inliers < 6:
                 return None
             step = np.linalg.lstsq(H, g, rcond=None)[0]
             if p.degeneracy_handling:
-                P = vectors[:, constrained] @ vectors[:, constrained].T
-                step = P @ step + (np.eye(6) - P) @ to_prior
+                step = step - remapped @ step + remapped @ to_prior
             return M_inv @ step
 
         T, stats = self._icp(levels, T_prior.copy(), solve, p.huber_delta_m)
         eig, constrained = last["eig"], last["constrained"]
+        # how much of each translation axis the remapping took from the prior
+        degenerate_xyz = np.diag(last["remapped"])[3:] if p.degeneracy_handling else np.zeros(3)
         # with a prior, a blinded sensor is no failure: the odometry carries the frame
         turned = self._check(levels, stats, T_prior, T, need_inliers=not p.use_prior, what="depth moved the prior")
         stats.update({
             "eigenvalues": [float(e) for e in eig],
             "constrained": [int(x) for x in constrained],
+            "facing_xyz": [round(float(x), 4) for x in facing],
             "prior_correction_mm": 1e3 * float(np.linalg.norm(T[:3, 3] - T_prior[:3, 3])),
             "prior_correction_deg": turned,
+            "degenerate_xyz": [round(float(x), 4) for x in degenerate_xyz],
         })
+        self._degenerate_sum += degenerate_xyz
+        self._tracked_with_prior += 1
         return T, stats
 
     def process_fused(self, depth, camera, T_W_C_hint: np.ndarray, stamp_ns: int):
@@ -178,18 +214,26 @@ def compartment_faces(compartment: Compartment) -> list[tuple[int, float, int]]:
 
 def structure_offset(points_C: np.ndarray, normals_C: np.ndarray, compartment: Compartment, window_m: float,
                      min_points: int, min_cos: float = 0.9) -> tuple[np.ndarray, list[int]]:
-    """Translation that puts the model's compartment faces onto the compartment's: per axis, the
-    median of (face coordinate - point coordinate) over the surface points within window_m of a face
-    of that axis whose normal is within acos(min_cos) of the face's; 0 for an axis with fewer than
-    min_points such points. Returns (offset, points per axis)."""
+    """Translation that puts the model's compartment faces onto the compartment's: per face, the
+    median of (face coordinate - point coordinate) over the surface points within window_m of it
+    whose normal is within acos(min_cos) of the face's; per axis, the mean over its faces with at
+    least min_points such points (0 if none has). The faces of an axis count alike, not by their
+    points: the two pillars are often seen by different stretches of a scan, and the model's offset
+    that fits the whole scan lies between theirs. Returns (offset, points per axis)."""
     offset, counts = np.zeros(3), []
     for axis in range(3):
-        votes = [coord - points_C[sel, axis] for a, coord, sign in compartment_faces(compartment) if a == axis
-                 for sel in [(np.abs(points_C[:, axis] - coord) < window_m) & (normals_C[:, axis] * sign > min_cos)]]
-        votes = np.concatenate(votes) if votes else np.zeros(0)
-        counts.append(int(len(votes)))
-        if len(votes) >= min_points:
-            offset[axis] = float(np.median(votes))
+        medians, total = [], 0
+        for a, coord, sign in compartment_faces(compartment):
+            if a != axis:
+                continue
+            sel = (np.abs(points_C[:, axis] - coord) < window_m) & (normals_C[:, axis] * sign > min_cos)
+            votes = coord - points_C[sel, axis]
+            total += len(votes)
+            if len(votes) >= min_points:
+                medians.append(float(np.median(votes)))
+        counts.append(int(total))
+        if medians:
+            offset[axis] = float(np.mean(medians))
     return offset, counts
 
 
@@ -199,7 +243,7 @@ class FusedModel(KinfuModel):
     def __init__(self, compartment: Compartment, params: FusedParams) -> None:
         super().__init__(compartment, params)
         self.tracker = FusedTracker(self.tracker.volume, params)
-        self._anchor_cache: tuple[int, np.ndarray, dict] | None = None
+        self._anchor_cache: tuple[tuple, np.ndarray, dict] | None = None
 
     requires_pose_hint = True  # the increment of every frame comes from tf
 
@@ -208,9 +252,10 @@ class FusedModel(KinfuModel):
         self._anchor_cache = None
 
     def _anchor(self) -> tuple[np.ndarray, dict]:
-        """(T_C_W, what fixed it); computed once per integrated frame count (outputs ask three times)."""
+        """(T_C_W, what fixed it); computed once per integrated frame count and parameters (outputs ask
+        three times)."""
         n = self.tracker.anchor_frames
-        if self._anchor_cache is None or self._anchor_cache[0] != n:
+        if self._anchor_cache is None or self._anchor_cache[0] != (n, self.params):
             T = self.tracker.T_C_W()
             info = {"frames": n}
             p = self.params
@@ -218,10 +263,16 @@ class FusedModel(KinfuModel):
                 points, normals = self.tracker.volume.surface_points()
                 offset, counts = structure_offset(points @ T[:3, :3].T + T[:3, 3], normals @ T[:3, :3].T,
                                                   self.compartment, p.structure_window_m, p.structure_min_points)
+                # Along an axis the depth left to tf for part of the scan, the tracked poses there carry
+                # tf's error of that moment, so the faces' offset (seen from a few frames, often only near
+                # the pillars) fits those frames, and tf's mean the others: weight by the constrained share.
+                weight = 1.0 - self.tracker.degenerate_share if p.structure_weight_by_constraint else np.ones(3)
+                offset = offset * weight
                 T = geometry.transform(None, offset) @ T
-                info.update(structure_offset_m=offset.tolist(), structure_points=counts)
+                info.update(structure_offset_m=offset.tolist(), structure_points=counts,
+                            structure_weight=weight.tolist())
             info["T_C_W"] = T.tolist()
-            self._anchor_cache = (n, T, info)
+            self._anchor_cache = ((n, self.params), T, info)
         return self._anchor_cache[1], self._anchor_cache[2]
 
     def T_C_W(self) -> np.ndarray:
