@@ -5,7 +5,9 @@
 Variants: assisted (hits), kinfu, fused without prior (starts from the tf increment, plain ICP),
 fused with the prior but neither degeneracy handling nor re-anchoring, fused without re-anchoring
 (anchored at the first tf pose), fused without the structure anchor (tf re-anchoring only), fused
-with KinectFusion's full truncation band behind the surface, fused without the structure prior for
+whose structure anchor ignores what the depth constrained (unweighted), fused whose degeneracy test
+is the Hessian's eigenvalues alone (no facing-surface rule), fused with KinectFusion's full
+truncation band behind the surface, fused without the structure prior for
 unobserved cells, and full fused. Per recording: true ATE, travel ratio, mismatch against the
 analytic projection, median ms per frame; then the means. Simulates the thesis data set's
 realistic recordings into --work if missing. Writes bench/results/fused-ablation.md.
@@ -37,6 +39,9 @@ def variants(voxel: float) -> dict:
                                                    structure_anchor=False)),
         "fused, no re-anchoring": ("fused", FusedParams(voxel_size_m=voxel, reanchor=False, structure_anchor=False)),
         "fused, no structure anchor": ("fused", FusedParams(voxel_size_m=voxel, structure_anchor=False)),
+        "fused, structure anchor unweighted": ("fused", FusedParams(voxel_size_m=voxel,
+                                                                    structure_weight_by_constraint=False)),
+        "fused, eigenvalues alone find degeneracy": ("fused", FusedParams(voxel_size_m=voxel, facing_min_fraction=0.0)),
         "fused, full band behind": ("fused", FusedParams(voxel_size_m=voxel, truncation_behind_fraction=1.0)),
         "fused, no structure prior": ("fused", FusedParams(voxel_size_m=voxel, structure_prior=False)),
         "fused": ("fused", FusedParams(voxel_size_m=voxel)),

@@ -1,5 +1,5 @@
 # Issue #6 over the thesis grid's voxel sizes and downsampling rates, realistic recordings only:
-#   shelfscan sweep /tmp/shelfscan-calibration/thesis --db /tmp/whole/r.sqlite --grid bench/fused_whole_grid.yaml
+#   python bench/fused_whole_grid.py   (or: shelfscan sweep DATASET --db FILE --grid bench/fused_whole_grid.yaml)
 downsample: [1, 2, 4, 8]
 recordings: [realistic_left_empty, realistic_left_1-box, realistic_left_1-stack, realistic_left_2-boxes,
              realistic_left_2-stacks, realistic_left_4-boxes, realistic_left_4-stacks, realistic_right_empty,

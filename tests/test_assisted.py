@@ -41,6 +41,18 @@ def test_ideal_projection_matches_analytic_truth(thesis_pair, tmp_path, voxel):
     assert m["travel_estimated_m"] == pytest.approx(m["travel_true_m"], abs=1e-4)
 
 
+def test_downsampled_travel_is_measured_over_the_same_frames(thesis_pair, tmp_path):
+    """Every 8th image ends the run up to 7 images before the recording does: the true travel it is
+    scored against is the truth's over the frames the run integrated, not the recording's."""
+    name = "ideal_left_4-stacks"
+    _, m = _run(thesis_pair / f"{name}.bag", thesis_pair / f"{name}.yaml", tmp_path, voxel_size_m=0.004,
+                downsample=8)
+    assert m["frames_integrated"] == 19
+    assert m["travel_estimated_m"] == pytest.approx(m["travel_true_m"], abs=1e-4)
+    whole_recording = yaml.safe_load((thesis_pair / f"{name}.yaml").read_text())["true_travel_m"]
+    assert m["travel_true_m"] < whole_recording - 0.005  # the last image kept is the 145th of 146
+
+
 def test_realistic_errors_are_visibly_larger(thesis_pair, tmp_path):
     scores = {}
     for mode in ("ideal", "realistic"):

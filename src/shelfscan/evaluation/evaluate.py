@@ -74,7 +74,7 @@ def evaluate_run(run_dir: Path | str, recording_yaml: Path | str, reference: Pat
             "mismatch_analytic": metrics.mismatch_ratio(D, D_true),
             "within_voxel_analytic_interior": metrics.within_ratio(D, D_true, voxel, exclude=edges),
             "travel_estimated_m": metrics.travel_length(poses),
-            "travel_true_m": float(meta["true_travel_m"]),
+            "travel_true_m": metrics.true_travel(stamps, gt_stamps, gt_poses),
         }
         if ref_D is not None:
             if ref_D.shape != D.shape:

@@ -51,6 +51,16 @@ def travel_length(poses: np.ndarray) -> float:
     return float(np.linalg.norm(poses[-1, :3, 3] - poses[0, :3, 3]))
 
 
+def true_travel(est_stamps_ns, ref_stamps_ns, ref_poses) -> float:
+    """The true distance between the first and the last estimated frame (a downsampled run ends up
+    to N-1 images before the recording's last one, and would read as compressed against the whole
+    recording's length); nan when no estimate matches the truth's stamps."""
+    i, j = associate(est_stamps_ns, ref_stamps_ns)
+    if len(j) == 0:
+        return float("nan")
+    return float(np.linalg.norm(ref_poses[j[-1], :3, 3] - ref_poses[j[0], :3, 3]))
+
+
 def mismatch_ratio(D: np.ndarray, D_ref: np.ndarray, *, threshold_m: float = MISMATCH_THRESHOLD_M,
                    exclude: np.ndarray | None = None) -> float:
     """Share of cells whose values differ by more than threshold (thesis §3.4)."""
