@@ -17,11 +17,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from distributed import Client, LocalCluster, as_completed
-
 from shelfscan.sim.datasets import DATASETS, recording_name, simulate_dataset
 from shelfscan.sweep.grid import GRIDS, expand
-from shelfscan.sweep.runner import run_one
+from shelfscan.sweep.runner import execute
 from shelfscan.sweep.store import Store
 
 
@@ -41,11 +39,7 @@ def main() -> int:
         out = Path(tempfile.mkdtemp(prefix=f"sweep-bench-{workers}-"))
         store = Store(out / "r.sqlite")
         start = time.perf_counter()
-        with LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=None) as cluster, \
-                Client(cluster) as client:
-            futures = client.map(run_one, sample, dataset=str(data), artefacts=str(store.artefacts), pure=False)
-            for future in as_completed(futures):
-                store.add(future.result())
+        execute(sample, data, store, dask_local=workers, progress=False)  # the sweep's own engine
         wall = time.perf_counter() - start
         rows = store.rows()
         per_approach = {}

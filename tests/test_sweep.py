@@ -30,6 +30,22 @@ def test_thesis_grid_has_the_thesis_run_counts():
     assert len({r.key for r in runs}) == len(runs)
 
 
+def test_queue_runs_the_longest_first():
+    """The queue's order (and the ETA's weights): the 2 mm KinectFusion runs on every image first,
+    Assisted every 8th image last; a finer voxel, more images or a volumetric approach cost more."""
+    from shelfscan.sweep.runner import expected_cost_s
+
+    names = [recording_name(*r) for r in DATASETS["thesis"].recordings]
+    specs = sorted(expand(GRIDS["thesis"], names), key=expected_cost_s, reverse=True)
+    first, last = specs[0], specs[-1]
+    assert first.approach == "kinfu" and dict(first.params)["voxel_size_m"] == 0.002 and first.downsample == 1
+    assert last.approach == "assisted" and last.downsample == 8
+    by = {(s.approach, dict(s.params)["voxel_size_m"], s.downsample): expected_cost_s(s) for s in specs}
+    for voxel in (0.002, 0.003, 0.004, 0.005):
+        assert by[("kinfu", voxel, 1)] > by[("kinfu", voxel, 2)] > by[("assisted", voxel, 1)]
+    assert by[("kinfu", 0.002, 4)] > by[("kinfu", 0.003, 4)] > by[("kinfu", 0.005, 4)]
+
+
 def test_grid_errors_name_the_problem():
     with pytest.raises(ConfigError, match="unknown 'magic'"):
         expand({"approaches": {"magic": {}}}, ["a"])

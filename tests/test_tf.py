@@ -89,3 +89,21 @@ def test_cache_keeps_only_recent_history():
     with pytest.raises(LookupFailed) as info:
         tf.lookup("a", "b", 50 * S)
     assert info.value.reason == "tf_before_buffer"
+
+
+def test_quaternion_samples_match_matrix_samples():
+    """tf messages carry quaternions: set_transform_quat keeps them as they come (normalised; either
+    sign of a quaternion is the same rotation) and looks up as set_transform of the matrix does."""
+    rng = np.random.default_rng(7)
+    T0, T1, T_static = _random_T(rng), _random_T(rng), _random_T(rng)
+    by_matrix, by_quat = TfBuffer(max_gap_ns=10 * S), TfBuffer(max_gap_ns=10 * S)
+    for stamp, T, sign in ((0, T0, 1.0), (2 * S, T1, -1.0)):
+        by_matrix.set_transform("a", "b", stamp, T, static=False)
+        t, q = geometry.to_quat(T)
+        by_quat.set_transform_quat("a", "b", stamp, t, sign * 3.0 * q, static=False)
+    by_matrix.set_transform("b", "c", 0, T_static, static=True)
+    by_quat.set_transform_quat("b", "c", 0, *geometry.to_quat(T_static), static=True)
+    for stamp in (0, S // 3, S, 2 * S):
+        np.testing.assert_allclose(by_quat.lookup("a", "c", stamp), by_matrix.lookup("a", "c", stamp), atol=1e-12)
+    with pytest.raises(ValueError, match="zero quaternion"):
+        by_quat.set_transform_quat("a", "d", 0, (0, 0, 0), (0, 0, 0, 0), static=False)

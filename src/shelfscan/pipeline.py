@@ -68,9 +68,10 @@ def _stats_ms(seconds: list[float]) -> dict:
 
 
 def write_outputs(result: ReplayResult, out_dir: Path | str, options: ReplayOptions, *,
-                  annotated_png: bool = True) -> dict[str, dict]:
+                  annotated_png: bool = True, cloud: bool = True) -> dict[str, dict]:
     """Per compartment: trajectory.tum, projection.npy/.png, cloud.ply, summary.json. Returns the summaries.
-    annotated_png=False writes the bare projection picture (sweeps)."""
+    Sweeps write the bare projection picture (annotated_png=False) and no cloud (cloud=False: at 2 mm
+    extracting it took 0.85 s of a 7 s run, and nothing scores it)."""
     out_dir = Path(out_dir)
     summaries = {}
     agg = result.aggregator
@@ -86,8 +87,9 @@ def write_outputs(result: ReplayResult, out_dir: Path | str, options: ReplayOpti
         outputs.save_projection_png(folder / "projection.png", D, state.compartment,
                                     title=f"{result.recording.name} · {frame_id} · {agg.approach}",
                                     annotated=annotated_png)
-        points, normals, scalars = state.model.cloud()
-        outputs.write_ply(folder / "cloud.ply", points, normals=normals, scalars=scalars)
+        if cloud:
+            points, normals, scalars = state.model.cloud()
+            outputs.write_ply(folder / "cloud.ply", points, normals=normals, scalars=scalars)
         summary = {
             "recording": str(result.recording),
             "compartment": state.compartment.to_yaml_entry(),

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from shelfscan import geometry
 from shelfscan.errors import FrameError
 from shelfscan.geometry import PinholeCamera
 from shelfscan.io.images import DepthFrame, camera_from_info, decode_depth
@@ -19,15 +18,11 @@ def stamp_ns(header) -> int:
     return int(stamp.secs) * 1_000_000_000 + int(stamp.nsecs)
 
 
-def transform_msg_to_matrix(tf) -> np.ndarray:
-    t, r = tf.translation, tf.rotation
-    return geometry.from_quat((t.x, t.y, t.z), (r.x, r.y, r.z, r.w))
-
-
 def add_tf_message(buffer: TfBuffer, msg, *, static: bool) -> int:
     for ts in msg.transforms:
-        buffer.set_transform(ts.header.frame_id, ts.child_frame_id, stamp_ns(ts.header),
-                             transform_msg_to_matrix(ts.transform), static=static)
+        t, r = ts.transform.translation, ts.transform.rotation
+        buffer.set_transform_quat(ts.header.frame_id, ts.child_frame_id, stamp_ns(ts.header), (t.x, t.y, t.z),
+                                  (r.x, r.y, r.z, r.w), static=static)
     return len(msg.transforms)
 
 

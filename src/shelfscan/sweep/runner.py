@@ -107,7 +107,7 @@ def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
         bag = dataset / meta["bag"]
         result = replay(bag, load_compartments(dataset / f"{spec.recording}.yaml"), spec.approach, params, options)
         run_dir = artefacts / spec.key
-        summary = next(iter(write_outputs(result, run_dir, options, annotated_png=False).values()))
+        summary = next(iter(write_outputs(result, run_dir, options, annotated_png=False, cloud=False).values()))
         reference = _reference(dataset, meta, params.voxel_size_m, artefacts / "reference")
         metrics = next(iter(evaluate_run(run_dir, dataset / f"{spec.recording}.yaml", reference).values()))
         row.update({k: metrics.get(k) for k in ("ate_thesis_m", "ate_true_m", "mismatch_reference",
@@ -134,15 +134,34 @@ class SweepResult:
     wall_s: float
 
 
+def expected_cost_s(spec: RunSpec) -> float:
+    """Rough seconds of one run on one core, from the thesis grid measured on a 2-core machine
+    (146-image scans; a frame of a volumetric approach ~25 ms + 280 ms mm^2 / voxel^2, its direct
+    projection ~10 s mm^2 / voxel^2; an Assisted run ~1.5 s). Only orders the queue, longest first,
+    so that no long run is left alone at the end, and weighs the ETA."""
+    frames = 150 / spec.downsample
+    if spec.approach == "assisted":
+        return 1.0 + 0.003 * frames
+    voxel_mm = 1e3 * float(dict(spec.params).get("voxel_size_m", 0.004))
+    return 0.5 + 10.0 / voxel_mm ** 2 + frames * (0.025 + 0.28 / voxel_mm ** 2)
+
+
 class Progress:
-    def __init__(self, total: int, stream=sys.stderr) -> None:
-        self.total, self.done, self.failed, self.start, self.stream = total, 0, 0, time.monotonic(), stream
+    """Runs done / failed and an ETA that weighs each run by its expected cost (a mean over runs
+    would read minutes when the long runs, started first, are still going)."""
+
+    def __init__(self, todo: list[RunSpec], stream=sys.stderr) -> None:
+        self.total, self.done, self.failed, self.start, self.stream = len(todo), 0, 0, time.monotonic(), stream
+        self._cost = {spec.key: expected_cost_s(spec) for spec in todo}
+        self._cost_total = sum(self._cost.values())
+        self._cost_done = 0.0
 
     def update(self, row: dict) -> None:
         self.done += 1
         self.failed += row["status"] != "ok"
+        self._cost_done += self._cost.get(row["key"], 0.0)
         elapsed = time.monotonic() - self.start
-        eta = elapsed / self.done * (self.total - self.done)
+        eta = elapsed / max(self._cost_done, 1e-9) * (self._cost_total - self._cost_done)
         width = 30
         bar = "#" * int(width * self.done / max(self.total, 1))
         self.stream.write(f"\r[{bar:<{width}}] {self.done}/{self.total} runs, {self.failed} failed, "
@@ -158,10 +177,21 @@ def run_sweep(dataset: Path | str, db: Path | str, grid="thesis", *, workers: in
     specs = expand(load_grid(grid), dataset_recordings(dataset))
     done = store.done_keys()
     todo = [s for s in specs if s.key not in done]
-    bar = Progress(len(todo)) if progress and todo else None
     start = time.monotonic()
+    failed = execute(todo, dataset, store, workers=workers, scheduler=scheduler, dask_local=dask_local,
+                     progress=progress)
+    return SweepResult(len(specs), len(specs) - len(todo), len(todo), failed, time.monotonic() - start)
+
+
+def execute(todo: list[RunSpec], dataset: Path, store: Store, *, workers: int | None = None,
+            scheduler: str | None = None, dask_local: int | None = None, progress: bool = True) -> int:
+    """Run the specs, longest first, on a local process pool (default), a Dask LocalCluster of
+    dask_local workers, or the Dask scheduler at `scheduler`; the client alone writes the store.
+    Returns how many failed."""
+    todo = sorted(todo, key=expected_cost_s, reverse=True)
+    bar = Progress(todo) if progress and todo else None
     failed = 0
-    args = (str(dataset), str(store.artefacts.resolve()))
+    args = (str(Path(dataset).resolve()), str(store.artefacts.resolve()))
     if scheduler or dask_local:
         from distributed import Client, LocalCluster
         from distributed import as_completed as dask_completed
@@ -169,7 +199,9 @@ def run_sweep(dataset: Path | str, db: Path | str, grid="thesis", *, workers: in
         cluster = None if scheduler else LocalCluster(n_workers=dask_local, threads_per_worker=1,
                                                       processes=True, dashboard_address=None)
         with Client(scheduler or cluster) as client:
-            futures = client.map(run_one, todo, dataset=args[0], artefacts=args[1], pure=False)
+            # the scheduler runs higher priorities first: the queue's order
+            futures = [client.submit(run_one, spec, dataset=args[0], artefacts=args[1], pure=False,
+                                     priority=len(todo) - i) for i, spec in enumerate(todo)]
             for future in dask_completed(futures):
                 row = future.result()
                 store.add(row)
@@ -185,4 +217,4 @@ def run_sweep(dataset: Path | str, db: Path | str, grid="thesis", *, workers: in
                 store.add(row)
                 failed += row["status"] != "ok"
                 bar and bar.update(row)
-    return SweepResult(len(specs), len(specs) - len(todo), len(todo), failed, time.monotonic() - start)
+    return failed

@@ -30,11 +30,10 @@ class _Link:
     _quats: list[np.ndarray] = field(default_factory=list)
     _arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
-    def add(self, stamp_ns: int, T: np.ndarray) -> None:
+    def add(self, stamp_ns: int, t: np.ndarray, q: np.ndarray) -> None:
         if self.static:
-            self.static_T = T
+            self.static_T = geometry.from_quat(t, q)
             return
-        t, q = geometry.to_quat(T)
         self._stamps.append(int(stamp_ns))
         self._trans.append(t)
         self._quats.append(q)
@@ -109,12 +108,24 @@ class TfBuffer:
         return set(self._links) | {link.parent for link in self._links.values()}
 
     def set_transform(self, parent: str, child: str, stamp_ns: int, T_parent_child: np.ndarray, *, static: bool) -> None:
+        t, q = geometry.to_quat(np.asarray(T_parent_child, dtype=np.float64))
+        self.set_transform_quat(parent, child, stamp_ns, t, q, static=static)
+
+    def set_transform_quat(self, parent: str, child: str, stamp_ns: int, translation, quat_xyzw, *,
+                           static: bool) -> None:
+        """set_transform from a translation and a quaternion (x, y, z, w), as tf messages carry them
+        (the buffer keeps quaternions: no round trip through a matrix, ~0.15 s of a 146-image bag)."""
         parent, child = _clean(parent), _clean(child)
+        q = np.asarray(quat_xyzw, dtype=np.float64)
+        norm = float(np.sqrt(q @ q))
+        if not norm > 0.0:
+            raise ValueError(f"tf {parent} -> {child}: zero quaternion")
+        q = q / norm
         link = self._links.get(child)
         if link is None or link.parent != parent or link.static != static:
             # A new or re-parented link starts a fresh history: old samples belong to another tree.
             link = self._links[child] = _Link(parent, static)
-        link.add(stamp_ns, np.asarray(T_parent_child, dtype=np.float64))
+        link.add(stamp_ns, np.asarray(translation, dtype=np.float64), q)
         self._added += 1
         if self.cache_ns is not None and not static and self._added % 256 == 0:
             for other in self._links.values():
