@@ -362,6 +362,20 @@ def _cell_exit(ox, oy, oz, dx, dy, dz, ci, cj, ck, cell_m):
     return t_exit
 
 
+@njit(**NJIT_OPTIONS)
+def _group_mask(block_mask):
+    """Groups of GROUP^3 blocks, marked when any of their blocks is."""
+    nbx, nby, nbz = block_mask.shape
+    group_mask = np.zeros(((nbx + GROUP - 1) // GROUP, (nby + GROUP - 1) // GROUP, (nbz + GROUP - 1) // GROUP),
+                          np.uint8)
+    for i in range(nbx):
+        for j in range(nby):
+            for k in range(nbz):
+                if block_mask[i, j, k]:
+                    group_mask[i // GROUP, j // GROUP, k // GROUP] = 1
+    return group_mask
+
+
 @njit(**NJIT_FAST_PARALLEL_OPTIONS)
 def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_factor, max_range_m):
     """March each pixel's ray to the first + -> - zero crossing of the TSDF (KinectFusion §3.5).
@@ -379,15 +393,7 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
     step_min = trunc * step_factor
     ox, oy, oz = T_V_C[0, 3], T_V_C[1, 3], T_V_C[2, 3]
     origin = np.array([ox, oy, oz])
-    # groups of GROUP^3 blocks, marked when any of their blocks is: empty space is crossed a group at a time
-    nbx, nby, nbz = block_mask.shape
-    group_mask = np.zeros(((nbx + GROUP - 1) // GROUP, (nby + GROUP - 1) // GROUP, (nbz + GROUP - 1) // GROUP),
-                          np.uint8)
-    for block_i in range(nbx):  # names of their own: nothing here is shared with the prange body
-        for block_j in range(nby):
-            for block_k in range(nbz):
-                if block_mask[block_i, block_j, block_k]:
-                    group_mask[block_i // GROUP, block_j // GROUP, block_k // GROUP] = 1
+    group_mask = _group_mask(block_mask)  # empty space is crossed a group at a time
     group_m = GROUP * block_m
     # rows in interleaved order: a static split of prange then gives every thread rows from the
     # whole image (rays hitting the near floor are cheap, those reaching the back panel are not)
@@ -634,12 +640,13 @@ def extract_surface_points(tsdf, voxel):
 
 
 @njit(**NJIT_OPTIONS)
-def _march_front(tsdf, block_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m):
+def _march_front(tsdf, block_mask, group_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m):
     """(y of the first surface on the line (x, z) marched from y_front along -y, or NaN; whether the
     march met a surface or free space — a seen voxel in front of any surface — before it stopped).
 
     Every sample inside an unseen block is NaN (all its voxels are unseen), so the march jumps to
-    the first sample of its step grid beyond the block: the same samples, the same answer."""
+    the first sample of its step grid beyond the block, or beyond its group where no block of the
+    group is seen: the same samples, the same answer."""
     f_prev = np.nan
     y_prev = y_front_m
     y_close = np.nan
@@ -656,8 +663,12 @@ def _march_front(tsdf, block_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_
         bi, bj, bk = int(math.floor(px / block_m)), int(math.floor(py / block_m)), int(math.floor(pz / block_m))
         if (0 <= bi < block_mask.shape[0] and 0 <= bj < block_mask.shape[1] and 0 <= bk < block_mask.shape[2]
                 and block_mask[bi, bj, bk] == 0):
-            # metres along the march (direction -d) until the point leaves this block
-            left = _cell_exit(px, py, pz, -dx, -dy, -dz, bi, bj, bk, block_m)
+            # metres along the march (direction -d) until the point leaves this block or group
+            gi, gj, gk = bi // GROUP, bj // GROUP, bk // GROUP
+            if group_mask[gi, gj, gk] == 0:
+                left = _cell_exit(px, py, pz, -dx, -dy, -dz, gi, gj, gk, GROUP * block_m)
+            else:
+                left = _cell_exit(px, py, pz, -dx, -dy, -dz, bi, bj, bk, block_m)
             skip = max(1, int(math.floor(left / step)))
             if not math.isnan(y_close) and y_close - (y_front_m - (s + skip - 1) * step) > cell_m:
                 return y_close, True  # the stepping march would have stopped in here
@@ -695,6 +706,7 @@ def front_projection(tsdf, block_mask, voxel, trunc, T_V_P, i_min, k_min, n_x, n
     step = 0.5 * voxel
     near = 0.5 * cell_m / trunc  # half a cell, in TSDF units
     n_steps = int(math.ceil((y_front_m - y_back_m) / step)) + 1
+    group_mask = _group_mask(block_mask)
     offsets = np.array([[0.0, 0.0], [-0.45, 0.0], [0.45, 0.0], [0.0, -0.45], [0.0, 0.45]])
     for ii in prange(n_x):
         for kk in range(n_z):
@@ -702,7 +714,8 @@ def front_projection(tsdf, block_mask, voxel, trunc, T_V_P, i_min, k_min, n_x, n
             for o in range(offsets.shape[0]):
                 x = (ii + i_min + 0.5 + offsets[o, 0]) * cell_m
                 z = (kk + k_min + 0.5 + offsets[o, 1]) * cell_m
-                y, seen = _march_front(tsdf, block_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m)
+                y, seen = _march_front(tsdf, block_mask, group_mask, voxel, near, T_V_P, x, z, y_front_m, step,
+                                       n_steps, cell_m)
                 observed[ii, kk] = observed[ii, kk] or seen
                 if not math.isnan(y) and (math.isnan(best) or y > best):
                     best = y
