@@ -254,7 +254,8 @@ def test_surface_points_and_front_projection_of_a_plane():
                                                volume.trunc, volume.T_V_W, -10, -10, 20, 20, 0.25, -0.25, 0.01)
     np.testing.assert_array_equal(y_hit, every)
     np.testing.assert_array_equal(observed, observed_every)
-    assert volume.blocks_seen.mean() < 0.5  # there were unseen blocks to jump
+    assert volume.blocks_seen.mean() < 0.5  # there were unseen blocks to jump ...
+    assert (k._group_mask(volume.blocks_seen) == 0).any()  # ... and whole unseen groups
     # cells whose lines never meet a seen voxel are reported unobserved: all of an empty volume
     empty = TsdfVolume(geometry.transform(None, (-0.3, -0.3, -0.3)), (60, 60, 60), params)
     y_none, observed_none = k.front_projection(empty.tsdf, empty.blocks_seen, empty.voxel, empty.trunc, empty.T_V_W,
