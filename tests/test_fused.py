@@ -148,14 +148,16 @@ def test_structure_offset_puts_the_model_faces_on_the_compartment():
     found, counts = structure_offset(points[no_pillars], normals[no_pillars], compartment, 0.015, 200)
     assert found[0] == 0.0 and counts[0] == 0
     np.testing.assert_allclose(found[1:], -offset[1:], atol=2e-4)
-    # the two pillars seen 4 mm apart (by different stretches of the scan), one by three times the
-    # points: the axis takes the mean of the faces, not the majority's
+    # the two pillars seen 4 mm apart (by different stretches of a scan along x), one by three times
+    # the points: along the travel axis the faces count alike, across it all votes do
     left = normals[:, 0] > 0.5
     right = np.concatenate([points[normals[:, 0] < -0.5] + [0.004, 0, 0]] * 3)
-    found, _ = structure_offset(np.concatenate([points[left], right]),
-                                np.concatenate([normals[left], np.tile([-1.0, 0, 0], (len(right), 1))]),
-                                compartment, 0.015, 200)
+    skewed = (np.concatenate([points[left], right]),
+              np.concatenate([normals[left], np.tile([-1.0, 0, 0], (len(right), 1))]))
+    found, _ = structure_offset(*skewed, compartment, 0.015, 200, travel_axis=0)
     assert abs(found[0] - (-offset[0] - 0.002)) < 2e-4
+    found, _ = structure_offset(*skewed, compartment, 0.015, 200, travel_axis=2)
+    assert abs(found[0] - (-offset[0] - 0.004)) < 5e-4  # within the majority face's noise
     # nothing seen: no correction
     found, counts = structure_offset(np.zeros((0, 3)), np.zeros((0, 3)), compartment, 0.015, 200)
     assert not found.any() and counts == [0, 0, 0]

@@ -51,6 +51,7 @@ class FusedTracker(KinfuTracker):
         self._anchor_last_s = 0.0
         # per translation axis: the summed share of it that lay in the depth's degenerate directions
         self._degenerate_sum = np.zeros(3)
+        self._tracked_lo, self._tracked_hi = np.full(3, np.inf), np.full(3, -np.inf)
         self._tracked_with_prior = 0
 
     def reset(self) -> None:
@@ -62,6 +63,12 @@ class FusedTracker(KinfuTracker):
     def anchor_frames(self) -> int:
         """Frames whose (tf, tracked) pose pair the anchor holds."""
         return self._anchor_count
+
+    @property
+    def travel_axis(self) -> int | None:
+        """The world axis along which the tracked sensor travelled farthest (None before a frame)."""
+        extent = self._tracked_hi - self._tracked_lo
+        return int(np.argmax(extent)) if np.isfinite(extent).all() else None
 
     @property
     def degenerate_share(self) -> np.ndarray:
@@ -107,6 +114,8 @@ class FusedTracker(KinfuTracker):
         sums = self._anchor_sums
         sums["hint"] += T_hint[:3, 3]
         sums["tracked"] += T_tracked[:3, 3]
+        self._tracked_lo = np.minimum(self._tracked_lo, T_tracked[:3, 3])
+        self._tracked_hi = np.maximum(self._tracked_hi, T_tracked[:3, 3])
         sums["t_hint"] += t * T_hint[:3, 3]
         sums["t_tracked"] += t * T_tracked[:3, 3]
         self._anchor_t += (t, t * t)
@@ -213,27 +222,31 @@ def compartment_faces(compartment: Compartment) -> list[tuple[int, float, int]]:
 
 
 def structure_offset(points_C: np.ndarray, normals_C: np.ndarray, compartment: Compartment, window_m: float,
-                     min_points: int, min_cos: float = 0.9) -> tuple[np.ndarray, list[int]]:
-    """Translation that puts the model's compartment faces onto the compartment's: per face, the
-    median of (face coordinate - point coordinate) over the surface points within window_m of it
-    whose normal is within acos(min_cos) of the face's; per axis, the mean over its faces with at
-    least min_points such points (0 if none has). The faces of an axis count alike, not by their
-    points: the two pillars are often seen by different stretches of a scan, and the model's offset
-    that fits the whole scan lies between theirs. Returns (offset, points per axis)."""
+                     min_points: int, min_cos: float = 0.9, travel_axis: int | None = None
+                     ) -> tuple[np.ndarray, list[int]]:
+    """Translation that puts the model's compartment faces onto the compartment's, per axis: the
+    votes (face coordinate - point coordinate) of the surface points within window_m of a face of
+    that axis whose normal is within acos(min_cos) of the face's. Along the travel axis the faces at
+    either end are seen by different stretches of the scan, and the offset that fits the whole scan
+    lies between theirs: there each face with at least min_points votes gives its median and the
+    axis their mean. Across it every frame sees both faces (the floor far better than the ceiling
+    just above the camera): the median of all the axis's votes, if at least min_points. An axis
+    without enough votes gets 0. Returns (offset, votes per axis)."""
     offset, counts = np.zeros(3), []
     for axis in range(3):
-        medians, total = [], 0
+        per_face = []
         for a, coord, sign in compartment_faces(compartment):
-            if a != axis:
-                continue
-            sel = (np.abs(points_C[:, axis] - coord) < window_m) & (normals_C[:, axis] * sign > min_cos)
-            votes = coord - points_C[sel, axis]
-            total += len(votes)
-            if len(votes) >= min_points:
-                medians.append(float(np.median(votes)))
-        counts.append(int(total))
-        if medians:
-            offset[axis] = float(np.mean(medians))
+            if a == axis:
+                sel = (np.abs(points_C[:, axis] - coord) < window_m) & (normals_C[:, axis] * sign > min_cos)
+                per_face.append(coord - points_C[sel, axis])
+        votes = np.concatenate(per_face) if per_face else np.zeros(0)
+        counts.append(int(len(votes)))
+        if axis == travel_axis:
+            medians = [float(np.median(v)) for v in per_face if len(v) >= min_points]
+            if medians:
+                offset[axis] = float(np.mean(medians))
+        elif len(votes) >= min_points:
+            offset[axis] = float(np.median(votes))
     return offset, counts
 
 
@@ -262,7 +275,8 @@ class FusedModel(KinfuModel):
             if p.structure_anchor and n:
                 points, normals = self.tracker.volume.surface_points()
                 offset, counts = structure_offset(points @ T[:3, :3].T + T[:3, 3], normals @ T[:3, :3].T,
-                                                  self.compartment, p.structure_window_m, p.structure_min_points)
+                                                  self.compartment, p.structure_window_m, p.structure_min_points,
+                                                  travel_axis=self.tracker.travel_axis)
                 # Along an axis the depth left to tf for part of the scan, the tracked poses there carry
                 # tf's error of that moment, so the faces' offset (seen from a few frames, often only near
                 # the pillars) fits those frames, and tf's mean the others: weight by the constrained share.
@@ -270,7 +284,7 @@ class FusedModel(KinfuModel):
                 offset = offset * weight
                 T = geometry.transform(None, offset) @ T
                 info.update(structure_offset_m=offset.tolist(), structure_points=counts,
-                            structure_weight=weight.tolist())
+                            structure_weight=weight.tolist(), travel_axis=self.tracker.travel_axis)
             info["T_C_W"] = T.tolist()
             self._anchor_cache = ((n, self.params), T, info)
         return self._anchor_cache[1], self._anchor_cache[2]
