@@ -167,11 +167,12 @@ class FusedTracker(KinfuTracker):
             prior_along = np.einsum("ij,ik,kj->j", vectors, info_prior, vectors)
             constrained = eig >= p.degeneracy_factor * prior_along
             # the projection onto the directions that take the prior's value
-            weak = np.column_stack([vectors[:, ~constrained]] + unseen_axes) if (~constrained).any() or unseen_axes \
-                else np.zeros((6, 0))
-            basis, singular, _ = np.linalg.svd(weak, full_matrices=False)
-            basis = basis[:, singular > 1e-9]
-            remapped = basis @ basis.T
+            weak = np.column_stack([vectors[:, ~constrained], *unseen_axes])
+            remapped = np.zeros((6, 6))
+            if weak.shape[1]:
+                basis, singular, _ = np.linalg.svd(weak, full_matrices=False)
+                basis = basis[:, singular > 1e-9]
+                remapped = basis @ basis.T
             last.update(eig=eig, constrained=constrained, remapped=remapped)
             if not p.use_prior and inliers < 6:
                 return None
