@@ -6,7 +6,8 @@ Variants: assisted (hits), kinfu, fused without prior (starts from the tf increm
 fused with the prior but neither degeneracy handling nor re-anchoring, fused without re-anchoring
 (anchored at the first tf pose), fused without the structure anchor (tf re-anchoring only), fused
 whose structure anchor ignores what the depth constrained (unweighted), fused whose degeneracy test
-is the Hessian's eigenvalues alone (no facing-surface rule), fused with KinectFusion's full
+is the Hessian's eigenvalues alone (no facing-surface rule), fused with the optional motion model
+(the sensor moves in the shelf's vertical plane), fused with KinectFusion's full
 truncation band behind the surface, fused without the structure prior for
 unobserved cells, and full fused. Per recording: true ATE, travel ratio, mismatch against the
 analytic projection, median ms per frame; then the means. Simulates the thesis data set's
@@ -42,6 +43,7 @@ def variants(voxel: float) -> dict:
         "fused, structure anchor unweighted": ("fused", FusedParams(voxel_size_m=voxel,
                                                                     structure_weight_by_constraint=False)),
         "fused, eigenvalues alone find degeneracy": ("fused", FusedParams(voxel_size_m=voxel, facing_min_fraction=0.0)),
+        "fused + plane motion model": ("fused", FusedParams(voxel_size_m=voxel, plane_motion_prior=True)),
         "fused, full band behind": ("fused", FusedParams(voxel_size_m=voxel, truncation_behind_fraction=1.0)),
         "fused, no structure prior": ("fused", FusedParams(voxel_size_m=voxel, structure_prior=False)),
         "fused": ("fused", FusedParams(voxel_size_m=voxel)),

@@ -230,3 +230,35 @@ def test_structure_anchor_weighs_each_axis_by_what_the_depth_constrained(tmp_pat
     # the smoke compartment is narrow: its pillars leave x to tf in a quarter of the frames
     assert shares["empty"][0] > 0.1 and shares["4-boxes"][0] < 0.05
     assert (shares["empty"][1:] < 0.05).all()
+
+
+def test_plane_motion_prior_pulls_turns_and_cross_shelf_motion_towards_none(tmp_path):
+    """The optional motion model (the sensor moves in the shelf's vertical plane): fused with the tf
+    prior, a turn and a motion across the shelf (y) that tf reports shrink by the information
+    share of the model; along the shelf (x) and vertically (z) tf's motion stays."""
+    from scipy.spatial.transform import Rotation
+
+    from shelfscan import geometry
+    from shelfscan.recon.fused import FusedTracker
+    from shelfscan.recon.kinfu import TsdfVolume
+
+    params = FusedParams(voxel_size_m=0.01, plane_motion_prior=True)
+    tracker = FusedTracker(TsdfVolume(np.eye(4), (10, 10, 10), params), params)
+    tracker.T_W_C = geometry.transform(None, (0.1, 0.7, 0.15))
+    step = geometry.transform(Rotation.from_euler("z", 0.2, degrees=True).as_matrix(), (0.01, 0.002, 0.001))
+    T_prior = tracker.T_W_C @ step
+    dt = 1 / 30
+    info_tf = tracker.prior_information(0.01, dt)
+    T, info = tracker._with_plane_motion(T_prior, info_tf, dt)
+    share_r = (info[0, 0] - info_tf[0, 0]) / info[0, 0]
+    share_y = (info[4, 4] - info_tf[4, 4]) / info[4, 4]
+    assert 0 < share_r < 1 and 0 < share_y < 1
+    turn = Rotation.from_matrix(T[:3, :3] @ tracker.T_W_C[:3, :3].T).as_rotvec()
+    turn_tf = Rotation.from_matrix(T_prior[:3, :3] @ tracker.T_W_C[:3, :3].T).as_rotvec()
+    np.testing.assert_allclose(turn, (1 - share_r) * turn_tf, atol=1e-9)
+    np.testing.assert_allclose(T[1, 3] - 0.7, (1 - share_y) * (T_prior[1, 3] - 0.7), atol=1e-12)
+    np.testing.assert_allclose(T[[0, 2], 3], T_prior[[0, 2], 3], atol=1e-12)
+    np.testing.assert_allclose(info[[3, 5], [3, 5]], info_tf[[3, 5], [3, 5]])
+    # and a scan runs with it
+    fused, state = _travel_ratio(tmp_path, "fused", params)
+    assert abs(fused - 1) < 0.01 and state.frames_integrated == 49

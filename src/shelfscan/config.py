@@ -159,6 +159,14 @@ class FusedParams(KinfuParams):
     # view faces along it (normal within ~32 deg; measured: 0.0-0.3 % between the pillars of an empty
     # compartment, 4-20 % with a pillar's or a box's side in view)
     facing_min_fraction: float = 0.01
+    # Optional motion model of this robot: the sensor moves in the shelf's vertical plane, so between
+    # two frames it neither turns nor moves across the shelf but for the tower sway (1 sigma rates);
+    # fused with the tf increment's prior. Off by default: on the ablation's 4 realistic scans it left
+    # the true ATE at 1.59 mm and raised the mismatch 0.50 -> 0.54 % (the depth already pins turns
+    # and the distance to the shelf; the model only adds sway-sized doubt to tf's increment).
+    plane_motion_prior: bool = False
+    plane_sigma_deg_per_s: float = 2.0
+    plane_sigma_m_per_s: float = 0.01
     huber_delta_m: float = 0.01  # robust weights against flying pixels and missing returns; 0 = off
     use_prior: bool = True  # ablation switches
     degeneracy_handling: bool = True

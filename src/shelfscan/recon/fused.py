@@ -129,6 +129,23 @@ class FusedTracker(KinfuTracker):
                                    + p.odom_sigma_deg_per_s * dt_s))
         return np.diag([sigma_r ** -2] * 3 + [sigma_t ** -2] * 3)
 
+    def _with_plane_motion(self, T_prior: np.ndarray, info_prior: np.ndarray, dt_s: float):
+        """The tf prior fused with this robot's motion model: the sensor moves in the shelf's vertical
+        plane, so since the previous frame it has neither turned nor moved across the shelf (world
+        y), but for the tower sway (`plane_sigma_deg_per_s`, `plane_sigma_m_per_s`). Both priors are
+        Gaussian in the u coordinates around T_prior; returns their product's mean and information."""
+        p = self.params
+        sigma_r = math.radians(max(p.odom_sigma_floor_deg, p.plane_sigma_deg_per_s * dt_s))
+        sigma_y = max(p.odom_sigma_floor_m, p.plane_sigma_m_per_s * dt_s)
+        info_plane = np.diag([sigma_r ** -2] * 3 + [0.0, sigma_y ** -2, 0.0])
+        T_prev = self.T_W_C
+        plane_offset = np.concatenate([Rotation.from_matrix(T_prev[:3, :3] @ T_prior[:3, :3].T).as_rotvec(),
+                                       [0.0, T_prev[1, 3] - T_prior[1, 3], 0.0]])
+        info = info_prior + info_plane
+        mean = np.linalg.solve(info, info_plane @ plane_offset)  # the tf prior's offset is 0
+        T = geometry.transform(Rotation.from_rotvec(mean[:3]).as_matrix() @ T_prior[:3, :3], T_prior[:3, 3] + mean[3:])
+        return T, info
+
     def facing_shares(self) -> np.ndarray:
         """Per world axis: the share of the model's surface in view (the last raycast) whose normal
         lies within acos(FACING_COS) of that axis; 0 where nothing is in view."""
@@ -208,7 +225,10 @@ class FusedTracker(KinfuTracker):
             increment = geometry.inverse(self._hint_prev) @ T_W_C_hint  # what tf says the sensor did
             T_prior = self.T_W_C @ increment
             distance = float(np.linalg.norm(increment[:3, 3]))
-            info = self.prior_information(distance, (stamp_ns - self._stamp_prev) / 1e9)
+            dt_s = (stamp_ns - self._stamp_prev) / 1e9
+            info = self.prior_information(distance, dt_s)
+            if self.params.plane_motion_prior:
+                T_prior, info = self._with_plane_motion(T_prior, info, dt_s)
             T, diag = self.process(depth, camera, None, tracker=lambda levels: self._track_fused(levels, T_prior,
                                                                                                  info))
         self._hint_prev, self._stamp_prev = T_W_C_hint, stamp_ns
