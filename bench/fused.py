@@ -27,7 +27,7 @@ import numpy as np
 from shelfscan.config import AssistedParams, FusedParams, KinfuParams, ReplayOptions, UpdateRule, load_compartments
 from shelfscan.evaluation.evaluate import evaluate_run
 from shelfscan.pipeline import replay, write_outputs
-from shelfscan.sim.datasets import DATASETS, recording_name, simulate_dataset
+from shelfscan.sim.datasets import DATASETS, ensure_recordings, recording_name
 
 
 def variants(voxel: float) -> dict:
@@ -57,10 +57,8 @@ def main() -> int:
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "shelfscan-calibration")
     args = parser.parse_args()
     data = args.work / "thesis"
-    names = args.only or [recording_name(*r) for r in DATASETS["thesis"].recordings if r[0] == "realistic"]
-    missing = [n for n in names if not (data / f"{n}.yaml").exists()]
-    if missing:
-        simulate_dataset(data, "thesis", only=missing)
+    names = ensure_recordings(data, "thesis", args.only or [recording_name(*r) for r in DATASETS["thesis"].recordings
+                                                            if r[0] == "realistic"])
     table = {label: [] for label in variants(args.voxel_size)}
     lines = [f"Realistic scans, {args.voxel_size * 1e3:g} mm voxels (`python bench/fused.py`)", "",
              "| recording | variant | true ATE mm | travel ratio | mismatch % | ms/frame |", "|---|---|---:|---:|---:|---:|"]

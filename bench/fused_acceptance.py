@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shelfscan.sim.datasets import DATASETS, recording_name, simulate_dataset
+from shelfscan.sim.datasets import ensure_recordings
 from shelfscan.sweep.grid import GRIDS
 from shelfscan.sweep.runner import run_sweep
 from shelfscan.sweep.store import Store
@@ -33,10 +33,7 @@ def main() -> int:
     parser.add_argument("--workers", type=int)
     args = parser.parse_args()
     data = args.work / "thesis"
-    names = [recording_name(*r) for r in DATASETS["thesis"].recordings]
-    missing = [n for n in names if not (data / f"{n}.yaml").exists()]
-    if missing:
-        simulate_dataset(data, "thesis", only=missing)
+    names = ensure_recordings(data, "thesis")
     db = args.db or args.work / "fused.sqlite"
     run_sweep(data, db, "fused", workers=args.workers)
     run_sweep(data, db, "drift", workers=args.workers)

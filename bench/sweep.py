@@ -17,7 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from shelfscan.sim.datasets import DATASETS, recording_name, simulate_dataset
+from shelfscan.sim.datasets import ensure_recordings
 from shelfscan.sweep.grid import GRIDS, expand
 from shelfscan.sweep.runner import execute
 from shelfscan.sweep.store import Store
@@ -29,9 +29,7 @@ def main() -> int:
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "shelfscan-calibration")
     args = parser.parse_args()
     data = args.work / "thesis"
-    names = [recording_name(*r) for r in DATASETS["thesis"].recordings]
-    if not all((data / f"{n}.yaml").exists() for n in names):
-        simulate_dataset(data, "thesis")
+    names = ensure_recordings(data, "thesis")
     full = expand(GRIDS["thesis"], names)
     sample = full[:: max(1, len(full) // args.sample)][: args.sample]
     results = {}

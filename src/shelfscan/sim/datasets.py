@@ -194,6 +194,17 @@ def simulate_dataset(out_dir: Path | str, dataset: str, *, seed: int = 0, fmt: s
     return written
 
 
+def ensure_recordings(out_dir: Path | str, dataset: str, names: list[str] | None = None) -> list[str]:
+    """Simulate those of the dataset's recordings (all of them, or `names`) that out_dir lacks;
+    returns the names (the benchmarks' shared set-up)."""
+    out_dir = Path(out_dir)
+    names = names or [recording_name(*r) for r in DATASETS[dataset].recordings]
+    missing = [n for n in names if not (out_dir / f"{n}.yaml").exists()]
+    if missing:
+        simulate_dataset(out_dir, dataset, only=missing)
+    return names
+
+
 def scene_from_yaml(meta: dict):
     """Rebuild the analytic Scene from a recording's YAML (for evaluation)."""
     scene_meta = dict(meta["scene"])

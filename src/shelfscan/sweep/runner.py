@@ -142,7 +142,7 @@ def expected_cost_s(spec: RunSpec) -> float:
     frames = 150 / spec.downsample
     if spec.approach == "assisted":
         return 1.0 + 0.003 * frames
-    voxel_mm = 1e3 * float(dict(spec.params).get("voxel_size_m", 0.004))
+    voxel_mm = 1e3 * spec.make_params().voxel_size_m  # the grid's value, or the approach's default
     return 0.5 + 10.0 / voxel_mm ** 2 + frames * (0.025 + 0.28 / voxel_mm ** 2)
 
 
