@@ -646,7 +646,8 @@ def _march_front(tsdf, block_mask, group_mask, voxel, near, T_V_P, x, z, y_front
 
     Every sample inside an unseen block is NaN (all its voxels are unseen), so the march jumps to
     the first sample of its step grid beyond the block, or beyond its group where no block of the
-    group is seen: the same samples, the same answer."""
+    group is seen: the same samples, the same answer. Inside a seen block it looks up no block
+    until a step before the march leaves it."""
     f_prev = np.nan
     y_prev = y_front_m
     y_close = np.nan
@@ -655,26 +656,32 @@ def _march_front(tsdf, block_mask, group_mask, voxel, near, T_V_P, x, z, y_front
     # the line in the volume frame: p(s) = start - s * step * direction
     dx, dy, dz = T_V_P[0, 1], T_V_P[1, 1], T_V_P[2, 1]
     s = 0
+    s_in_seen = -1  # samples up to this one lie in the seen block the march is in: no look-up
     while s < n_steps:
         y = y_front_m - s * step
         px = T_V_P[0, 0] * x + T_V_P[0, 1] * y + T_V_P[0, 2] * z + T_V_P[0, 3]
         py = T_V_P[1, 0] * x + T_V_P[1, 1] * y + T_V_P[1, 2] * z + T_V_P[1, 3]
         pz = T_V_P[2, 0] * x + T_V_P[2, 1] * y + T_V_P[2, 2] * z + T_V_P[2, 3]
-        bi, bj, bk = int(math.floor(px / block_m)), int(math.floor(py / block_m)), int(math.floor(pz / block_m))
-        if (0 <= bi < block_mask.shape[0] and 0 <= bj < block_mask.shape[1] and 0 <= bk < block_mask.shape[2]
-                and block_mask[bi, bj, bk] == 0):
-            # metres along the march (direction -d) until the point leaves this block or group
-            gi, gj, gk = bi // GROUP, bj // GROUP, bk // GROUP
-            if group_mask[gi, gj, gk] == 0:
-                left = _cell_exit(px, py, pz, -dx, -dy, -dz, gi, gj, gk, GROUP * block_m)
-            else:
-                left = _cell_exit(px, py, pz, -dx, -dy, -dz, bi, bj, bk, block_m)
-            skip = max(1, int(math.floor(left / step)))
-            if not math.isnan(y_close) and y_close - (y_front_m - (s + skip - 1) * step) > cell_m:
-                return y_close, True  # the stepping march would have stopped in here
-            f_prev, y_prev = np.nan, y_front_m - (s + skip - 1) * step
-            s += skip
-            continue
+        if s > s_in_seen:
+            bi, bj, bk = int(math.floor(px / block_m)), int(math.floor(py / block_m)), int(math.floor(pz / block_m))
+            if 0 <= bi < block_mask.shape[0] and 0 <= bj < block_mask.shape[1] and 0 <= bk < block_mask.shape[2]:
+                if block_mask[bi, bj, bk] != 0:
+                    # a step short of where the march leaves this seen block: certainly still inside
+                    s_in_seen = s + int(math.floor(_cell_exit(px, py, pz, -dx, -dy, -dz, bi, bj, bk, block_m)
+                                                   / step)) - 1
+                else:
+                    # metres along the march (direction -d) until the point leaves this block or group
+                    gi, gj, gk = bi // GROUP, bj // GROUP, bk // GROUP
+                    if group_mask[gi, gj, gk] == 0:
+                        left = _cell_exit(px, py, pz, -dx, -dy, -dz, gi, gj, gk, GROUP * block_m)
+                    else:
+                        left = _cell_exit(px, py, pz, -dx, -dy, -dz, bi, bj, bk, block_m)
+                    skip = max(1, int(math.floor(left / step)))
+                    if not math.isnan(y_close) and y_close - (y_front_m - (s + skip - 1) * step) > cell_m:
+                        return y_close, True  # the stepping march would have stopped in here
+                    f_prev, y_prev = np.nan, y_front_m - (s + skip - 1) * step
+                    s += skip
+                    continue
         f = _trilinear(tsdf, px, py, pz, voxel)
         if not math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and f <= 0.0:
             return y_prev + (y - y_prev) * f_prev / (f_prev - f), True
