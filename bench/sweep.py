@@ -19,7 +19,7 @@ from pathlib import Path
 
 from shelfscan.sim.datasets import ensure_recordings
 from shelfscan.sweep.grid import GRIDS, expand
-from shelfscan.sweep.runner import execute
+from shelfscan.sweep.runner import execute, expected_cost_s
 from shelfscan.sweep.store import Store
 
 
@@ -32,6 +32,10 @@ def main() -> int:
     names = ensure_recordings(data, "thesis")
     full = expand(GRIDS["thesis"], names)
     sample = full[:: max(1, len(full) // args.sample)][: args.sample]
+    # compile every kernel into numba's on-disk cache first, so that no timed worker compiles
+    warm = Path(tempfile.mkdtemp(prefix="sweep-bench-warm-"))
+    execute([min((s for s in full if s.approach == a), key=expected_cost_s) for a in {s.approach for s in sample}],
+            data, Store(warm / "r.sqlite"), workers=1, progress=False)
     results = {}
     for workers in (1, 2):
         out = Path(tempfile.mkdtemp(prefix=f"sweep-bench-{workers}-"))

@@ -518,6 +518,7 @@ def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, f
 def _icp_rows(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
               dist_thresh, cos_angle_thresh, huber_delta, row_start, row_stop, out):
     w = vertices.shape[1]
+    T_P_C = T_P_W @ T_W_C
     mh, mw = model_vertices.shape[0], model_vertices.shape[1]
     # scalar accumulators: LLVM keeps them in registers (sums into `out` went through memory)
     a00 = a01 = a02 = a03 = a04 = a05 = a11 = a12 = a13 = a14 = a15 = 0.0
@@ -528,18 +529,20 @@ def _icp_rows(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx
             if math.isnan(normals[v, u, 0]):
                 continue
             cx_, cy_, cz_ = vertices[v, u, 0], vertices[v, u, 1], vertices[v, u, 2]
+            # association first, straight from the camera frame; the world point only for a match
+            qz = T_P_C[2, 0] * cx_ + T_P_C[2, 1] * cy_ + T_P_C[2, 2] * cz_ + T_P_C[2, 3]
+            if qz <= 0.0:
+                continue
+            qx = T_P_C[0, 0] * cx_ + T_P_C[0, 1] * cy_ + T_P_C[0, 2] * cz_ + T_P_C[0, 3]
+            qy = T_P_C[1, 0] * cx_ + T_P_C[1, 1] * cy_ + T_P_C[1, 2] * cz_ + T_P_C[1, 3]
+            inv_qz = 1.0 / qz
+            mu = int(math.floor(fx * qx * inv_qz + cx + 0.5))
+            mv = int(math.floor(fy * qy * inv_qz + cy + 0.5))
+            if mu < 0 or mu >= mw or mv < 0 or mv >= mh or math.isnan(model_normals[mv, mu, 0]):
+                continue
             px = T_W_C[0, 0] * cx_ + T_W_C[0, 1] * cy_ + T_W_C[0, 2] * cz_ + T_W_C[0, 3]
             py = T_W_C[1, 0] * cx_ + T_W_C[1, 1] * cy_ + T_W_C[1, 2] * cz_ + T_W_C[1, 3]
             pz = T_W_C[2, 0] * cx_ + T_W_C[2, 1] * cy_ + T_W_C[2, 2] * cz_ + T_W_C[2, 3]
-            qx = T_P_W[0, 0] * px + T_P_W[0, 1] * py + T_P_W[0, 2] * pz + T_P_W[0, 3]
-            qy = T_P_W[1, 0] * px + T_P_W[1, 1] * py + T_P_W[1, 2] * pz + T_P_W[1, 3]
-            qz = T_P_W[2, 0] * px + T_P_W[2, 1] * py + T_P_W[2, 2] * pz + T_P_W[2, 3]
-            if qz <= 0.0:
-                continue
-            mu = int(math.floor(fx * qx / qz + cx + 0.5))
-            mv = int(math.floor(fy * qy / qz + cy + 0.5))
-            if mu < 0 or mu >= mw or mv < 0 or mv >= mh or math.isnan(model_normals[mv, mu, 0]):
-                continue
             mx, my, mz = model_vertices[mv, mu, 0], model_vertices[mv, mu, 1], model_vertices[mv, mu, 2]
             dx, dy, dz = mx - px, my - py, mz - pz
             if dx * dx + dy * dy + dz * dz > dist_thresh * dist_thresh:
