@@ -1,49 +1,96 @@
-"""Sweep throughput: a stratified sample of the thesis grid on 1 and on 2 Dask workers, same run.
+"""Sweep throughput: a stratified sample of the thesis grid on 1 and on 2 Dask workers, same run;
+with --full, then the whole thesis grid on 2 workers.
 
-    python bench/sweep.py [--sample 24] [--work DIR]
+    python bench/sweep.py [--sample 24] [--full] [--work DIR]
 
-The full grid (448 Assisted + 1792 KinectFusion runs on 28 full-resolution recordings) takes hours
-on 2 cores at today's KinectFusion speed, so this times a sample — every n-th run of the grid's
-order, so all approaches, voxel sizes, downsampling rates and iteration counts appear — and
-extrapolates with each approach's measured seconds per run. Prints wall times, runs/s, the 2-worker
-speed-up and the extrapolated full-grid time; writes bench/results/sweep.md.
+The sample is every n-th run of the grid's order, so all approaches, voxel sizes, downsampling
+rates and iteration counts appear. What a long sweep pays once is paid before the clock starts, so
+that a 24-run sample does not carry it 24 times: numba's on-disk cache is filled, every worker loads
+its kernels, and the ground-truth projections the sample needs (one per ideal recording and voxel
+size, shared by all runs of a store: 56 in the whole grid) are made and timed apart. The whole grid
+then extrapolates as: per approach, mean seconds per run x runs, plus the 56 references, divided by
+the 2-worker speed-up. --full measures it instead (about 1.5 h here): a fresh store, the sweep's
+own engine, references and all, on warmed workers. Prints wall times, runs/s, the speed-up and the
+full-grid time; writes bench/results/sweep.md (sweep-full.md with --full).
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from shelfscan.config import load_yaml
 from shelfscan.sim.datasets import ensure_recordings
 from shelfscan.sweep.grid import GRIDS, expand
-from shelfscan.sweep.runner import execute, expected_cost_s
+from shelfscan.sweep.runner import REFERENCE_FOLDER, execute, expected_cost_s, reference_projection, run_one
 from shelfscan.sweep.store import Store
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def _warm_worker(specs, dataset: str) -> None:
+    """One cheap run of each approach in this worker: its kernels load from numba's cache."""
+    scratch = tempfile.mkdtemp(prefix="sweep-bench-warm-")
+    for spec in specs:
+        run_one(spec, dataset, scratch)
+    shutil.rmtree(scratch, ignore_errors=True)
+
+
+def timed_sweep(specs, data: Path, workers: int, references: Path | None, warm_specs) -> tuple[float, list[dict]]:
+    """Wall seconds of `specs` on a LocalCluster of `workers` warmed workers, and the rows; the
+    store starts with the given references (None: the runs make their own, as a real sweep does)."""
+    from distributed import Client, LocalCluster
+
+    store = Store(Path(tempfile.mkdtemp(prefix=f"sweep-bench-{workers}-")) / "r.sqlite")
+    if references is not None:
+        shutil.copytree(references, store.artefacts / REFERENCE_FOLDER)
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        client.run(_warm_worker, warm_specs, str(data))
+        start = time.perf_counter()
+        execute(specs, data, store, scheduler=cluster.scheduler_address, progress=False)  # the sweep's own engine
+        wall = time.perf_counter() - start
+    return wall, store.rows()
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sample", type=int, default=24, help="runs in the sample")
+    parser.add_argument("--full", action="store_true", help="then the whole thesis grid on 2 workers (~1.5 h)")
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "shelfscan-calibration")
     args = parser.parse_args()
-    data = args.work / "thesis"
+    data = (args.work / "thesis").resolve()
     names = ensure_recordings(data, "thesis")
     full = expand(GRIDS["thesis"], names)
     sample = full[:: max(1, len(full) // args.sample)][: args.sample]
-    # compile every kernel into numba's on-disk cache first, so that no timed worker compiles
-    warm = Path(tempfile.mkdtemp(prefix="sweep-bench-warm-"))
-    execute([min((s for s in full if s.approach == a), key=expected_cost_s) for a in {s.approach for s in sample}],
-            data, Store(warm / "r.sqlite"), workers=1, progress=False)
+    warm_specs = [min((s for s in full if s.approach == a), key=expected_cost_s)
+                  for a in sorted({s.approach for s in full})]
+
+    # numba's cache, then the sample's references, each timed
+    _warm_worker(warm_specs, str(data))
+    references = Path(tempfile.mkdtemp(prefix="sweep-bench-ref-")) / REFERENCE_FOLDER
+    reference_s = []
+    needed = {(s.recording, s.make_params().voxel_size_m) for s in sample}
+    made = set()
+    for recording, voxel in sorted(needed):
+        meta = load_yaml(data / f"{recording}.yaml")
+        key = (meta["direction"], meta["arrangement"], voxel)
+        if key in made:
+            continue
+        made.add(key)
+        start = time.perf_counter()
+        if reference_projection(data, meta, voxel, references) is not None:
+            reference_s.append(time.perf_counter() - start)
+    # one per ideal recording (each is its arrangement and direction's ground truth) and voxel size
+    grid_references = sum(n.startswith("ideal_") for n in names) * len({s.make_params().voxel_size_m for s in full})
+
     results = {}
     for workers in (1, 2):
-        out = Path(tempfile.mkdtemp(prefix=f"sweep-bench-{workers}-"))
-        store = Store(out / "r.sqlite")
-        start = time.perf_counter()
-        execute(sample, data, store, dask_local=workers, progress=False)  # the sweep's own engine
-        wall = time.perf_counter() - start
-        rows = store.rows()
+        wall, rows = timed_sweep(sample, data, workers, references, warm_specs)
         per_approach = {}
         for row in rows:
             per_approach.setdefault(row["approach"], []).append(row["run_time_s"])
@@ -53,20 +100,33 @@ def main() -> int:
     wall2, rows2, _ = results[2]
     mean = {a: sum(v) / len(v) for a, v in per.items()}
     counts = {a: sum(s.approach == a for s in full) for a in mean}
-    serial = sum(mean[a] * counts[a] for a in mean)
+    mean_reference = sum(reference_s) / max(1, len(reference_s))
+    serial = sum(mean[a] * counts[a] for a in mean) + grid_references * mean_reference
     speedup = wall1 / wall2
     lines = ["Sweep throughput on this machine (2 cores), `python bench/sweep.py --sample "
-             f"{args.sample}`: a sample of the thesis grid, one run with 1 and one with 2 Dask workers.", "",
+             f"{args.sample}`: a sample of the thesis grid, one run with 1 and one with 2 Dask workers "
+             "(warmed workers; the sample's references made beforehand).", "",
              "| workers | runs | wall s | runs/s |", "|---:|---:|---:|---:|",
              f"| 1 | {len(rows1)} | {wall1:.1f} | {len(rows1) / wall1:.3f} |",
              f"| 2 | {len(rows2)} | {wall2:.1f} | {len(rows2) / wall2:.3f} |", "",
              f"Speed-up of 2 workers over 1: {speedup:.2f}x.",
-             "Mean seconds per run (1 worker): " + ", ".join(f"{a} {m:.1f} s" for a, m in mean.items()) + ".",
-             f"Extrapolated full thesis grid ({len(full)} runs): {serial / 3600:.1f} h on 1 worker, "
-             f"{serial / speedup / 3600:.1f} h on 2 (target: 45 min)."]
+             "Mean seconds per run (1 worker): " + ", ".join(f"{a} {m:.2f} s" for a, m in mean.items())
+             + f"; a reference {mean_reference:.2f} s ({grid_references} in the grid).",
+             f"Extrapolated full thesis grid ({len(full)} runs): {serial / 3600:.2f} h on 1 worker, "
+             f"{serial / speedup / 60:.0f} min on 2 (target: 45 min)."]
     text = "\n".join(lines)
     print(text)
-    (Path(__file__).parent / "results" / "sweep.md").write_text(text + "\n")
+    (RESULTS / "sweep.md").write_text(text + "\n")
+
+    if args.full:
+        wall, rows = timed_sweep(full, data, 2, None, warm_specs)
+        failed = sum(r["status"] != "ok" for r in rows)
+        text = (f"Whole thesis grid on this machine (2 cores), `python bench/sweep.py --full`: {len(rows)} runs "
+                f"({failed} failed) on 2 warmed Dask workers, a fresh store, references made by the runs: "
+                f"{wall:.0f} s = {wall / 60:.1f} min wall, {len(rows) / wall:.3f} runs/s (target: 45 min; "
+                f"the sample above extrapolated {serial / speedup / 60:.0f} min).")
+        print(text)
+        (RESULTS / "sweep-full.md").write_text(text + "\n")
     return 0
 
 

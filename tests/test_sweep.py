@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+import shelfscan
 from shelfscan.errors import ConfigError
 from shelfscan.sim.datasets import DATASETS, recording_name
 from shelfscan.sweep.grid import GRIDS, expand
@@ -44,6 +45,19 @@ def test_queue_runs_the_longest_first():
     for voxel in (0.002, 0.003, 0.004, 0.005):
         assert by[("kinfu", voxel, 1)] > by[("kinfu", voxel, 2)] > by[("assisted", voxel, 1)]
     assert by[("kinfu", 0.002, 4)] > by[("kinfu", 0.003, 4)] > by[("kinfu", 0.005, 4)]
+
+
+def test_code_version_follows_the_sources(tmp_path):
+    """Store keys carry the code version: a change to any source gives new keys, so a re-run sweep
+    runs again rather than keep rows that other code made."""
+    package = Path(shelfscan.__file__).parent
+    copy = tmp_path / "shelfscan"
+    shutil.copytree(package, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    digest = shelfscan.source_digest(copy)
+    assert shelfscan.code_version() == f"{shelfscan.__version__}+{digest}"
+    kernel = copy / "recon" / "kernels" / "kinfu.py"
+    kernel.write_text(kernel.read_text() + "\n# one more comment\n")
+    assert shelfscan.source_digest(copy) != digest
 
 
 def test_grid_errors_name_the_problem():

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shelfscan import __version__
+from shelfscan import code_version
 from shelfscan.aggregator import SceneAggregator
 from shelfscan.config import Compartment, ReplayOptions, params_to_dict
 from shelfscan.errors import FrameError, InputError
@@ -96,7 +96,7 @@ def write_outputs(result: ReplayResult, out_dir: Path | str, options: ReplayOpti
             "approach": agg.approach,
             "parameters": params_to_dict(agg.params),
             "replay": params_to_dict(options),
-            "code_version": __version__,
+            "code_version": code_version(),
             "frames": {
                 "in_recording": result.images_in_recording,
                 "read": agg.frames_seen,

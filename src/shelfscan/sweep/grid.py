@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from shelfscan import __version__
+from shelfscan import code_version
 from shelfscan.aggregator import approach_types
 from shelfscan.config import ReplayOptions, load_yaml, make_params, params_to_dict
 from shelfscan.errors import ConfigError
@@ -65,7 +65,7 @@ class RunSpec:
     @property
     def key(self) -> str:
         """Unique over recording + approach + parameters + replay options + code version."""
-        fields = [self.recording, self.approach, list(self.params), self.downsample, __version__]
+        fields = [self.recording, self.approach, list(self.params), self.downsample, code_version()]
         if self.tf_drift_z_m_per_s:  # runs without drift keep the keys they had before the axis existed
             fields.append(self.tf_drift_z_m_per_s)
         return hashlib.sha256(json.dumps(fields).encode()).hexdigest()[:20]

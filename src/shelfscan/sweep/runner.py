@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shelfscan import __version__
+from shelfscan import code_version
 from shelfscan.config import load_yaml
 from shelfscan.errors import ConfigError
 from shelfscan.sweep.grid import RunSpec, expand, load_grid
@@ -37,7 +37,10 @@ def dataset_recordings(dataset: Path) -> list[str]:
     return names
 
 
-def _reference(dataset: Path, meta: dict, voxel: float, cache: Path) -> Path | None:
+REFERENCE_FOLDER = "reference"  # in the store's artefacts: the ground-truth projections, shared by its runs
+
+
+def reference_projection(dataset: Path, meta: dict, voxel: float, cache: Path) -> Path | None:
     """The thesis's ground truth (§3.4): the Assisted projection of the ideal recording of the same
     arrangement and direction at the same voxel size; computed once, shared through the cache.
     None when the dataset has no such ideal recording."""
@@ -94,7 +97,7 @@ def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
     cv2.setNumThreads(1)
     dataset, artefacts = Path(dataset), Path(artefacts)
     row = {"key": spec.key, "recording": spec.recording, "approach": spec.approach, "downsample": spec.downsample,
-           "tf_drift_z_m_per_s": spec.tf_drift_z_m_per_s, "code_version": __version__, "params": dict(spec.params)}
+           "tf_drift_z_m_per_s": spec.tf_drift_z_m_per_s, "code_version": code_version(), "params": dict(spec.params)}
     start = time.perf_counter()
     # peak RSS, not tracemalloc: tracing every allocation cost ~10 % of a KinectFusion run
     _reset_peak_rss()
@@ -108,7 +111,7 @@ def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
         result = replay(bag, load_compartments(dataset / f"{spec.recording}.yaml"), spec.approach, params, options)
         run_dir = artefacts / spec.key
         summary = next(iter(write_outputs(result, run_dir, options, annotated_png=False, cloud=False).values()))
-        reference = _reference(dataset, meta, params.voxel_size_m, artefacts / "reference")
+        reference = reference_projection(dataset, meta, params.voxel_size_m, artefacts / REFERENCE_FOLDER)
         metrics = next(iter(evaluate_run(run_dir, dataset / f"{spec.recording}.yaml", reference).values()))
         row.update({k: metrics.get(k) for k in ("ate_thesis_m", "ate_true_m", "mismatch_reference",
                                                 "mismatch_analytic", "travel_estimated_m", "travel_true_m",
