@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench bench-calibration bench-kinfu bench-peers bench-sweep venv ros clean
+.PHONY: demo test bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON_SYS) -m venv --system-site-packages $(VENV)
@@ -42,6 +42,10 @@ bench-kinfu: $(STAMP)
 # a sample of the thesis grid on 1 and 2 Dask workers, extrapolated to the full grid
 bench-sweep: $(STAMP)
 	$(PY) bench/sweep.py
+
+# the sample, then the whole thesis grid on 2 workers (~1.5 h here)
+bench-sweep-full: $(STAMP)
+	$(PY) bench/sweep.py --full
 
 # simulates the 28 thesis scans (~2.5 min, 2.5 GB in /tmp) and scores the Assisted approach on each
 bench-calibration: $(STAMP)

@@ -138,15 +138,16 @@ class SweepResult:
 
 
 def expected_cost_s(spec: RunSpec) -> float:
-    """Rough seconds of one run on one core, from the thesis grid measured on a 2-core machine
-    (146-image scans; a frame of a volumetric approach ~25 ms + 280 ms mm^2 / voxel^2, its direct
-    projection ~10 s mm^2 / voxel^2; an Assisted run ~1.5 s). Only orders the queue, longest first,
-    so that no long run is left alone at the end, and weighs the ETA."""
+    """Rough seconds of one run on one core: a least-squares fit to the whole thesis grid measured on
+    a 2-core machine (2240 runs, median error 10 %; 150-image scans). A volumetric approach pays
+    ~0.4 s + its direct projection ~5.7 s mm^2 / voxel^2 per run and ~34 ms + 220 ms mm^2 / voxel^2
+    per frame; Assisted ~0.25 s + 3.5 ms a frame. Only orders the queue, longest first, so that no
+    long run is left alone at the end, and weighs the ETA."""
     frames = 150 / spec.downsample
     if spec.approach == "assisted":
-        return 1.0 + 0.003 * frames
+        return 0.25 + 0.0035 * frames
     voxel_mm = 1e3 * spec.make_params().voxel_size_m  # the grid's value, or the approach's default
-    return 0.5 + 10.0 / voxel_mm ** 2 + frames * (0.025 + 0.28 / voxel_mm ** 2)
+    return 0.4 + 5.7 / voxel_mm ** 2 + frames * (0.034 + 0.22 / voxel_mm ** 2)
 
 
 class Progress:
