@@ -74,14 +74,11 @@ def main() -> int:
     _warm_worker(warm_specs, str(data))
     references = Path(tempfile.mkdtemp(prefix="sweep-bench-ref-")) / REFERENCE_FOLDER
     reference_s = []
-    needed = {(s.recording, s.make_params().voxel_size_m) for s in sample}
-    made = set()
-    for recording, voxel in sorted(needed):
-        meta = load_yaml(data / f"{recording}.yaml")
-        key = (meta["direction"], meta["arrangement"], voxel)
-        if key in made:
-            continue
-        made.add(key)
+    needed = {}  # one reference per arrangement, direction and voxel size
+    for spec in sample:
+        meta = load_yaml(data / f"{spec.recording}.yaml")
+        needed.setdefault((meta["direction"], meta["arrangement"], spec.make_params().voxel_size_m), meta)
+    for (_, _, voxel), meta in sorted(needed.items()):
         start = time.perf_counter()
         if reference_projection(data, meta, voxel, references) is not None:
             reference_s.append(time.perf_counter() - start)

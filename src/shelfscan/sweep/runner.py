@@ -195,6 +195,13 @@ def execute(todo: list[RunSpec], dataset: Path, store: Store, *, workers: int | 
     todo = sorted(todo, key=expected_cost_s, reverse=True)
     bar = Progress(todo) if progress and todo else None
     failed = 0
+
+    def record(row: dict) -> None:
+        nonlocal failed
+        store.add(row)
+        failed += row["status"] != "ok"
+        bar and bar.update(row)
+
     args = (str(Path(dataset).resolve()), str(store.artefacts.resolve()))
     if scheduler or dask_local:
         from distributed import Client, LocalCluster
@@ -207,18 +214,12 @@ def execute(todo: list[RunSpec], dataset: Path, store: Store, *, workers: int | 
             futures = [client.submit(run_one, spec, dataset=args[0], artefacts=args[1], pure=False,
                                      priority=len(todo) - i) for i, spec in enumerate(todo)]
             for future in dask_completed(futures):
-                row = future.result()
-                store.add(row)
-                failed += row["status"] != "ok"
-                bar and bar.update(row)
+                record(future.result())
         if cluster is not None:
             cluster.close()
     elif todo:
         with ProcessPoolExecutor(max_workers=workers or os.cpu_count(), mp_context=get_context("spawn")) as pool:
             futures = [pool.submit(run_one, spec, *args) for spec in todo]
             for future in as_completed(futures):
-                row = future.result()
-                store.add(row)
-                failed += row["status"] != "ok"
-                bar and bar.update(row)
+                record(future.result())
     return failed
