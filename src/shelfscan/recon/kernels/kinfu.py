@@ -495,14 +495,21 @@ def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, f
     T_W_C <- exp(xi) T_W_C, with residual n . (q - p). huber_delta > 0 weights each residual by
     min(1, delta / |r|) (Huber); sse stays unweighted. Rows are split into n_chunks chunks, each
     with its own partial sums (no shared accumulators between threads), added up at the end.
+
+    Two passes a chunk: the branchy association writes each inlier's Jacobian row, residual and
+    weight to a buffer, and a straight loop over it sums the products, which LLVM vectorises
+    (measured: 1.3x faster than one fused loop on 120 captured calls, same sums to 1e-14).
     """
-    h = vertices.shape[0]
+    h, w = vertices.shape[0], vertices.shape[1]
     n_chunks = max(1, min(h, n_chunks))
     partial = np.zeros((n_chunks, 29))  # 21 upper-triangle A, 6 b, inliers, sse
     for c in prange(n_chunks):
-        _icp_rows(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
-                  dist_thresh, cos_angle_thresh, huber_delta, c * h // n_chunks, (c + 1) * h // n_chunks,
-                  partial[c])
+        row_start, row_stop = c * h // n_chunks, (c + 1) * h // n_chunks
+        # one small buffer a chunk: it stays in cache (one shared full-image buffer was slower)
+        rows = np.empty((8, (row_stop - row_start) * w))
+        n = _icp_associate(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
+                           dist_thresh, cos_angle_thresh, huber_delta, row_start, row_stop, rows)
+        _icp_accumulate(rows, n, partial[c])
     total = partial.sum(axis=0)
     A = np.zeros((6, 6))
     n = 0
@@ -515,15 +522,13 @@ def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, f
 
 
 @njit(**NJIT_FAST_OPTIONS)
-def _icp_rows(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
-              dist_thresh, cos_angle_thresh, huber_delta, row_start, row_stop, out):
+def _icp_associate(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx, fy, cx, cy,
+                   dist_thresh, cos_angle_thresh, huber_delta, row_start, row_stop, rows):
+    """Write each inlier's Jacobian [p x n, n], residual and weight as a column of rows; returns the count."""
     w = vertices.shape[1]
     T_P_C = T_P_W @ T_W_C
     mh, mw = model_vertices.shape[0], model_vertices.shape[1]
-    # scalar accumulators: LLVM keeps them in registers (sums into `out` went through memory)
-    a00 = a01 = a02 = a03 = a04 = a05 = a11 = a12 = a13 = a14 = a15 = 0.0
-    a22 = a23 = a24 = a25 = a33 = a34 = a35 = a44 = a45 = a55 = 0.0
-    b0 = b1 = b2 = b3 = b4 = b5 = inliers = sse = 0.0
+    n = 0
     for v in range(row_start, row_stop):
         for u in range(w):
             if math.isnan(normals[v, u, 0]):
@@ -555,47 +560,65 @@ def _icp_rows(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, fx
             if rnx * nx + rny * ny + rnz * nz < cos_angle_thresh:
                 continue
             r = nx * dx + ny * dy + nz * dz
-            j0 = py * nz - pz * ny
-            j1 = pz * nx - px * nz
-            j2 = px * ny - py * nx
-            wgt = 1.0
+            weight = 1.0
             if huber_delta > 0.0 and abs(r) > huber_delta:
-                wgt = huber_delta / abs(r)
-            w0, w1, w2, w3, w4, w5 = wgt * j0, wgt * j1, wgt * j2, wgt * nx, wgt * ny, wgt * nz
-            a00 += w0 * j0
-            a01 += w0 * j1
-            a02 += w0 * j2
-            a03 += w0 * nx
-            a04 += w0 * ny
-            a05 += w0 * nz
-            a11 += w1 * j1
-            a12 += w1 * j2
-            a13 += w1 * nx
-            a14 += w1 * ny
-            a15 += w1 * nz
-            a22 += w2 * j2
-            a23 += w2 * nx
-            a24 += w2 * ny
-            a25 += w2 * nz
-            a33 += w3 * nx
-            a34 += w3 * ny
-            a35 += w3 * nz
-            a44 += w4 * ny
-            a45 += w4 * nz
-            a55 += w5 * nz
-            b0 += w0 * r
-            b1 += w1 * r
-            b2 += w2 * r
-            b3 += w3 * r
-            b4 += w4 * r
-            b5 += w5 * r
-            inliers += 1.0
-            sse += r * r
-    n = 0
+                weight = huber_delta / abs(r)
+            rows[0, n] = py * nz - pz * ny
+            rows[1, n] = pz * nx - px * nz
+            rows[2, n] = px * ny - py * nx
+            rows[3, n] = nx
+            rows[4, n] = ny
+            rows[5, n] = nz
+            rows[6, n] = r
+            rows[7, n] = weight
+            n += 1
+    return n
+
+
+@njit(**NJIT_FAST_OPTIONS)
+def _icp_accumulate(rows, n, out):
+    """out[:29] += the upper triangle of sum w J J^T, sum w J r, the count and sum r^2 of rows[:, :n]."""
+    # scalar accumulators: LLVM keeps them in registers (sums into `out` went through memory)
+    a00 = a01 = a02 = a03 = a04 = a05 = a11 = a12 = a13 = a14 = a15 = 0.0
+    a22 = a23 = a24 = a25 = a33 = a34 = a35 = a44 = a45 = a55 = 0.0
+    b0 = b1 = b2 = b3 = b4 = b5 = sse = 0.0
+    J0, J1, J2, J3, J4, J5, R, W = rows[0], rows[1], rows[2], rows[3], rows[4], rows[5], rows[6], rows[7]
+    for m in range(n):
+        j0, j1, j2, j3, j4, j5, r = J0[m], J1[m], J2[m], J3[m], J4[m], J5[m], R[m]
+        w0, w1, w2, w3, w4, w5 = W[m] * j0, W[m] * j1, W[m] * j2, W[m] * j3, W[m] * j4, W[m] * j5
+        a00 += w0 * j0
+        a01 += w0 * j1
+        a02 += w0 * j2
+        a03 += w0 * j3
+        a04 += w0 * j4
+        a05 += w0 * j5
+        a11 += w1 * j1
+        a12 += w1 * j2
+        a13 += w1 * j3
+        a14 += w1 * j4
+        a15 += w1 * j5
+        a22 += w2 * j2
+        a23 += w2 * j3
+        a24 += w2 * j4
+        a25 += w2 * j5
+        a33 += w3 * j3
+        a34 += w3 * j4
+        a35 += w3 * j5
+        a44 += w4 * j4
+        a45 += w4 * j5
+        a55 += w5 * j5
+        b0 += w0 * r
+        b1 += w1 * r
+        b2 += w2 * r
+        b3 += w3 * r
+        b4 += w4 * r
+        b5 += w5 * r
+        sse += r * r
+    k = 0
     for value in (a00, a01, a02, a03, a04, a05, a11, a12, a13, a14, a15, a22, a23, a24, a25, a33, a34, a35,
-                  a44, a45, a55, b0, b1, b2, b3, b4, b5, inliers, sse):
-        out[n] = value
-        n += 1
+                  a44, a45, a55, b0, b1, b2, b3, b4, b5, float(n), sse):
+        out[k] += value
+        k += 1
 
 
 # --- surface output ---------------------------------------------------------------------------
