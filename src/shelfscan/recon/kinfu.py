@@ -43,7 +43,9 @@ class TsdfVolume:
         self.trunc_behind = params.truncation_behind_fraction * self.trunc
         self.T_W_V = np.asarray(T_W_V, float)
         self.T_V_W = geometry.inverse(self.T_W_V)
-        dims = tuple(int(n) for n in dims)
+        # whole blocks: every block then holds BLOCK^3 voxels (no partial blocks at the far faces)
+        dims = tuple(-(-int(n) // k.BLOCK) * k.BLOCK for n in dims)
+        self.dims = dims
         need = int(np.prod(dims)) * BYTES_PER_VOXEL
         if need > params.max_grid_bytes:
             raise ConfigError(
@@ -54,7 +56,7 @@ class TsdfVolume:
         # lines more often than with z fastest (measured: raycast 7.7 -> 6.3 ms a frame)
         self.tsdf = np.full(dims[::-1], k.UNSEEN, np.int16).T
         self.weight = np.zeros(dims[::-1], np.uint8).T
-        self.blocks_seen = np.zeros(tuple(-(-n // k.BLOCK) for n in dims), np.uint8)
+        self.blocks_seen = np.zeros(tuple(n // k.BLOCK for n in dims), np.uint8)
         self._updates = 0  # integrations and resets so far: what the surface cache is valid for
         self._surface: tuple[int, np.ndarray, np.ndarray] | None = None
 
