@@ -81,21 +81,6 @@ def _scene_volume(voxel=0.01, frames=1, seed=0):
     return volume, poses, depths
 
 
-def test_block_contiguous_layout():
-    """Voxel (i, j, k) of the dense array is the kernels' _at(i, j, k); bricks/dense invert each other;
-    a block's voxels are contiguous."""
-    dense_volume = np.random.default_rng(0).integers(-100, 100, (16, 24, 8)).astype(np.int16)
-    b = k.bricks(dense_volume)
-    assert b.shape == (1, 3, 2, 8, 8, 8) and b.flags.c_contiguous
-    np.testing.assert_array_equal(k.dense(b), dense_volume)
-    assert k.voxel_dims(b) == (16, 24, 8)
-    for i, j, kk in [(0, 0, 0), (7, 8, 1), (15, 23, 7), (9, 3, 5)]:
-        assert k._at(b, i, j, kk) == dense_volume[i, j, kk]
-    np.testing.assert_array_equal(b[0, 1, 1].ravel(), dense_volume[8:16, 8:16, 0:8].transpose(2, 1, 0).ravel())
-    with pytest.raises(ValueError, match="whole blocks"):
-        k.new_bricks((12, 8, 8), 0, np.uint8)
-
-
 @pytest.mark.parametrize("behind_fraction", [1.0, 0.5])
 def test_integrate_blocks_matches_naive(behind_fraction):
     volume, (T,), (depth,) = _scene_volume()
@@ -106,14 +91,13 @@ def test_integrate_blocks_matches_naive(behind_fraction):
     xz, yz = CAM.rays()
     assert k.mark_blocks(depth, xz, yz, T_V_C, volume.voxel, volume.trunc, behind, 1, marks) > 0
     blocks = np.argwhere(marks)
-    a_t, a_w = volume.tsdf.copy(), np.zeros_like(volume.weight)  # block-contiguous, as the kernel's
-    b_t, b_w = k.dense(volume.tsdf), np.zeros(volume.dims, np.uint8)  # dense (nx, ny, nz), the twin's
+    a_t, a_w = volume.tsdf.copy(), np.zeros_like(volume.weight)
+    b_t, b_w = volume.tsdf.copy(), np.zeros_like(volume.weight)
     for _ in range(3):  # repeated updates exercise the running mean and the weight cap
         k.integrate_blocks(depth, CAM.fx, CAM.fy, CAM.cx, CAM.cy, geometry.inverse(T_V_C), volume.voxel,
                            volume.trunc, behind, 2.0, blocks, a_t, a_w)
         naive.integrate_blocks(depth, CAM, geometry.inverse(T_V_C), volume.voxel, volume.trunc, 2, blocks, b_t, b_w,
                                trunc_behind=behind)
-    a_t, a_w = k.dense(a_t), k.dense(a_w)
     np.testing.assert_array_equal(a_w, b_w)
     assert a_w.max() == 2 and np.count_nonzero(a_w) > 1000
     assert np.abs(a_t.astype(int) - b_t).max() <= 1  # rounding of the int16 mean
@@ -176,7 +160,7 @@ def test_raycast_matches_naive_and_input_depth():
     volume, (T,), (depth,) = _scene_volume()
     volume.integrate(depth, CAM, T)
     fast, vertices, normals = volume.raycast(CAM, T)
-    slow = naive.raycast_depth(volume.T_V_W @ T, CAM, k.dense(volume.tsdf), volume.voxel, 2.0,
+    slow = naive.raycast_depth(volume.T_V_W @ T, CAM, volume.tsdf, volume.voxel, 2.0,
                                0.1 * volume.voxel)
     both = np.isfinite(fast) & np.isfinite(slow)
     # Hit or no hit must agree, except at the image border and within 2 voxels of the volume's faces,
@@ -184,7 +168,7 @@ def test_raycast_matches_naive_and_input_depth():
     # interpolation runs out of the volume) and the twin's 0.1-voxel steps find valid samples the
     # kernel's truncation-sized steps do not.
     hit_V = (CAM.backproject(slow) @ (volume.T_V_W @ T)[:3, :3].T + (volume.T_V_W @ T)[:3, 3])
-    size = np.array(volume.dims) * volume.voxel
+    size = np.array(volume.tsdf.shape) * volume.voxel
     inner = np.all((hit_V > 2 * volume.voxel) & (hit_V < size - 2 * volume.voxel), axis=-1)
     inner[:2], inner[-2:], inner[:, :2], inner[:, -2:] = False, False, False, False
     inner |= np.isfinite(fast) & ~np.isfinite(slow)
@@ -204,7 +188,7 @@ def test_raycast_matches_naive_and_input_depth():
     np.testing.assert_allclose(vertices[both], (rays[both] @ T[:3, :3].T + T[:3, 3]), atol=1e-5)
     assert np.all(np.abs(np.linalg.norm(normals[both], axis=-1) - 1) < 1e-5)
     # an empty view and an empty volume give nothing
-    empty = TsdfVolume(volume.T_W_V, volume.dims, volume.params)
+    empty = TsdfVolume(volume.T_W_V, volume.tsdf.shape, volume.params)
     assert np.isnan(empty.raycast(CAM, T)[0]).all()
 
 

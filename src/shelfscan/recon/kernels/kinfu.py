@@ -5,10 +5,7 @@ Conventions: a volume voxel (i, j, k) has its centre at ((i + .5) v, (j + .5) v,
 the volume frame V, and that same point is used by integration, interpolation and raycasting, so the
 surface is not shifted by half a voxel anywhere. TSDF values are stored as int16 (value / 32767 is
 the signed distance in units of the truncation distance; UNSEEN marks a voxel never updated),
-weights as uint8: 3 bytes a voxel. Both are block-contiguous ("bricks"): an array of shape
-(nbz, nby, nbx, BLOCK, BLOCK, BLOCK) holds voxel (i, j, k) at [k >> 3, j >> 3, i >> 3, k & 7, j & 7, i & 7],
-so a block's 512 voxels share 16 cache lines instead of 64 rows of a dense volume (measured:
-integration 1.35x faster, same values); `bricks`/`dense` convert.
+weights as uint8: 3 bytes a voxel; the kernels take any memory order (TsdfVolume keeps x fastest).
 Depth images are float32 metres, NaN = no return. Pixel (u, v) centres sit at integer coordinates.
 """
 
@@ -26,9 +23,7 @@ from shelfscan._numba import NJIT_FAST_OPTIONS, NJIT_FAST_PARALLEL_OPTIONS, NJIT
 
 TSDF_SCALE = 32767.0
 UNSEEN = -32768  # TSDF value of a voxel never updated: interpolation needs no weight look-up
-BLOCK_SHIFT = 3
-BLOCK = 1 << BLOCK_SHIFT  # voxels per block edge: the unit of empty-space bookkeeping and of storage
-_IN_BLOCK = BLOCK - 1
+BLOCK = 8  # voxels per block edge: the unit of allocation-free empty-space bookkeeping
 GROUP = 4  # blocks per group edge: the raycast crosses an unseen group in one jump
 REFINE_STEPS = 4  # regula falsi steps after the march brackets a zero crossing
 
@@ -174,39 +169,6 @@ def vertex_normal_maps(depth, fx, fy, cx, cy, vertices=None, normals=None):
 
 # --- TSDF volume ----------------------------------------------------------------------------------
 
-def new_bricks(dims, fill, dtype) -> np.ndarray:
-    """A block-contiguous volume of dims = (nx, ny, nz) voxels (whole blocks) filled with `fill`."""
-    nx, ny, nz = (int(n) for n in dims)
-    if nx % BLOCK or ny % BLOCK or nz % BLOCK:
-        raise ValueError(f"volume dims {dims} are not whole blocks of {BLOCK}")
-    return np.full((nz // BLOCK, ny // BLOCK, nx // BLOCK, BLOCK, BLOCK, BLOCK), fill, dtype)
-
-
-def bricks(volume: np.ndarray) -> np.ndarray:
-    """The block-contiguous copy of a dense (nx, ny, nz) volume of whole blocks."""
-    nx, ny, nz = volume.shape
-    b = BLOCK
-    return np.ascontiguousarray(volume.reshape(nx // b, b, ny // b, b, nz // b, b).transpose(4, 2, 0, 5, 3, 1))
-
-
-def dense(volume: np.ndarray) -> np.ndarray:
-    """The dense (nx, ny, nz) copy of a block-contiguous volume."""
-    nbz, nby, nbx, b = volume.shape[:4]
-    return np.ascontiguousarray(volume.transpose(2, 5, 1, 4, 0, 3)).reshape(nbx * b, nby * b, nbz * b)
-
-
-@njit(**NJIT_OPTIONS)
-def voxel_dims(volume):
-    """(nx, ny, nz) of a block-contiguous volume."""
-    return volume.shape[2] * BLOCK, volume.shape[1] * BLOCK, volume.shape[0] * BLOCK
-
-
-@njit(**NJIT_FAST_OPTIONS)
-def _at(volume, i, j, k):
-    """Voxel (i, j, k) of a block-contiguous volume (indices inside it)."""
-    return volume[k >> BLOCK_SHIFT, j >> BLOCK_SHIFT, i >> BLOCK_SHIFT, k & _IN_BLOCK, j & _IN_BLOCK, i & _IN_BLOCK]
-
-
 @njit(**NJIT_OPTIONS)
 def _block_of(px, py, pz, block_m, shape):
     """(inside, bi, bj, bk): the block holding a volume-frame point, and whether the grid has it."""
@@ -279,49 +241,43 @@ def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, trunc_behind, m
     sdf = D(pixel) - z (projective distance along the optical axis), nearest pixel, in units of
     `trunc` (clipped at 1 in front); voxels more than `trunc_behind` behind the surface are left
     alone (KinectFusion: trunc_behind = trunc); the running weighted mean is capped at max_weight.
-    Each row of a block in two passes: the pixels its voxels project to, branch-free (LLVM
-    vectorises the divisions), then the updates (measured: 1.25x faster than one loop, same values).
     """
     h, w = depth.shape
+    nx, ny, nz = tsdf.shape
     per_block = np.zeros(blocks.shape[0], np.int64)
     for b in prange(blocks.shape[0]):  # blocks are disjoint: no two threads touch one voxel
-        pixel_u = np.empty(BLOCK, np.int64)  # -1: off the image or behind the camera
-        pixel_v = np.empty(BLOCK, np.int64)
-        z_cam = np.empty(BLOCK)
         updated = 0
-        bi, bj, bk = blocks[b, 0], blocks[b, 1], blocks[b, 2]
-        block_tsdf, block_weight = tsdf[bk, bj, bi], weight[bk, bj, bi]
-        for kk in range(BLOCK):
-            z = ((bk << BLOCK_SHIFT) + kk + 0.5) * voxel
-            for jj in range(BLOCK):
-                y = ((bj << BLOCK_SHIFT) + jj + 0.5) * voxel
+        i0, j0, k0 = blocks[b, 0] * BLOCK, blocks[b, 1] * BLOCK, blocks[b, 2] * BLOCK
+        # i innermost: the volume is stored with x fastest
+        for k in range(k0, min(k0 + BLOCK, nz)):
+            z = (k + 0.5) * voxel
+            for j in range(j0, min(j0 + BLOCK, ny)):
+                y = (j + 0.5) * voxel
                 bx = T_C_V[0, 2] * z + T_C_V[0, 1] * y + T_C_V[0, 3]
                 by = T_C_V[1, 2] * z + T_C_V[1, 1] * y + T_C_V[1, 3]
                 bz = T_C_V[2, 2] * z + T_C_V[2, 1] * y + T_C_V[2, 3]
-                for ii in range(BLOCK):
-                    x = ((bi << BLOCK_SHIFT) + ii + 0.5) * voxel
+                for i in range(i0, min(i0 + BLOCK, nx)):
+                    x = (i + 0.5) * voxel
                     pz = bz + T_C_V[2, 0] * x
-                    u = math.floor(fx * (bx + T_C_V[0, 0] * x) / pz + cx + 0.5)
-                    v = math.floor(fy * (by + T_C_V[1, 0] * x) / pz + cy + 0.5)
-                    inside = (pz > 0.0) & (u >= 0.0) & (u < w) & (v >= 0.0) & (v < h)
-                    pixel_u[ii] = int(u) if inside else -1
-                    pixel_v[ii] = int(v) if inside else 0
-                    z_cam[ii] = pz
-                for ii in range(BLOCK):
-                    if pixel_u[ii] < 0:
+                    if pz <= 0.0:
                         continue
-                    d = depth[pixel_v[ii], pixel_u[ii]]
+                    px = bx + T_C_V[0, 0] * x
+                    py = by + T_C_V[1, 0] * x
+                    u = int(math.floor(fx * px / pz + cx + 0.5))
+                    v = int(math.floor(fy * py / pz + cy + 0.5))
+                    if u < 0 or u >= w or v < 0 or v >= h:
+                        continue
+                    d = depth[v, u]
                     if not (d > 0.0):
                         continue
-                    sdf = d - z_cam[ii]
+                    sdf = d - pz
                     if sdf < -trunc_behind:
                         continue
                     value = min(1.0, sdf / trunc)
-                    old = block_tsdf[kk, jj, ii]
-                    w_old = 0.0 if old == UNSEEN else np.float64(block_weight[kk, jj, ii])
-                    mean = (old / TSDF_SCALE * w_old + value) / (w_old + 1.0)
-                    block_tsdf[kk, jj, ii] = np.int16(round(mean * TSDF_SCALE))
-                    block_weight[kk, jj, ii] = np.uint8(min(w_old + 1.0, max_weight))
+                    w_old = 0.0 if tsdf[i, j, k] == UNSEEN else np.float64(weight[i, j, k])
+                    mean = (tsdf[i, j, k] / TSDF_SCALE * w_old + value) / (w_old + 1.0)
+                    tsdf[i, j, k] = np.int16(round(mean * TSDF_SCALE))
+                    weight[i, j, k] = np.uint8(min(w_old + 1.0, max_weight))
                     updated += 1
         per_block[b] = updated
     return per_block.sum()
@@ -330,7 +286,7 @@ def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, trunc_behind, m
 @njit(**NJIT_FAST_OPTIONS)
 def _cell(tsdf, x, y, z, voxel):
     """The 8 voxel centres around a point: (ok, i, j, k, fractions); not ok outside or if any is unseen."""
-    nx, ny, nz = voxel_dims(tsdf)
+    nx, ny, nz = tsdf.shape
     gx, gy, gz = x / voxel - 0.5, y / voxel - 0.5, z / voxel - 0.5
     i, j, k = int(math.floor(gx)), int(math.floor(gy)), int(math.floor(gz))
     if i < 0 or j < 0 or k < 0 or i + 1 >= nx or j + 1 >= ny or k + 1 >= nz:
@@ -338,7 +294,7 @@ def _cell(tsdf, x, y, z, voxel):
     for di in range(2):
         for dj in range(2):
             for dk in range(2):
-                if _at(tsdf, i + di, j + dj, k + dk) == UNSEEN:
+                if tsdf[i + di, j + dj, k + dk] == UNSEEN:
                     return False, i, j, k, 0.0, 0.0, 0.0
     return True, i, j, k, gx - i, gy - j, gz - k
 
@@ -348,15 +304,15 @@ def _trilinear(tsdf, x, y, z, voxel):
     """TSDF at a point of the volume frame from the 8 surrounding voxel centres; NaN if any unseen.
 
     Reads each corner once (the raycast's inner loop spends its time here)."""
-    nx, ny, nz = voxel_dims(tsdf)
+    nx, ny, nz = tsdf.shape
     gx, gy, gz = x / voxel - 0.5, y / voxel - 0.5, z / voxel - 0.5
     i, j, k = int(math.floor(gx)), int(math.floor(gy)), int(math.floor(gz))
     if i < 0 or j < 0 or k < 0 or i + 1 >= nx or j + 1 >= ny or k + 1 >= nz:
         return np.nan
-    v000, v001 = _at(tsdf, i, j, k), _at(tsdf, i, j, k + 1)
-    v010, v011 = _at(tsdf, i, j + 1, k), _at(tsdf, i, j + 1, k + 1)
-    v100, v101 = _at(tsdf, i + 1, j, k), _at(tsdf, i + 1, j, k + 1)
-    v110, v111 = _at(tsdf, i + 1, j + 1, k), _at(tsdf, i + 1, j + 1, k + 1)
+    v000, v001 = tsdf[i, j, k], tsdf[i, j, k + 1]
+    v010, v011 = tsdf[i, j + 1, k], tsdf[i, j + 1, k + 1]
+    v100, v101 = tsdf[i + 1, j, k], tsdf[i + 1, j, k + 1]
+    v110, v111 = tsdf[i + 1, j + 1, k], tsdf[i + 1, j + 1, k + 1]
     if min(min(min(v000, v001), min(v010, v011)), min(min(v100, v101), min(v110, v111))) == UNSEEN:
         return np.nan  # UNSEEN is the smallest int16: one comparison for all eight
     fx_, fy_, fz_ = gx - i, gy - j, gz - k
@@ -382,7 +338,7 @@ def _gradient(tsdf, x, y, z, voxel):
             wy, dwy = (fy_, 1.0) if dj else (1.0 - fy_, -1.0)
             for dk in range(2):
                 wz, dwz = (fz_, 1.0) if dk else (1.0 - fz_, -1.0)
-                value = np.float64(_at(tsdf, i + di, j + dj, k + dk))
+                value = np.float64(tsdf[i + di, j + dj, k + dk])
                 gx += dwx * wy * wz * value
                 gy += wx * dwy * wz * value
                 gz += wx * wy * dwz * value
@@ -428,7 +384,7 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
     inside the truncation band is trunc * step_factor; unseen blocks are crossed in one jump.
     """
     h, w = y_over_z.shape[0], x_over_z.shape[0]
-    nx, ny, nz = voxel_dims(tsdf)
+    nx, ny, nz = tsdf.shape
     depth = np.full((h, w), np.nan, np.float32)
     vertices = np.full((h, w, 3), np.nan, np.float32)
     normals = np.full((h, w, 3), np.nan, np.float32)
@@ -670,7 +626,7 @@ def _icp_accumulate(rows, n, out):
 @njit(**NJIT_OPTIONS)
 def extract_surface_points(tsdf, voxel):
     """Zero crossings between neighbouring seen voxel centres along x, y and z, with unit normals."""
-    nx, ny, nz = voxel_dims(tsdf)
+    nx, ny, nz = tsdf.shape
     capacity = 1024
     points = np.empty((capacity, 3))
     normals = np.empty((capacity, 3))
@@ -678,14 +634,14 @@ def extract_surface_points(tsdf, voxel):
     for i in range(nx):
         for j in range(ny):
             for k in range(nz):
-                if _at(tsdf, i, j, k) == UNSEEN:
+                if tsdf[i, j, k] == UNSEEN:
                     continue
-                f0 = _at(tsdf, i, j, k) / TSDF_SCALE
+                f0 = tsdf[i, j, k] / TSDF_SCALE
                 for a in range(3):
                     i1, j1, k1 = i + (a == 0), j + (a == 1), k + (a == 2)
-                    if i1 >= nx or j1 >= ny or k1 >= nz or _at(tsdf, i1, j1, k1) == UNSEEN:
+                    if i1 >= nx or j1 >= ny or k1 >= nz or tsdf[i1, j1, k1] == UNSEEN:
                         continue
-                    f1 = _at(tsdf, i1, j1, k1) / TSDF_SCALE
+                    f1 = tsdf[i1, j1, k1] / TSDF_SCALE
                     if (f0 > 0.0) == (f1 > 0.0) or f0 == f1:
                         continue
                     s = f0 / (f0 - f1)
