@@ -153,3 +153,34 @@ def test_cli_kinfu_with_parameters(smoke_dir, tmp_path):
                    "--approach", "kinfu", "--set", "max_weight=lots", "--out", tmp_path)
     assert proc.returncode == 2 and "max_weight: expected a number, got 'lots'" in proc.stderr
     assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_replay_from_a_recording_cache_equals_streaming_it(smoke_dir):
+    """The sweep's workers replay a recording from memory (RecordingCache): the same trajectory and
+    projection as streaming the bag, for every approach and downsampling; KinectFusion's later runs
+    take the preprocessed levels its first run left with the frames instead of making them again."""
+    from shelfscan.config import AssistedParams, FusedParams, ReplayOptions
+    from shelfscan.pipeline import RecordingCache
+
+    name = "realistic_left_2-boxes"
+    bag, compartments = smoke_dir / f"{name}.bag", load_compartments(smoke_dir / f"{name}.yaml")
+    cache = RecordingCache()
+    runs = [("kinfu", KinfuParams(voxel_size_m=0.01), 1), ("kinfu", KinfuParams(voxel_size_m=0.02), 2),
+            ("fused", FusedParams(voxel_size_m=0.01), 1), ("assisted", AssistedParams(voxel_size_m=0.01), 3)]
+    levels_made = None
+    for approach, params, downsample in runs:
+        options = ReplayOptions(downsample=downsample)
+        streamed = replay(bag, compartments, approach, params, options).aggregator.states["shelf_1_c2"]
+        cached = replay(bag, compartments, approach, params, options, cache=cache).aggregator.states["shelf_1_c2"]
+        assert cached.frames_integrated == streamed.frames_integrated > 3
+        for a, b in zip(cached.trajectory(), streamed.trajectory()):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(cached.model.projection(), streamed.model.projection())
+        memo = [id(v) for item in cache.get(bag, options.topics).items for v in item.derived.values()]
+        if levels_made is None:
+            levels_made = memo  # every image after the first was tracked, so preprocessed, once
+            assert len(levels_made) == cached.frames_integrated - 1
+        else:
+            assert memo == levels_made  # ... and never again: same parameters, same levels
+    frames = [item for item in cache.get(bag, ReplayOptions().topics).items]
+    assert not any(f.depth_m.flags.writeable for f in frames)  # shared by the runs: nobody writes into it

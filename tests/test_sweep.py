@@ -47,6 +47,22 @@ def test_queue_runs_the_longest_first():
     assert by[("kinfu", 0.002, 4)] > by[("kinfu", 0.003, 4)] > by[("kinfu", 0.005, 4)]
 
 
+def test_queue_takes_a_recording_at_a_time_longest_first():
+    """Each recording's runs in a row (its worker replays them from memory), longest first within it."""
+    from shelfscan.sweep.runner import expected_cost_s, queue_order
+
+    names = [recording_name(*r) for r in DATASETS["thesis"].recordings]
+    specs = expand(GRIDS["thesis"], names)
+    queue = queue_order(list(reversed(specs)))
+    assert sorted(s.key for s in queue) == sorted(s.key for s in specs)
+    order = [s.recording for s in queue]
+    blocks = [name for n, name in enumerate(order) if n == 0 or order[n - 1] != name]
+    assert sorted(blocks) == sorted(names)  # one contiguous block per recording
+    for name in names:
+        costs = [expected_cost_s(s) for s in queue if s.recording == name]
+        assert costs == sorted(costs, reverse=True) and len(costs) == 80
+
+
 def test_code_version_follows_the_sources(tmp_path):
     """Store keys carry the code version: a change to any source gives new keys, so a re-run sweep
     runs again rather than keep rows that other code made."""

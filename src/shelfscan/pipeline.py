@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -15,6 +16,7 @@ from shelfscan.config import Compartment, ReplayOptions, params_to_dict
 from shelfscan.errors import FrameError, InputError
 from shelfscan.io import outputs, tum
 from shelfscan.io.bag import BagRecording
+from shelfscan.io.messages import CameraInfoTrack
 from shelfscan.tf import TfBuffer
 from shelfscan.tf.drift import DriftingTf
 
@@ -32,30 +34,103 @@ class ReplayResult:
     error: InputError | None = None  # a recording damaged part-way: outputs hold what came before
 
 
-def replay(path: Path | str, compartments: list[Compartment], approach: str, params,
-           options: ReplayOptions = ReplayOptions()) -> ReplayResult:
-    path = Path(path)
-    tf = TfBuffer()
-    start = time.perf_counter()
-    with BagRecording(path, options.topics) as bag:
+@dataclass
+class _ReadRecording:
+    """All that replay reads from a recording: the tf tree, camera_info, and each image message's
+    DepthFrame (or the FrameError it gave), in recorded order."""
+
+    tf: TfBuffer
+    cameras: CameraInfoTrack
+    image_count: int
+    items: list
+    stopped: InputError | None  # damage that ended the image pass (the images before it are in items)
+    damage: InputError | None  # damage met by the first (tf) pass
+
+
+class RecordingCache:
+    """The recording replayed last, kept in memory for replaying it again, as a sweep's worker does
+    with each recording's ~80 runs in a row: its images are decoded once, and each DepthFrame keeps
+    what approaches derive from it alone (DepthFrame.derived: KinectFusion's filtered pyramid with
+    its vertex and normal maps), so its 64 KinectFusion runs preprocess each image once. Holds one
+    recording: ~1.6 GB for 150 640x480 images with their pyramids. One thread at a time."""
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self._recording: _ReadRecording | None = None
+
+    def get(self, path: Path, topics) -> _ReadRecording:
+        stat = path.stat() if path.exists() else None
+        key = (str(path.resolve()), stat and (stat.st_size, stat.st_mtime_ns), topics)
+        if self._key != key:
+            self._key, self._recording = None, None  # the old recording goes before the new one is read
+            self._recording, self._key = _read_whole(path, topics), key
+        return self._recording
+
+
+def _read_whole(path: Path, topics) -> _ReadRecording:
+    with BagRecording(path, topics) as bag:
+        tf = TfBuffer()
         cameras = bag.read_tf_and_camera_info(tf)
-        view = DriftingTf(tf, options.tf_drift_z_m_per_s) if options.tf_drift_z_m_per_s else tf
-        aggregator = SceneAggregator(compartments, approach, params, view)
-        result = ReplayResult(aggregator, path, bag.image_count, 0.0)
+        items, stopped = [], None
         try:
-            for item in bag.frames(cameras, downsample=options.downsample):
-                if isinstance(item, FrameError):
-                    if aggregator.frames_integrated == 0 and item.reason in FATAL_IF_FIRST:
-                        raise InputError(f"{path}: {options.topics.image}: {item}") from item
-                    aggregator.skip_frame(item.reason, str(item))
-                else:
-                    aggregator.process(item)
+            for item in bag.frames(cameras):
+                if not isinstance(item, FrameError):
+                    item.depth_m.flags.writeable = False  # shared by every run that replays it
+                    item = dataclasses.replace(item, derived={})
+                items.append(item)
         except InputError as err:
-            result.error = err
-        result.error = result.error or bag.damage
-        if result.error is not None and aggregator.frames_integrated == 0:
-            raise result.error
+            stopped = err
+        return _ReadRecording(tf, cameras, bag.image_count, items, stopped, bag.damage)
+
+
+def _frames(recording: _ReadRecording, downsample: int):
+    """Every downsample-th image message's item, as BagRecording.frames gives them."""
+    yield from recording.items[::downsample]
+    if recording.stopped is not None:
+        raise recording.stopped
+
+
+def replay(path: Path | str, compartments: list[Compartment], approach: str, params,
+           options: ReplayOptions = ReplayOptions(), cache: RecordingCache | None = None) -> ReplayResult:
+    """Replay a recording through a SceneAggregator. cache: keep the recording in memory for the
+    next replay of it (same result; the sweep's workers pass one)."""
+    path = Path(path)
+    start = time.perf_counter()
+    if cache is not None:
+        recording = cache.get(path, options.topics)
+        result = _replay(recording, _frames(recording, options.downsample), path, compartments, approach, params,
+                         options)
+    else:
+        with BagRecording(path, options.topics) as bag:
+            tf = TfBuffer()
+            cameras = bag.read_tf_and_camera_info(tf)
+            # the images are read as they are integrated
+            result = _replay(_ReadRecording(tf, cameras, bag.image_count, [], None, bag.damage),
+                             bag.frames(cameras, downsample=options.downsample), path, compartments, approach,
+                             params, options)
     result.read_s = time.perf_counter() - start
+    return result
+
+
+def _replay(recording: _ReadRecording, frames, path: Path, compartments, approach: str, params,
+            options: ReplayOptions) -> ReplayResult:
+    tf = recording.tf
+    view = DriftingTf(tf, options.tf_drift_z_m_per_s) if options.tf_drift_z_m_per_s else tf
+    aggregator = SceneAggregator(compartments, approach, params, view)
+    result = ReplayResult(aggregator, path, recording.image_count, 0.0)
+    try:
+        for item in frames:
+            if isinstance(item, FrameError):
+                if aggregator.frames_integrated == 0 and item.reason in FATAL_IF_FIRST:
+                    raise InputError(f"{path}: {options.topics.image}: {item}") from item
+                aggregator.skip_frame(item.reason, str(item))
+            else:
+                aggregator.process(item)
+    except InputError as err:
+        result.error = err
+    result.error = result.error or recording.damage
+    if result.error is not None and aggregator.frames_integrated == 0:
+        raise result.error
     return result
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -23,6 +23,9 @@ class DepthFrame:
     camera: PinholeCamera
     stamp_ns: int
     frame_id: str
+    # What approaches derive from this image alone (KinectFusion's filtered pyramid), kept with a
+    # frame that is replayed again (pipeline.RecordingCache); None: the frame is used once.
+    derived: dict | None = field(default=None, compare=False, repr=False)
 
 
 def decode_depth(*, encoding: str, height: int, width: int, step: int, is_bigendian: bool, data) -> np.ndarray:

@@ -216,11 +216,11 @@ class FusedTracker(KinfuTracker):
         self._tracked_with_prior += 1
         return T, stats
 
-    def process_fused(self, depth, camera, T_W_C_hint: np.ndarray, stamp_ns: int):
+    def process_fused(self, depth, camera, T_W_C_hint: np.ndarray, stamp_ns: int, derived: dict | None = None):
         if T_W_C_hint is None:
             raise FrameSkipped("the Fused approach needs the tf pose of every image", reason="no_pose_hint")
         if not self.initialised:
-            T, diag = self.process(depth, camera, T_W_C_hint)
+            T, diag = self.process(depth, camera, T_W_C_hint, derived=derived)
         else:
             increment = geometry.inverse(self._hint_prev) @ T_W_C_hint  # what tf says the sensor did
             T_prior = self.T_W_C @ increment
@@ -229,8 +229,8 @@ class FusedTracker(KinfuTracker):
             info = self.prior_information(distance, dt_s)
             if self.params.plane_motion_prior:
                 T_prior, info = self._with_plane_motion(T_prior, info, dt_s)
-            T, diag = self.process(depth, camera, None, tracker=lambda levels: self._track_fused(levels, T_prior,
-                                                                                                 info))
+            T, diag = self.process(depth, camera, None, derived=derived,
+                                   tracker=lambda levels: self._track_fused(levels, T_prior, info))
         self._hint_prev, self._stamp_prev = T_W_C_hint, stamp_ns
         self._add_anchor_pair(stamp_ns, np.asarray(T_W_C_hint, float), T)
         return T, diag
@@ -332,4 +332,4 @@ class FusedModel(KinfuModel):
         return {"anchor": self._anchor()[1]}
 
     def integrate(self, frame, T_C_S_hint):
-        return self.tracker.process_fused(frame.depth_m, frame.camera, T_C_S_hint, frame.stamp_ns)
+        return self.tracker.process_fused(frame.depth_m, frame.camera, T_C_S_hint, frame.stamp_ns, frame.derived)

@@ -145,10 +145,17 @@ class KinfuTracker:
         self.T_W_C = None
         self._model = None
 
-    def _prepare(self, depth: np.ndarray, camera: PinholeCamera):
-        """Bilateral filter, pyramid, vertex and normal maps per level (fine first)."""
+    def _prepare(self, depth: np.ndarray, camera: PinholeCamera, derived: dict | None = None):
+        """Bilateral filter, pyramid, vertex and normal maps per level (fine first).
+
+        derived: the frame's memo (DepthFrame.derived) where it is replayed again: the levels are
+        made once per frame and these parameters, read-only, and kept there (else in reused buffers)."""
         p = self.params
-        buf = self._buffer
+        key = ("kinfu_levels", p.depth_truncation_m, p.bilateral_kernel_size, p.bilateral_sigma_depth_m,
+               p.bilateral_sigma_spatial_px, p.pyramid_levels)
+        if derived is not None and key in derived:
+            return derived[key]
+        buf = self._buffer if derived is None else (lambda name, shape, dtype=np.float32: np.empty(shape, dtype))
         filtered = k.bilateral_filter(depth, p.bilateral_kernel_size, p.bilateral_sigma_depth_m,
                                       p.bilateral_sigma_spatial_px, buf("filtered", depth.shape),
                                       buf("zero_filled", depth.shape))
@@ -162,6 +169,10 @@ class KinfuTracker:
             vertices, normals = k.vertex_normal_maps(filtered, cam.fx, cam.fy, cam.cx, cam.cy,
                                                      buf(f"vertices{level}", maps), buf(f"normals{level}", maps))
             levels.append((cam, vertices, normals))
+        if derived is not None:
+            for _, vertices, normals in levels:
+                vertices.flags.writeable = normals.flags.writeable = False
+            derived[key] = levels
         return levels
 
     def _render_model(self, camera: PinholeCamera) -> None:
@@ -242,10 +253,12 @@ class KinfuTracker:
             raise TrackingLost(f"{what} {moved:.3f} m / {turned:.1f} deg in one frame", reason="tracking_jump")
         return turned
 
-    def process(self, depth: np.ndarray, camera: PinholeCamera, T_W_C_first: np.ndarray | None, tracker=None):
+    def process(self, depth: np.ndarray, camera: PinholeCamera, T_W_C_first: np.ndarray | None, tracker=None,
+                derived: dict | None = None):
         """Track (after the first frame) and integrate one depth image; returns (T_W_C, diagnostics).
 
-        tracker: levels -> (T_W_C, stats), replacing KinectFusion's own ICP (the Fused approach's)."""
+        tracker: levels -> (T_W_C, stats), replacing KinectFusion's own ICP (the Fused approach's).
+        derived: the frame's memo of preprocessing (DepthFrame.derived), or None."""
         p = self.params
         if p.depth_truncation_m > 0:
             depth = np.where(depth <= p.depth_truncation_m, depth, np.nan).astype(np.float32)
@@ -256,7 +269,7 @@ class KinfuTracker:
                 raise FrameSkipped("the first image needs a pose", reason="no_initial_pose")
             T, stats = np.asarray(T_W_C_first, float), {}
         else:
-            levels = self._prepare(depth, camera)
+            levels = self._prepare(depth, camera, derived)
             timings["preprocess_ms"] = 1e3 * (time.perf_counter() - start)
             start = time.perf_counter()
             T, stats = (tracker or self._track)(levels)  # TrackingLost: pose and model stay as they were
@@ -294,7 +307,7 @@ class KinfuModel:
         self.tracker.reset()
 
     def integrate(self, frame: DepthFrame, T_C_S_hint: np.ndarray | None):
-        return self.tracker.process(frame.depth_m, frame.camera, T_C_S_hint)
+        return self.tracker.process(frame.depth_m, frame.camera, T_C_S_hint, derived=frame.derived)
 
     def T_C_W(self) -> np.ndarray:
         """Where the tracker's world frame sits in the compartment frame: the same frame here (the

@@ -7,6 +7,8 @@ single-threaded inside a worker, one worker per core.
 
 from __future__ import annotations
 
+import collections
+import functools
 import os
 import resource
 import sys
@@ -62,6 +64,16 @@ def reference_projection(dataset: Path, meta: dict, voxel: float, cache: Path) -
     return path
 
 
+@functools.cache
+def _recordings():
+    """This worker process's last recording, in memory for its next runs (the queue takes a
+    recording's runs one after another); reference projections bypass it, so they do not evict the
+    scan being run."""
+    from shelfscan.pipeline import RecordingCache
+
+    return RecordingCache()
+
+
 def _reset_peak_rss() -> bool:
     """Start a new peak-RSS interval (Linux: writing 5 to clear_refs resets VmHWM); False if unsupported."""
     try:
@@ -108,7 +120,8 @@ def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
         row["params"] = spec.params_dict()
         options = spec.replay_options()
         bag = dataset / meta["bag"]
-        result = replay(bag, load_compartments(dataset / f"{spec.recording}.yaml"), spec.approach, params, options)
+        result = replay(bag, load_compartments(dataset / f"{spec.recording}.yaml"), spec.approach, params, options,
+                        cache=_recordings())
         run_dir = artefacts / spec.key
         summary = next(iter(write_outputs(result, run_dir, options, annotated_png=False, cloud=False).values()))
         reference = reference_projection(dataset, meta, params.voxel_size_m, artefacts / REFERENCE_FOLDER)
@@ -141,8 +154,7 @@ def expected_cost_s(spec: RunSpec) -> float:
     """Rough seconds of one run on one core: a least-squares fit to the whole thesis grid measured on
     a 2-core machine (2240 runs, median error 10 %; 150-image scans). A volumetric approach pays
     ~0.4 s + its direct projection ~5.7 s mm^2 / voxel^2 per run and ~34 ms + 220 ms mm^2 / voxel^2
-    per frame; Assisted ~0.25 s + 3.5 ms a frame. Only orders the queue, longest first, so that no
-    long run is left alone at the end, and weighs the ETA."""
+    per frame; Assisted ~0.25 s + 3.5 ms a frame. Only orders the queue (queue_order) and weighs the ETA."""
     frames = 150 / spec.downsample
     if spec.approach == "assisted":
         return 0.25 + 0.0035 * frames
@@ -187,12 +199,25 @@ def run_sweep(dataset: Path | str, db: Path | str, grid="thesis", *, workers: in
     return SweepResult(len(specs), len(specs) - len(todo), len(todo), failed, time.monotonic() - start)
 
 
+def queue_order(todo: list[RunSpec]) -> list[RunSpec]:
+    """A recording's runs one after another, longest first, the recordings longest in total first.
+    A worker then replays a recording's runs from its RecordingCache, decoding and preprocessing each
+    image once instead of once a run (measured, the 20 runs of one recording at every 2nd image on
+    one worker: 71.1 -> 62.4 s, the same rows); no long run is left alone at the end, as the last
+    recording's runs end with its short ones."""
+    cost = {spec.key: expected_cost_s(spec) for spec in todo}
+    per_recording = collections.Counter()
+    for spec in todo:
+        per_recording[spec.recording] += cost[spec.key]
+    return sorted(todo, key=lambda spec: (-per_recording[spec.recording], spec.recording, -cost[spec.key]))
+
+
 def execute(todo: list[RunSpec], dataset: Path, store: Store, *, workers: int | None = None,
             scheduler: str | None = None, dask_local: int | None = None, progress: bool = True) -> int:
-    """Run the specs, longest first, on a local process pool (default), a Dask LocalCluster of
+    """Run the specs in queue_order on a local process pool (default), a Dask LocalCluster of
     dask_local workers, or the Dask scheduler at `scheduler`; the client alone writes the store.
     Returns how many failed."""
-    todo = sorted(todo, key=expected_cost_s, reverse=True)
+    todo = queue_order(todo)
     bar = Progress(todo) if progress and todo else None
     failed = 0
 
