@@ -1,15 +1,16 @@
-"""Sweep throughput: a stratified sample of the thesis grid on 1 and on 2 Dask workers, same run;
-with --full, then the whole thesis grid on 2 workers.
+"""Sweep throughput: the thesis grid's runs on a sample of recordings, on 1 and on 2 Dask workers,
+same run; with --full, then the whole thesis grid on 2 workers.
 
-    python bench/sweep.py [--sample 24] [--full] [--work DIR]
+    python bench/sweep.py [--recordings NAME ...] [--full] [--work DIR]
 
-The sample is every n-th run of the grid's order, so all approaches, voxel sizes, downsampling
-rates and iteration counts appear. What a long sweep pays once is paid before the clock starts, so
-that a 24-run sample does not carry it 24 times: numba's on-disk cache is filled, every worker loads
-its kernels, and the ground-truth projections the sample needs (one per ideal recording and voxel
-size, shared by all runs of a store: 56 in the whole grid) are made and timed apart. The whole grid
-then extrapolates as: per approach, mean seconds per run x runs, plus the 56 references, divided by
-the 2-worker speed-up. --full measures it instead (about 1.5 h here): a fresh store, the sweep's
+The sample is every run of whole recordings (default: the ideal and realistic scans of one
+arrangement, 160 runs, ~17 min here), as the sweep's queue takes a recording's runs in a row and
+each worker replays them from memory: a sample of single runs from many recordings would read and
+preprocess each again. What a long sweep pays once is paid before the clock starts: numba's on-disk
+cache is filled, every worker loads its kernels, and the ground-truth projections the sample needs
+(one per ideal recording and voxel size, shared by all runs of a store: 56 in the whole grid) are
+made and timed apart. The whole grid then extrapolates as: per approach, mean seconds per run x
+runs, plus the 56 references, divided by the 2-worker speed-up. --full measures it instead (about 1.5 h here): a fresh store, the sweep's
 own engine, references and all, on warmed workers. Prints wall times, runs/s, the speed-up and the
 full-grid time; writes bench/results/sweep.md (sweep-full.md with --full).
 """
@@ -59,16 +60,21 @@ def timed_sweep(specs, data: Path, workers: int, references: Path | None, warm_s
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sample", type=int, default=24, help="runs in the sample")
+    parser.add_argument("--recordings", nargs="+", default=["ideal_left_2-boxes", "realistic_left_2-boxes"],
+                        help="the recordings whose runs are the sample")
     parser.add_argument("--full", action="store_true", help="then the whole thesis grid on 2 workers (~1.5 h)")
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "shelfscan-calibration")
     args = parser.parse_args()
     data = (args.work / "thesis").resolve()
     names = ensure_recordings(data, "thesis")
     full = expand(GRIDS["thesis"], names)
-    sample = full[:: max(1, len(full) // args.sample)][: args.sample]
-    warm_specs = [min((s for s in full if s.approach == a), key=expected_cost_s)
-                  for a in sorted({s.approach for s in full})]
+    unknown = sorted(set(args.recordings) - set(names))
+    if unknown:
+        parser.error(f"--recordings: {', '.join(unknown)} not in the thesis dataset ({', '.join(names)})")
+    sample = [s for s in full if s.recording in args.recordings]
+    # warmed on a recording outside the sample: its workers' first recordings are read on the clock
+    warm_specs = [min((s for s in full if s.approach == a and s.recording not in args.recordings),
+                      key=expected_cost_s) for a in sorted({s.approach for s in full})]
 
     # numba's cache, then the sample's references, each timed
     _warm_worker(warm_specs, str(data))
@@ -100,9 +106,9 @@ def main() -> int:
     mean_reference = sum(reference_s) / max(1, len(reference_s))
     serial = sum(mean[a] * counts[a] for a in mean) + grid_references * mean_reference
     speedup = wall1 / wall2
-    lines = ["Sweep throughput on this machine (2 cores), `python bench/sweep.py --sample "
-             f"{args.sample}`: a sample of the thesis grid, one run with 1 and one with 2 Dask workers "
-             "(warmed workers; the sample's references made beforehand).", "",
+    lines = ["Sweep throughput on this machine (2 cores), `python bench/sweep.py --recordings "
+             f"{' '.join(args.recordings)}`: every thesis-grid run of these recordings, one sweep with 1 and "
+             "one with 2 Dask workers (warmed workers; the sample's references made beforehand).", "",
              "| workers | runs | wall s | runs/s |", "|---:|---:|---:|---:|",
              f"| 1 | {len(rows1)} | {wall1:.1f} | {len(rows1) / wall1:.3f} |",
              f"| 2 | {len(rows2)} | {wall2:.1f} | {len(rows2) / wall2:.3f} |", "",
