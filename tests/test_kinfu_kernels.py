@@ -1,5 +1,6 @@
 """KinectFusion kernels against their numpy twins (tests/naive.py), with NaN/zero depth and empty views."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -10,7 +11,7 @@ from shelfscan import geometry
 from shelfscan.config import KinfuParams
 from shelfscan.geometry import PinholeCamera
 from shelfscan.recon.kernels import kinfu as k
-from shelfscan.recon.kinfu import TsdfVolume
+from shelfscan.recon.kinfu import KinfuTracker, TsdfVolume
 from shelfscan.sim.scene import SceneParams, build_scene
 from shelfscan.sim.sensor import render_depth
 
@@ -261,3 +262,24 @@ def test_surface_points_and_front_projection_of_a_plane():
     y_none, observed_none = k.front_projection(empty.tsdf, empty.blocks_seen, empty.voxel, empty.trunc, empty.T_V_W,
                                                -10, -10, 20, 20, 0.25, -0.25, 0.01)
     assert np.isnan(y_none).all() and not observed_none.any()
+
+
+def test_icp_stops_when_an_update_undoes_the_one_before():
+    """Projective association can flip between two sets, the pose between two states one update
+    apart: the level stops at the first update that undoes the one before, halfway between them."""
+    params = KinfuParams(voxel_size_m=0.01, icp_iterations=(10,))
+    tracker = KinfuTracker(TsdfVolume(np.eye(4), (8, 8, 8), params), params)
+    no_points = np.full((CAM.height, CAM.width, 3), np.nan, np.float32)
+    tracker.T_W_C, tracker._model = np.eye(4), [(CAM, no_points, no_points)]
+    step = np.array([0.0, 0.0, 0.0, 1e-3, 0.0, 0.0])  # 1 mm along x, then back, ...
+
+    def flipping(A, b, inliers, level, T):
+        flipping.calls += 1
+        return step if flipping.calls % 2 else -step
+
+    for stop_on_cycle, iterations, x_m in [(True, 2, 0.5e-3), (False, 10, 0.0)]:
+        tracker.params = dataclasses.replace(params, icp_stop_on_cycle=stop_on_cycle)
+        flipping.calls = 0
+        T, stats = tracker._icp([(CAM, no_points, no_points)], np.eye(4), flipping)
+        assert stats["iterations"] == [iterations]
+        np.testing.assert_allclose(T[:3, 3], [x_m, 0.0, 0.0], atol=1e-12)

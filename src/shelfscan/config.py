@@ -104,6 +104,10 @@ class KinfuParams:
     # 0.017 deg are far below voxel and sensor noise, and the update is applied before stopping
     # (measured, realistic 4-boxes: ATE 2.84 mm at 1e-6, 1e-4 and 3e-4; 14.2 -> 7.4 -> 6.0 iterations)
     icp_convergence: float = 3e-4
+    # ... and once an update undoes the one before to within icp_convergence, taking half of it: the
+    # projective association then flips between two sets and the pose between two states, one update
+    # apart, until the iterations run out (seen on ideal scans at the finest level: +-7e-4 ten times)
+    icp_stop_on_cycle: bool = True
     min_inlier_fraction: float = 0.05  # of the finest level's pixels with a normal
     min_eigenvalue_ratio: float = 1e-12
     max_jump_m: float = 0.10
@@ -168,6 +172,9 @@ class FusedParams(KinfuParams):
     plane_sigma_deg_per_s: float = 2.0
     plane_sigma_m_per_s: float = 0.01
     huber_delta_m: float = 0.01  # robust weights against flying pixels and missing returns; 0 = off
+    # The plain convergence test only: Fused's measured numbers (bench/results/fused-thesis.md) were
+    # taken without KinectFusion's cycle stop, which is not yet measured with the prior's ICP.
+    icp_stop_on_cycle: bool = False
     use_prior: bool = True  # ablation switches
     degeneracy_handling: bool = True
     reanchor: bool = True  # place the model by every frame's tf (their mean offset), not the first's alone

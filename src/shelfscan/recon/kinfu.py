@@ -148,26 +148,33 @@ class KinfuTracker:
     def _prepare(self, depth: np.ndarray, camera: PinholeCamera, derived: dict | None = None):
         """Bilateral filter, pyramid, vertex and normal maps per level (fine first).
 
-        derived: the frame's memo (DepthFrame.derived) where it is replayed again: the levels are
-        made once per frame and these parameters, read-only, and kept there (else in reused buffers)."""
+        derived: the frame's memo (DepthFrame.derived) where it is replayed again: the maps are made
+        once per frame and these parameters, read-only, and kept there (else in reused buffers)."""
         p = self.params
         key = ("kinfu_levels", p.depth_truncation_m, p.bilateral_kernel_size, p.bilateral_sigma_depth_m,
                p.bilateral_sigma_spatial_px, p.pyramid_levels)
         if derived is not None and key in derived:
             return derived[key]
-        buf = self._buffer if derived is None else (lambda name, shape, dtype=np.float32: np.empty(shape, dtype))
+        buf = self._buffer
+        shapes = [(depth.shape[0] >> level, depth.shape[1] >> level, 3) for level in range(p.pyramid_levels)]
+        if derived is not None:
+            # the kept maps of all levels in one allocation: above 4 MiB numpy asks for huge pages,
+            # which the ICP passes over them then miss in the TLB less often
+            kept = np.empty(2 * sum(math.prod(shape) for shape in shapes), np.float32)
+            offsets = np.cumsum([0] + [math.prod(shape) for shape in shapes for _ in range(2)])
+            maps = [kept[offsets[n]:offsets[n + 1]].reshape(shapes[n // 2]) for n in range(2 * len(shapes))]
+        else:
+            maps = [buf(f"{name}{level}", shape) for level, shape in enumerate(shapes) for name in ("vertices", "normals")]
         filtered = k.bilateral_filter(depth, p.bilateral_kernel_size, p.bilateral_sigma_depth_m,
                                       p.bilateral_sigma_spatial_px, buf("filtered", depth.shape),
                                       buf("zero_filled", depth.shape))
         levels = []
         for level in range(p.pyramid_levels):
             if level:
-                half = (filtered.shape[0] // 2, filtered.shape[1] // 2)
-                filtered = k.pyramid_down(filtered, 3 * p.bilateral_sigma_depth_m, buf(f"depth{level}", half))
+                filtered = k.pyramid_down(filtered, 3 * p.bilateral_sigma_depth_m, buf(f"depth{level}", shapes[level][:2]))
             cam = level_camera(camera, level)
-            maps = filtered.shape + (3,)
-            vertices, normals = k.vertex_normal_maps(filtered, cam.fx, cam.fy, cam.cx, cam.cy,
-                                                     buf(f"vertices{level}", maps), buf(f"normals{level}", maps))
+            vertices, normals = k.vertex_normal_maps(filtered, cam.fx, cam.fy, cam.cx, cam.cy, maps[2 * level],
+                                                     maps[2 * level + 1])
             levels.append((cam, vertices, normals))
         if derived is not None:
             for _, vertices, normals in levels:
@@ -188,7 +195,8 @@ class KinfuTracker:
 
     def _icp(self, levels, T: np.ndarray, solve, huber_delta: float = 0.0) -> tuple[np.ndarray, dict]:
         """Projective ICP against the model, coarse to fine. solve(A, b, inliers, level, T) returns the
-        update xi, or None to leave the level; iterations also stop once an update is negligible."""
+        update xi, or None to leave the level; iterations also stop once an update is negligible or
+        undoes the one before (KinfuParams.icp_stop_on_cycle)."""
         p = self.params
         T_P_W = geometry.inverse(self.T_W_C)
         cos_angle = math.cos(math.radians(p.icp_angle_threshold_deg))
@@ -197,6 +205,7 @@ class KinfuTracker:
             cam, vertices, normals = levels[level]
             model_cam, model_vertices, model_normals = self._model[level]
             inliers, sse, done = 0, 0.0, 0
+            xi_before = None
             for _ in range(p.icp_iterations[level]):
                 A, b, inliers, sse = k.icp_reduce(vertices, normals, T, model_vertices, model_normals, T_P_W,
                                                   model_cam.fx, model_cam.fy, model_cam.cx, model_cam.cy,
@@ -205,9 +214,13 @@ class KinfuTracker:
                 xi = solve(A, b, inliers, level, T)
                 if xi is None:
                     break
+                if p.icp_stop_on_cycle and xi_before is not None and np.abs(xi + xi_before).max() < p.icp_convergence:
+                    T = _exp(0.5 * xi) @ T  # halfway between the two states it flips between
+                    break
                 T = _exp(xi) @ T
                 if np.abs(xi).max() < p.icp_convergence:
                     break
+                xi_before = xi
             stats["inliers"].append(int(inliers))
             stats["rmse_m"].append(math.sqrt(sse / inliers) if inliers else float("nan"))
             stats["iterations"].append(done)
