@@ -164,14 +164,16 @@ class KinfuTracker:
             offsets = np.cumsum([0] + [math.prod(shape) for shape in shapes for _ in range(2)])
             maps = [kept[offsets[n]:offsets[n + 1]].reshape(shapes[n // 2]) for n in range(2 * len(shapes))]
         else:
-            maps = [buf(f"{name}{level}", shape) for level, shape in enumerate(shapes) for name in ("vertices", "normals")]
+            maps = [buf(f"{name}{level}", shape) for level, shape in enumerate(shapes)
+                    for name in ("vertices", "normals")]
         filtered = k.bilateral_filter(depth, p.bilateral_kernel_size, p.bilateral_sigma_depth_m,
                                       p.bilateral_sigma_spatial_px, buf("filtered", depth.shape),
                                       buf("zero_filled", depth.shape))
         levels = []
         for level in range(p.pyramid_levels):
             if level:
-                filtered = k.pyramid_down(filtered, 3 * p.bilateral_sigma_depth_m, buf(f"depth{level}", shapes[level][:2]))
+                filtered = k.pyramid_down(filtered, 3 * p.bilateral_sigma_depth_m,
+                                          buf(f"depth{level}", shapes[level][:2]))
             cam = level_camera(camera, level)
             vertices, normals = k.vertex_normal_maps(filtered, cam.fx, cam.fy, cam.cx, cam.cy, maps[2 * level],
                                                      maps[2 * level + 1])
@@ -214,7 +216,8 @@ class KinfuTracker:
                 xi = solve(A, b, inliers, level, T)
                 if xi is None:
                     break
-                if p.icp_stop_on_cycle and xi_before is not None and np.abs(xi + xi_before).max() < p.icp_convergence:
+                undoes_last = xi_before is not None and np.abs(xi + xi_before).max() < p.icp_convergence
+                if p.icp_stop_on_cycle and undoes_last:
                     T = _exp(0.5 * xi) @ T  # halfway between the two states it flips between
                     break
                 T = _exp(xi) @ T
