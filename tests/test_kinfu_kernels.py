@@ -283,3 +283,18 @@ def test_icp_stops_when_an_update_undoes_the_one_before():
         T, stats = tracker._icp([(CAM, no_points, no_points)], np.eye(4), flipping)
         assert stats["iterations"] == [iterations]
         np.testing.assert_allclose(T[:3, 3], [x_m, 0.0, 0.0], atol=1e-12)
+
+
+def test_front_projection_skips_clear_stretches_without_changing_a_cell():
+    """On an axis-aligned projection the march reads voxel columns instead of interpolating where
+    every corner lies above `near`: the same cells as marching every sample, on a scene of boxes."""
+    volume, poses, depths = _scene_volume(voxel=0.01, frames=4)
+    for T, depth in zip(poses, depths):
+        volume.integrate(depth, CAM, T)
+    args = (volume.tsdf, volume.blocks_seen, volume.voxel, volume.trunc, volume.T_V_W, -35, -20, 70, 40, 0.3,
+            -0.3, 0.01)
+    fast, fast_observed = k.front_projection(*args)
+    slow, slow_observed = k.front_projection(*args, skip_clear=False)
+    assert np.isfinite(fast).mean() > 0.3
+    np.testing.assert_array_equal(fast, slow)
+    np.testing.assert_array_equal(fast_observed, slow_observed)

@@ -674,14 +674,19 @@ def extract_surface_points(tsdf, voxel):
 
 
 @njit(**NJIT_OPTIONS)
-def _march_front(tsdf, block_mask, group_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m):
+def _march_front(tsdf, block_mask, group_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m,
+                 axis_aligned=False):
     """(y of the first surface on the line (x, z) marched from y_front along -y, or NaN; whether the
     march met a surface or free space — a seen voxel in front of any surface — before it stopped).
 
     Every sample inside an unseen block is NaN (all its voxels are unseen), so the march jumps to
     the first sample of its step grid beyond the block, or beyond its group where no block of the
     group is seen: the same samples, the same answer. Inside a seen block it looks up no block
-    until a step before the march leaves it."""
+    until a step before the march leaves it. axis_aligned (T_V_P a translation, so the line runs
+    along the volume's -y and its 8 interpolation corners lie in 4 fixed voxel columns): after a
+    sample above `near`, the samples whose corners all lie above it change nothing but f_prev, so
+    the march reads those columns' minimum voxel by voxel and interpolates again only at the last
+    such sample: the same answer from a fraction of the reads."""
     f_prev = np.nan
     y_prev = y_front_m
     y_close = np.nan
@@ -726,11 +731,54 @@ def _march_front(tsdf, block_mask, group_mask, voxel, near, T_V_P, x, z, y_front
         seen = seen or f > 0.0  # (NaN > 0 is False)
         f_prev, y_prev = f, y
         s += 1
+        if axis_aligned and f > near and math.isnan(y_close):
+            last = _last_clear_sample(tsdf, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, s, px, py, pz)
+            if last > s:  # samples s .. last: no crossing, nothing near, seen already; only f_prev matters
+                y_prev = y_front_m - last * step
+                f_prev = _trilinear(tsdf, T_V_P[0, 0] * x + T_V_P[0, 1] * y_prev + T_V_P[0, 2] * z + T_V_P[0, 3],
+                                    T_V_P[1, 0] * x + T_V_P[1, 1] * y_prev + T_V_P[1, 2] * z + T_V_P[1, 3],
+                                    T_V_P[2, 0] * x + T_V_P[2, 1] * y_prev + T_V_P[2, 2] * z + T_V_P[2, 3], voxel)
+                s = last + 1
     return y_close, seen or not math.isnan(y_close)
 
 
+@njit(**NJIT_OPTIONS)
+def _line_j(T_V_P, x, z, y, voxel):
+    """The lower interpolation corner's j of an axis-aligned line's sample at y, as _trilinear finds it."""
+    py = T_V_P[1, 0] * x + T_V_P[1, 1] * y + T_V_P[1, 2] * z + T_V_P[1, 3]
+    return int(math.floor(py / voxel - 0.5))
+
+
+@njit(**NJIT_OPTIONS)
+def _last_clear_sample(tsdf, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, s_next, px, py, pz):
+    """On an axis-aligned line whose sample at (px, py, pz) interpolated above `near`: the last
+    sample index from s_next on whose 8 corners all lie above near (with one TSDF unit of margin
+    for rounding), so that it and every sample before it interpolate above near; < s_next if none."""
+    threshold = near * TSDF_SCALE + 1.0
+    i, k = int(math.floor(px / voxel - 0.5)), int(math.floor(pz / voxel - 0.5))
+    j_now = int(math.floor(py / voxel - 0.5))
+    j = j_now + 1  # the corners' voxel rows, downwards from the sample's upper one
+    while j >= 0 and min(min(tsdf[i, j, k], tsdf[i + 1, j, k]),
+                         min(tsdf[i, j, k + 1], tsdf[i + 1, j, k + 1])) > threshold:
+        j -= 1
+    j_clear = j + 1  # a sample is clear when its lower corner row is j_clear or above (its upper one is then too)
+    if j_clear > j_now:
+        return -1
+    # the rows fall as the samples go: find the last sample whose lower row is still >= j_clear
+    last = s_next
+    if _line_j(T_V_P, x, z, y_front_m - last * step, voxel) < j_clear:
+        return -1
+    stride = 8
+    while stride:
+        while last + stride < n_steps and _line_j(T_V_P, x, z, y_front_m - (last + stride) * step, voxel) >= j_clear:
+            last += stride
+        stride //= 2
+    return last
+
+
 @njit(**NJIT_PARALLEL_OPTIONS)
-def front_projection(tsdf, block_mask, voxel, trunc, T_V_P, i_min, k_min, n_x, n_z, y_front_m, y_back_m, cell_m):
+def front_projection(tsdf, block_mask, voxel, trunc, T_V_P, i_min, k_min, n_x, n_z, y_front_m, y_back_m, cell_m,
+                     skip_clear=True):
     """Orthographic projection of the TSDF from the compartment's front side (the direct method).
 
     Each projection cell (i', j') is the column x in [(i' + i_min) c, (i' + i_min + 1) c), z likewise,
@@ -749,6 +797,12 @@ def front_projection(tsdf, block_mask, voxel, trunc, T_V_P, i_min, k_min, n_x, n
     n_steps = int(math.ceil((y_front_m - y_back_m) / step)) + 1
     group_mask = _group_mask(block_mask)
     offsets = np.array([[0.0, 0.0], [-0.45, 0.0], [0.45, 0.0], [0.0, -0.45], [0.0, 0.45]])
+    # T_V_P a pure translation (KinectFusion's compartment frame is its world frame): lines skip
+    # their clear stretches (_march_front; skip_clear=False only to test that it changes nothing)
+    axis_aligned = skip_clear
+    for a in range(3):
+        for b in range(3):
+            axis_aligned = axis_aligned and T_V_P[a, b] == (1.0 if a == b else 0.0)
     for ii in prange(n_x):
         for kk in range(n_z):
             best = np.nan
@@ -756,7 +810,7 @@ def front_projection(tsdf, block_mask, voxel, trunc, T_V_P, i_min, k_min, n_x, n
                 x = (ii + i_min + 0.5 + offsets[o, 0]) * cell_m
                 z = (kk + k_min + 0.5 + offsets[o, 1]) * cell_m
                 y, seen = _march_front(tsdf, block_mask, group_mask, voxel, near, T_V_P, x, z, y_front_m, step,
-                                       n_steps, cell_m)
+                                       n_steps, cell_m, axis_aligned)
                 observed[ii, kk] = observed[ii, kk] or seen
                 if not math.isnan(y) and (math.isnan(best) or y > best):
                     best = y
