@@ -4,13 +4,13 @@ same run; with --full, then the whole thesis grid on 2 workers.
     python bench/sweep.py [--recordings NAME ...] [--full] [--work DIR]
 
 The sample is every run of whole recordings (default: the ideal and realistic scans of one
-arrangement, 160 runs, ~17 min here), as the sweep's queue takes a recording's runs in a row and
+arrangement, 160 runs, ~13 min here), as the sweep's queue takes a recording's runs in a row and
 each worker replays them from memory: a sample of single runs from many recordings would read and
 preprocess each again. What a long sweep pays once is paid before the clock starts: numba's on-disk
 cache is filled, every worker loads its kernels, and the ground-truth projections the sample needs
 (one per ideal recording and voxel size, shared by all runs of a store: 56 in the whole grid) are
 made and timed apart. The whole grid then extrapolates as: per approach, mean seconds per run x
-runs, plus the 56 references, divided by the 2-worker speed-up. --full measures it instead (about 1.5 h here): a fresh store, the sweep's
+runs, plus the 56 references, divided by the 2-worker speed-up. --full measures it instead (about 70 min here): a fresh store, the sweep's
 own engine, references and all, on warmed workers. Prints wall times, runs/s, the speed-up and the
 full-grid time; writes bench/results/sweep.md (sweep-full.md with --full).
 """
@@ -62,7 +62,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--recordings", nargs="+", default=["ideal_left_2-boxes", "realistic_left_2-boxes"],
                         help="the recordings whose runs are the sample")
-    parser.add_argument("--full", action="store_true", help="then the whole thesis grid on 2 workers (~1.5 h)")
+    parser.add_argument("--full", action="store_true", help="then the whole thesis grid on 2 workers (~70 min)")
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "shelfscan-calibration")
     args = parser.parse_args()
     data = (args.work / "thesis").resolve()

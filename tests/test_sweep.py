@@ -31,9 +31,10 @@ def test_thesis_grid_has_the_thesis_run_counts():
     assert len({r.key for r in runs}) == len(runs)
 
 
-def test_queue_runs_the_longest_first():
-    """The queue's order (and the ETA's weights): the 2 mm KinectFusion runs on every image first,
-    Assisted every 8th image last; a finer voxel, more images or a volumetric approach cost more."""
+def test_cost_model_ranks_the_longest_first():
+    """The cost model (the queue's order within a recording, and the ETA's weights): the 2 mm
+    KinectFusion runs on every image first, Assisted every 8th image last; a finer voxel, more images
+    or a volumetric approach cost more."""
     from shelfscan.sweep.runner import expected_cost_s
 
     names = [recording_name(*r) for r in DATASETS["thesis"].recordings]

@@ -242,7 +242,7 @@ def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, trunc_behind, m
     `trunc` (clipped at 1 in front); voxels more than `trunc_behind` behind the surface are left
     alone (KinectFusion: trunc_behind = trunc); the running weighted mean is capped at max_weight.
     Each block row in two passes: the pixels its voxels project to, branch-free (LLVM vectorises
-    the divisions), then the updates (measured: 1.25x faster than one loop, same values).
+    the divisions), then the updates (measured: 1.2x faster than one loop, same values).
     """
     h, w = depth.shape
     nx, ny, nz = tsdf.shape
