@@ -10,9 +10,10 @@ preprocess each again. What a long sweep pays once is paid before the clock star
 cache is filled, every worker loads its kernels, and the ground-truth projections the sample needs
 (one per ideal recording and voxel size, shared by all runs of a store: 56 in the whole grid) are
 made and timed apart. The whole grid then extrapolates as: per approach, mean seconds per run x
-runs, plus the 56 references, divided by the 2-worker speed-up. --full measures it instead (about 70 min here): a fresh store, the sweep's
-own engine, references and all, on warmed workers. Prints wall times, runs/s, the speed-up and the
-full-grid time; writes bench/results/sweep.md (sweep-full.md with --full).
+runs, plus the 56 references, divided by the 2-worker speed-up. --full measures it instead (about
+70 min here): a fresh store, the sweep's own engine, references and all, on warmed workers. Prints
+wall times, runs/s, the speed-up and the full-grid time; writes bench/results/sweep.md
+(sweep-full.md with --full).
 """
 
 from __future__ import annotations

@@ -733,12 +733,8 @@ def _march_front(tsdf, block_mask, group_mask, voxel, near, T_V_P, x, z, y_front
         s += 1
         if axis_aligned and f > near and math.isnan(y_close):
             last = _last_clear_sample(tsdf, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, s, px, py, pz)
-            if last > s:  # samples s .. last: no crossing, nothing near, seen already; only f_prev matters
-                y_prev = y_front_m - last * step
-                f_prev = _trilinear(tsdf, T_V_P[0, 0] * x + T_V_P[0, 1] * y_prev + T_V_P[0, 2] * z + T_V_P[0, 3],
-                                    T_V_P[1, 0] * x + T_V_P[1, 1] * y_prev + T_V_P[1, 2] * z + T_V_P[1, 3],
-                                    T_V_P[2, 0] * x + T_V_P[2, 1] * y_prev + T_V_P[2, 2] * z + T_V_P[2, 3], voxel)
-                s = last + 1
+            if last > s:  # samples s .. last - 1 change nothing (no crossing, nothing near, seen already):
+                s = last  # the loop takes up the last of them, whose value is the next f_prev
     return y_close, seen or not math.isnan(y_close)
 
 
