@@ -184,3 +184,36 @@ def test_replay_from_a_recording_cache_equals_streaming_it(smoke_dir):
             assert memo == levels_made  # ... and never again: same parameters, same levels
     frames = [item for item in cache.get(bag, ReplayOptions().topics).items]
     assert not any(f.depth_m.flags.writeable for f in frames)  # shared by the runs: nobody writes into it
+
+
+def test_same_path_holds_while_no_level_needs_more_than_the_other_cap():
+    """A run under other ICP caps tracks a frame alike where every level ICP reached stopped within
+    those caps, or ran to its own cap and the other's is the same; never where the counts are unknown."""
+    model = KinfuModel(Compartment("c", 0.4, 0.3, 0.2), KinfuParams(voxel_size_m=0.02, icp_iterations=(10, 6, 4)))
+
+    def same(iterations, capped, caps):
+        return model.same_path({"iterations": iterations, "capped": capped},
+                               KinfuParams(voxel_size_m=0.02, icp_iterations=caps))
+
+    stopped = [False, False, False]
+    # iterations run coarse to fine, caps fine to coarse
+    assert same([3, 5, 2], stopped, (2, 5, 3)) and same([3, 5, 2], stopped, (9, 6, 3))
+    assert not same([3, 5, 2], stopped, (2, 5, 2)) and not same([3, 5, 2], stopped, (1, 5, 3))
+    assert same([4, 2, 2], [True, False, False], (5, 3, 4))  # ran to cap 4 at the coarsest: so does (5, 3, 4)
+    assert not same([4, 2, 2], [True, False, False], (5, 3, 5))  # would have gone on
+    assert same([2, 1], [False, False], (1, 1, 2))  # gave up at the middle level: the finest never ran
+    assert not same([2, 1], [False, False], (1, 0, 2))
+    assert not model.same_path(None, KinfuParams(voxel_size_m=0.02, icp_iterations=(10, 6, 4)))
+    assert not same([1, 1], stopped[:2], (10, 6))  # another pyramid
+
+
+def test_a_forked_model_is_independent_and_keeps_the_volume_layout():
+    model = KinfuModel(Compartment("c", 0.4, 0.3, 0.2), KinfuParams(voxel_size_m=0.02))
+    twin = model.fork(KinfuParams(voxel_size_m=0.02, icp_iterations=(5, 3, 2)))
+    volume, copy = model.tracker.volume, twin.tracker.volume
+    assert copy.tsdf.flags.f_contiguous and copy.tsdf.strides == volume.tsdf.strides
+    copy.tsdf[0, 0, 0] = 7
+    copy.blocks_seen[0, 0, 0] = 1
+    assert volume.tsdf[0, 0, 0] != 7 and volume.blocks_seen[0, 0, 0] == 0
+    assert twin.params.icp_iterations == twin.tracker.params.icp_iterations == copy.params.icp_iterations == (5, 3, 2)
+    assert model.params.icp_iterations != (5, 3, 2)

@@ -207,3 +207,45 @@ def test_peak_memory_is_the_runs_own_peak_resident_memory():
     assert grown > baseline + 250
     _reset_peak_rss()
     assert _peak_rss_mb() < grown - 250
+
+
+
+def test_runs_sharing_frames_equal_runs_alone(smoke_dir, tmp_path):
+    """KinectFusion runs that differ only in ICP's iteration caps share the frames they track alike
+    (run_group): each run's row, trajectory and projection equal the run's alone, for a run that took
+    every frame from the first and one that forked within the scan (caps chosen from the first's
+    iteration counts: at a frame where one level needs more than at any frame before)."""
+    import json
+
+    from shelfscan.sweep.grid import RunSpec
+    from shelfscan.sweep.runner import queue_groups, run_group, run_one
+
+    def spec(caps):
+        return RunSpec("realistic_left_2-boxes", "kinfu", (("icp_iterations", caps), ("voxel_size_m", 0.01)), 1)
+
+    alone = tmp_path / "alone"
+    first = spec((40, 30, 20))
+    own = {first.key: run_one(first, str(smoke_dir), str(alone))}
+    summary = json.loads(next((alone / first.key).glob("*/summary.json")).read_text())
+    tracked = [f["iterations"][::-1] for f in summary["per_frame"] if "iterations" in f]  # fine first
+    assert tracked and not any(any(f.get("capped", ())) for f in summary["per_frame"])
+    every = tuple(max(column) for column in zip(*tracked))
+    fork_at = max(m for m in range(1, len(tracked))
+                  if any(a > max(b) for a, b in zip(tracked[m], zip(*tracked[:m]))))
+    until = tuple(max(column) for column in zip(*tracked[:fork_at]))
+    group = queue_groups([spec(until), first, spec(every)])[0]
+    assert [s.params_dict()["icp_iterations"] for s in group] == [(40, 30, 20), every, until]
+    shared = tmp_path / "shared"
+    rows = run_group(group, str(smoke_dir), str(shared))
+    for run, row in zip(group, rows):
+        own.setdefault(run.key, run_one(run, str(smoke_dir), str(alone)))
+        assert row["status"] == own[run.key]["status"] == "ok"
+        columns = [c for c in SAME if c != "params_json"] + ["params", "frames_skipped", "travel_true_m"]
+        assert {c: row[c] for c in columns} == {c: own[run.key][c] for c in columns}
+        for name in ("projection.npy", "trajectory.tum"):
+            a, b = (next((root / run.key).glob(f"*/{name}")) for root in (shared, alone))
+            assert a.read_bytes() == b.read_bytes(), (run, name)
+    frames = rows[0]["frames_integrated"] + rows[0]["frames_skipped"]
+    assert [row["frames_shared"] for row in rows[:2]] == [0, frames]
+    assert 1 < rows[2]["frames_shared"] < frames
+    assert '"shared_prefix"' in next((shared / group[2].key).glob("*/summary.json")).read_text()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import threading
 import time
 from collections import Counter
@@ -21,7 +23,10 @@ from shelfscan.tf import TfBuffer
 # A model has: requires_pose_hint, integrate(frame, T_C_S_hint) -> (T_C_S, diagnostics) (may raise
 # FrameSkipped), projection(), cloud() -> (points, normals | None, scalars), reset(), and optionally
 # T_C_W(): a correction applied to every pose of the trajectory when it is written (a model that
-# re-anchors its world frame in the compartment as it learns more).
+# re-anchors its world frame in the compartment as it learns more). A model whose runs can share
+# frames (a sweep's runs differing only in an iteration cap) also has: bounded_params (those
+# parameters' names), same_path(stats, params), fork(params) and an on_tracked callback slot
+# (KinfuModel documents them); without bounded_params every run is its own.
 APPROACHES: dict[str, tuple[type, type]] = {
     "assisted": (AssistedParams, AssistedModel),
     "kinfu": (KinfuParams, KinfuModel),
@@ -133,6 +138,24 @@ class SceneAggregator:
                 state.poses.append(pose)
                 state.diagnostics.append(diagnostics)
         return failures
+
+    def fork(self, params, *, frame_in_progress: bool = False) -> SceneAggregator:
+        """An independent aggregator in this one's state whose models continue under params (which
+        differ from this one's in the approach's bounded_params only). frame_in_progress: forked from
+        within process (a model's on_tracked, before the frame changed the model; one compartment
+        only): the twin stands before that frame, which it is to be given again."""
+        if frame_in_progress and len(self.states) != 1:
+            raise ValueError("forking within a frame needs a single compartment")
+        twin = copy.copy(self)
+        twin.params, twin.lock = params, threading.Lock()
+        twin.frames_seen -= frame_in_progress
+        twin.states = {
+            frame_id: dataclasses.replace(
+                state, model=state.model.fork(params), stamps_ns=list(state.stamps_ns), poses=list(state.poses),
+                skipped=Counter(state.skipped), skip_examples=dict(state.skip_examples),
+                integrate_s=list(state.integrate_s), diagnostics=list(state.diagnostics))
+            for frame_id, state in self.states.items()}
+        return twin
 
     def skip_frame(self, reason: str, message: str) -> None:
         """A frame that could not be decoded counts as skipped for every compartment."""

@@ -32,6 +32,8 @@ class ReplayResult:
     images_in_recording: int
     read_s: float
     error: InputError | None = None  # a recording damaged part-way: outputs hold what came before
+    checkpoints: list[Checkpoint] = dataclasses.field(default_factory=list)  # one per share_with, if shared
+    shared: dict | None = None  # resumed from a checkpoint: the frames and seconds it took from another run
 
 
 @dataclass
@@ -83,23 +85,88 @@ def _read_whole(path: Path, topics) -> _ReadRecording:
         return _ReadRecording(tf, cameras, bag.image_count, items, stopped, bag.damage)
 
 
-def _frames(recording: _ReadRecording, downsample: int):
-    """Every downsample-th image message's item, as BagRecording.frames gives them."""
-    yield from recording.items[::downsample]
+def _frames(recording: _ReadRecording, downsample: int, first: int = 0):
+    """Every downsample-th image message's item, as BagRecording.frames gives them, from the first-th on."""
+    yield from recording.items[::downsample][first:]
     if recording.stopped is not None:
         raise recording.stopped
 
 
+@dataclass
+class Checkpoint:
+    """A run that shared the frames of another's replay up to here: its aggregator, forked at the
+    first frame it would have taken differently (or after the last), and where to go on (resume)."""
+
+    aggregator: SceneAggregator
+    recording: _ReadRecording
+    path: Path
+    options: ReplayOptions
+    position: int  # frames (after downsampling) taken from the other run; the next to give it
+    shared_s: float  # what the other run's replay had cost up to the fork
+
+
+class _PrefixSharing:
+    """Watches a replay's single model for the runs in share_with (its parameters, differing only in
+    the approach's bounded_params) and forks each one's aggregator at the first frame that run would
+    have tracked differently (model.same_path); the rest at the end."""
+
+    def __init__(self, aggregator: SceneAggregator, share_with, recording, path, options, start: float) -> None:
+        (state,) = aggregator.states.values()
+        self.aggregator, self.model = aggregator, state.model
+        self.pending = dict(enumerate(share_with))
+        self.checkpoints: list[Checkpoint | None] = [None] * len(share_with)
+        self._context = (recording, path, options)
+        self.start, self.position = start, 0
+        self.model.on_tracked = self._tracked
+
+    def _fork(self, index: int, frame_in_progress: bool) -> None:
+        params = self.pending.pop(index)
+        shared_s = time.perf_counter() - self.start
+        self.checkpoints[index] = Checkpoint(self.aggregator.fork(params, frame_in_progress=frame_in_progress),
+                                             *self._context, self.position, shared_s)
+
+    def _tracked(self, stats: dict | None) -> None:
+        for index, params in list(self.pending.items()):
+            if not self.model.same_path(stats, params):
+                self._fork(index, frame_in_progress=True)
+
+    def finish(self) -> list[Checkpoint]:
+        for index in list(self.pending):
+            self._fork(index, frame_in_progress=False)
+        self.model.on_tracked = None
+        return self.checkpoints
+
+
+def can_share(compartments: list[Compartment], approach: str, params, other) -> bool:
+    """Whether a replay under params can make a checkpoint (share its frames) for a run under other."""
+    from shelfscan.aggregator import approach_types
+
+    bounded = getattr(approach_types(approach)[1], "bounded_params", ())
+    if not bounded or len(compartments) != 1 or type(params) is not type(other):
+        return False
+    mine, theirs = params_to_dict(params), params_to_dict(other)
+    return {name for name in mine if mine[name] != theirs[name]} <= set(bounded)
+
+
 def replay(path: Path | str, compartments: list[Compartment], approach: str, params,
-           options: ReplayOptions = ReplayOptions(), cache: RecordingCache | None = None) -> ReplayResult:
+           options: ReplayOptions = ReplayOptions(), cache: RecordingCache | None = None,
+           share_with: tuple = ()) -> ReplayResult:
     """Replay a recording through a SceneAggregator. cache: keep the recording in memory for the
-    next replay of it (same result; the sweep's workers pass one)."""
+    next replay of it (same result; the sweep's workers pass one).
+
+    share_with: parameters of runs that differ from this one in the approach's bounded_params only
+    (can_share): result.checkpoints holds one Checkpoint for each, from which resume() finishes that
+    run, as if replayed on its own, without computing the frames it shares with this one again."""
     path = Path(path)
     start = time.perf_counter()
+    if share_with:
+        if not all(can_share(compartments, approach, params, other) for other in share_with):
+            raise ValueError(f"{approach}: these runs cannot share frames")
+        cache = cache or RecordingCache()
     if cache is not None:
         recording = cache.get(path, options.topics)
         result = _replay(recording, _frames(recording, options.downsample), path, compartments, approach, params,
-                         options)
+                         options, share_with=share_with, start=start)
     else:
         with BagRecording(path, options.topics) as bag:
             tf = TfBuffer()
@@ -112,12 +179,26 @@ def replay(path: Path | str, compartments: list[Compartment], approach: str, par
     return result
 
 
+def resume(checkpoint: Checkpoint) -> ReplayResult:
+    """Finish the run a Checkpoint stands for: the result its replay on its own would have given."""
+    start = time.perf_counter()
+    recording, options = checkpoint.recording, checkpoint.options
+    result = _replay(recording, _frames(recording, options.downsample, checkpoint.position), checkpoint.path,
+                     None, None, None, options, aggregator=checkpoint.aggregator)
+    result.read_s = checkpoint.shared_s + time.perf_counter() - start
+    result.shared = {"frames": checkpoint.position, "seconds": checkpoint.shared_s}
+    return result
+
+
 def _replay(recording: _ReadRecording, frames, path: Path, compartments, approach: str, params,
-            options: ReplayOptions) -> ReplayResult:
-    tf = recording.tf
-    view = DriftingTf(tf, options.tf_drift_z_m_per_s) if options.tf_drift_z_m_per_s else tf
-    aggregator = SceneAggregator(compartments, approach, params, view)
+            options: ReplayOptions, *, aggregator: SceneAggregator | None = None, share_with: tuple = (),
+            start: float = 0.0) -> ReplayResult:
+    if aggregator is None:
+        tf = recording.tf
+        view = DriftingTf(tf, options.tf_drift_z_m_per_s) if options.tf_drift_z_m_per_s else tf
+        aggregator = SceneAggregator(compartments, approach, params, view)
     result = ReplayResult(aggregator, path, recording.image_count, 0.0)
+    sharing = _PrefixSharing(aggregator, share_with, recording, path, options, start) if share_with else None
     try:
         for item in frames:
             if isinstance(item, FrameError):
@@ -126,11 +207,15 @@ def _replay(recording: _ReadRecording, frames, path: Path, compartments, approac
                 aggregator.skip_frame(item.reason, str(item))
             else:
                 aggregator.process(item)
+            if sharing:
+                sharing.position += 1
     except InputError as err:
         result.error = err
     result.error = result.error or recording.damage
     if result.error is not None and aggregator.frames_integrated == 0:
         raise result.error
+    if sharing:
+        result.checkpoints = sharing.finish()
     return result
 
 
@@ -187,6 +272,8 @@ def write_outputs(result: ReplayResult, out_dir: Path | str, options: ReplayOpti
         }
         if hasattr(state.model, "summary"):
             summary["model"] = state.model.summary()
+        if result.shared:
+            summary["shared_prefix"] = result.shared
         outputs.write_json(folder / "summary.json", summary)
         summaries[frame_id] = summary
     return summaries

@@ -280,6 +280,8 @@ class FusedModel(KinfuModel):
         self._anchor_cache: tuple[tuple, np.ndarray, dict] | None = None
 
     requires_pose_hint = True  # the increment of every frame comes from tf
+    # its tracking also reads tf and the frame's time: same_path would have to compare those too
+    bounded_params: tuple[str, ...] = ()
 
     def reset(self) -> None:
         super().reset()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 
@@ -64,6 +65,16 @@ class TsdfVolume:
     def nbytes(self) -> int:
         return self.tsdf.nbytes + self.weight.nbytes + self.blocks_seen.nbytes
 
+    def copy(self, params: KinfuParams) -> TsdfVolume:
+        """An independent copy of this volume's state (same layout), continuing under params, which
+        may differ from this volume's in what the volume does not read (ICP's iteration caps)."""
+        twin = copy.copy(self)
+        twin.params = params
+        # order="K": the copies keep the volume's x-fastest layout
+        twin.tsdf, twin.weight, twin.blocks_seen = (a.copy(order="K") for a in (self.tsdf, self.weight,
+                                                                                 self.blocks_seen))
+        return twin
+
     def reset(self) -> None:
         self.tsdf[:] = k.UNSEEN
         self.weight[:] = 0
@@ -111,7 +122,10 @@ class TsdfVolume:
 
 
 class TrackingLost(FrameSkipped):
-    """ICP could not give a trustworthy pose; the frame is not integrated."""
+    """ICP could not give a trustworthy pose; the frame is not integrated. stats: the ICP's
+    per-level statistics up to where it gave up (as _icp returns them), where known."""
+
+    stats: dict | None = None
 
 
 def _exp(xi: np.ndarray) -> np.ndarray:
@@ -126,9 +140,19 @@ class KinfuTracker:
         self.params = params
         self.T_W_C: np.ndarray | None = None
         self._model = None  # per level: (camera, vertices, normals) raycast at T_W_C
+        # called with each frame's ICP statistics (None if unknown) before the frame changes anything:
+        # where a sweep forks the runs that would have tracked this frame differently (KinfuModel.fork)
+        self.on_tracked = None
         # per-frame maps reused frame after frame: fresh ones cost ~2 k page faults and ~3 ms a
         # 640x480 frame (measured: 320 k minor faults over a 146-frame scan, 2.8 k when reused)
         self._buffers: dict[tuple, np.ndarray] = {}
+
+    def fork(self, params: KinfuParams) -> KinfuTracker:
+        """An independent tracker in this one's state, continuing under params (other ICP caps)."""
+        twin = copy.copy(self)
+        twin.params, twin.volume = params, self.volume.copy(params)
+        twin._buffers, twin.on_tracked = {}, None
+        return twin  # T_W_C and the model maps are replaced frame by frame, never written: shared
 
     def _buffer(self, name: str, shape: tuple, dtype=np.float32) -> np.ndarray:
         key = (name, shape, np.dtype(dtype))
@@ -198,35 +222,45 @@ class KinfuTracker:
     def _icp(self, levels, T: np.ndarray, solve, huber_delta: float = 0.0) -> tuple[np.ndarray, dict]:
         """Projective ICP against the model, coarse to fine. solve(A, b, inliers, level, T) returns the
         update xi, or None to leave the level; iterations also stop once an update is negligible or
-        undoes the one before (KinfuParams.icp_stop_on_cycle)."""
+        undoes the one before (KinfuParams.icp_stop_on_cycle). stats["capped"]: per level (coarse
+        first, as every list in stats), whether it ran to its iteration cap (no stop before it)."""
         p = self.params
         T_P_W = geometry.inverse(self.T_W_C)
         cos_angle = math.cos(math.radians(p.icp_angle_threshold_deg))
-        stats = {"inliers": [], "rmse_m": [], "iterations": []}
+        stats = {"inliers": [], "rmse_m": [], "iterations": [], "capped": []}
         for level in reversed(range(p.pyramid_levels)):
             cam, vertices, normals = levels[level]
             model_cam, model_vertices, model_normals = self._model[level]
-            inliers, sse, done = 0, 0.0, 0
+            inliers, sse, done, capped = 0, 0.0, 0, False
             xi_before = None
-            for _ in range(p.icp_iterations[level]):
-                A, b, inliers, sse = k.icp_reduce(vertices, normals, T, model_vertices, model_normals, T_P_W,
-                                                  model_cam.fx, model_cam.fy, model_cam.cx, model_cam.cy,
-                                                  p.icp_distance_threshold_m, cos_angle, ICP_CHUNKS, huber_delta)
-                done += 1
-                xi = solve(A, b, inliers, level, T)
-                if xi is None:
-                    break
-                undoes_last = xi_before is not None and np.abs(xi + xi_before).max() < p.icp_convergence
-                if p.icp_stop_on_cycle and undoes_last:
-                    T = _exp(0.5 * xi) @ T  # halfway between the two states it flips between
-                    break
-                T = _exp(xi) @ T
-                if np.abs(xi).max() < p.icp_convergence:
-                    break
-                xi_before = xi
+            try:
+                for _ in range(p.icp_iterations[level]):
+                    A, b, inliers, sse = k.icp_reduce(vertices, normals, T, model_vertices, model_normals, T_P_W,
+                                                      model_cam.fx, model_cam.fy, model_cam.cx, model_cam.cy,
+                                                      p.icp_distance_threshold_m, cos_angle, ICP_CHUNKS, huber_delta)
+                    done += 1
+                    xi = solve(A, b, inliers, level, T)
+                    if xi is None:
+                        break
+                    undoes_last = xi_before is not None and np.abs(xi + xi_before).max() < p.icp_convergence
+                    if p.icp_stop_on_cycle and undoes_last:
+                        T = _exp(0.5 * xi) @ T  # halfway between the two states it flips between
+                        break
+                    T = _exp(xi) @ T
+                    if np.abs(xi).max() < p.icp_convergence:
+                        break
+                    xi_before = xi
+                else:
+                    capped = True
+            except TrackingLost as err:  # solve gave up in iteration `done` of this level
+                stats["iterations"].append(done)
+                stats["capped"].append(False)
+                err.stats = stats
+                raise
             stats["inliers"].append(int(inliers))
             stats["rmse_m"].append(math.sqrt(sse / inliers) if inliers else float("nan"))
             stats["iterations"].append(done)
+            stats["capped"].append(capped)
         return T, stats
 
     def _track(self, levels) -> tuple[np.ndarray, dict]:
@@ -246,7 +280,11 @@ class KinfuTracker:
             return np.linalg.solve(A, b)
 
         T, stats = self._icp(levels, self.T_W_C.copy(), solve)
-        self._check(levels, stats, self.T_W_C, T, need_inliers=True, what="ICP jumped")
+        try:
+            self._check(levels, stats, self.T_W_C, T, need_inliers=True, what="ICP jumped")
+        except TrackingLost as err:
+            err.stats = stats
+            raise
         stats["eigenvalues"] = [float(e) for e in eigenvalues]
         return T, stats
 
@@ -288,8 +326,13 @@ class KinfuTracker:
             levels = self._prepare(depth, camera, derived)
             timings["preprocess_ms"] = 1e3 * (time.perf_counter() - start)
             start = time.perf_counter()
-            T, stats = (tracker or self._track)(levels)  # TrackingLost: pose and model stay as they were
+            try:
+                T, stats = (tracker or self._track)(levels)  # TrackingLost: pose and model stay as they were
+            except TrackingLost as err:
+                self.on_tracked and self.on_tracked(err.stats)
+                raise
             timings["track_ms"] = 1e3 * (time.perf_counter() - start)
+            self.on_tracked and self.on_tracked(stats)
         start = time.perf_counter()
         updated = self.volume.integrate(depth, camera, T)
         timings["integrate_ms"] = 1e3 * (time.perf_counter() - start)
@@ -304,6 +347,9 @@ class KinfuModel:
     """One compartment reconstructed by KinectFusion; the world frame is the compartment frame."""
 
     name = "kinfu"
+    # parameters that only cap how long a step may iterate: runs differing in nothing else compute
+    # the same frames until one of them tracks a frame differently (same_path), and fork there
+    bounded_params: tuple[str, ...] = ("icp_iterations",)
 
     def __init__(self, compartment: Compartment, params: KinfuParams) -> None:
         self.compartment = compartment
@@ -321,6 +367,32 @@ class KinfuModel:
 
     def reset(self) -> None:
         self.tracker.reset()
+
+    def same_path(self, stats: dict | None, params: KinfuParams) -> bool:
+        """Whether a run under params (differing from this one's in bounded_params only) would have
+        tracked the frame whose ICP statistics are `stats` exactly as this run did: at each level ICP
+        reached, it stopped before params' cap, or ran to a cap equal to params'. Unknown statistics
+        (None) never are."""
+        caps = params.icp_iterations
+        if stats is None or len(caps) != len(self.params.icp_iterations):
+            return False
+        levels = reversed(range(len(caps)))  # the statistics run coarse to fine
+        return all(done == caps[level] if capped else done <= caps[level]
+                   for level, done, capped in zip(levels, stats.get("iterations", ()), stats.get("capped", ())))
+
+    def fork(self, params: KinfuParams) -> KinfuModel:
+        """An independent model in this one's state, continuing under params (bounded_params only)."""
+        twin = copy.copy(self)
+        twin.params, twin.tracker = params, self.tracker.fork(params)
+        return twin
+
+    @property
+    def on_tracked(self):
+        return self.tracker.on_tracked
+
+    @on_tracked.setter
+    def on_tracked(self, callback) -> None:
+        self.tracker.on_tracked = callback
 
     def integrate(self, frame: DepthFrame, T_C_S_hint: np.ndarray | None):
         return self.tracker.process(frame.depth_m, frame.camera, T_C_S_hint, derived=frame.derived)

@@ -1,8 +1,9 @@
 """Running a grid: a local process pool by default, or Dask distributed. The client alone writes the store.
 
-Workers get a RunSpec and the dataset's path (which they must see), reconstruct, score and write
-the run's artefacts, and return one row; a run that fails returns its error instead. Kernels run
-single-threaded inside a worker, one worker per core.
+Workers get a group of RunSpecs (queue_groups: runs that differ only in an approach's bounded
+parameters, else one run) and the dataset's path (which they must see), reconstruct, score and
+write each run's artefacts, and return a row per run; a run that fails returns its error instead.
+Kernels run single-threaded inside a worker, one worker per core.
 """
 
 from __future__ import annotations
@@ -98,19 +99,56 @@ def _peak_rss_mb() -> float:
 
 def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
     """One run, in a worker. Never raises: a failure becomes the row's error."""
+    return run_group([spec], dataset, artefacts)[0]
+
+
+def run_group(specs: list[RunSpec], dataset: str, artefacts: str) -> list[dict]:
+    """The runs of one queue_groups group, in a worker, one after another; one row each. The first
+    replays the recording and leaves each other run a checkpoint at the first frame that run would
+    have taken differently (pipeline.replay's share_with), from which it goes on: the same rows as
+    running each on its own (tested), with the shared frames computed once. Never raises."""
+    from shelfscan.pipeline import can_share, replay, resume
+
+    leader, *followers = specs
+    checkpoints = []
+
+    def replay_leader(bag, compartments, params, options):
+        others = [spec.make_params() for spec in followers]
+        share = others if all(can_share(compartments, leader.approach, params, o) for o in others) else ()
+        result = replay(bag, compartments, leader.approach, params, options, cache=_recordings(), share_with=share)
+        checkpoints.extend(result.checkpoints)
+        return result
+
+    rows = [_run(leader, dataset, artefacts, replay_leader)]
+    for n, spec in enumerate(followers):
+        checkpoint = checkpoints[n] if checkpoints else None
+        checkpoints[n:n + 1] = [None] if checkpoints else []  # freed once taken: one volume fewer alive
+
+        def replay_follower(bag, compartments, params, options, spec=spec, checkpoint=checkpoint):
+            if checkpoint is None:  # the first run failed or could not share: on its own
+                return replay(bag, compartments, spec.approach, params, options, cache=_recordings())
+            return resume(checkpoint)
+
+        rows.append(_run(spec, dataset, artefacts, replay_follower))
+    return rows
+
+
+def _run(spec: RunSpec, dataset: str, artefacts: str, replay_run) -> dict:
+    """One run's row: replay_run(bag, compartments, params, options) -> ReplayResult, then its
+    outputs and scores. A failure becomes the row's error."""
     import cv2
     import numba
 
     from shelfscan.config import load_compartments
     from shelfscan.evaluation.evaluate import evaluate_run
-    from shelfscan.pipeline import replay, write_outputs
+    from shelfscan.pipeline import write_outputs
 
     numba.set_num_threads(1)
     cv2.setNumThreads(1)
     dataset, artefacts = Path(dataset), Path(artefacts)
     row = {"key": spec.key, "recording": spec.recording, "approach": spec.approach, "downsample": spec.downsample,
            "tf_drift_z_m_per_s": spec.tf_drift_z_m_per_s, "code_version": code_version(), "params": dict(spec.params)}
-    start = time.perf_counter()
+    start, result = time.perf_counter(), None
     # peak RSS, not tracemalloc: tracing every allocation cost ~10 % of a KinectFusion run
     _reset_peak_rss()
     try:
@@ -120,8 +158,9 @@ def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
         row["params"] = spec.params_dict()
         options = spec.replay_options()
         bag = dataset / meta["bag"]
-        result = replay(bag, load_compartments(dataset / f"{spec.recording}.yaml"), spec.approach, params, options,
-                        cache=_recordings())
+        result = replay_run(bag, load_compartments(dataset / f"{spec.recording}.yaml"), params, options)
+        # the frames it took from the group's first run (run_group), whose time run_time_s includes
+        row["frames_shared"] = result.shared["frames"] if result.shared else 0
         run_dir = artefacts / spec.key
         summary = next(iter(write_outputs(result, run_dir, options, annotated_png=False, cloud=False).values()))
         reference = reference_projection(dataset, meta, params.voxel_size_m, artefacts / REFERENCE_FOLDER)
@@ -137,7 +176,8 @@ def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
         row["error"] = f"{type(err).__name__}: {text[0] if text else ''}"
     finally:
         row["peak_memory_mb"] = _peak_rss_mb()
-        row["run_time_s"] = time.perf_counter() - start
+        # a run that went on from a checkpoint also counts what its shared frames cost: as on its own
+        row["run_time_s"] = time.perf_counter() - start + (result.shared["seconds"] if result and result.shared else 0)
     return row
 
 
@@ -205,11 +245,32 @@ def queue_order(todo: list[RunSpec]) -> list[RunSpec]:
     image once instead of once a run (measured, the 20 runs of one recording at every 2nd image on
     one worker: 71.1 -> 62.4 s, the same rows); no long run is left alone at the end, as the last
     recording's runs end with its short ones."""
+    return [spec for group in queue_groups(todo) for spec in group]
+
+
+def queue_groups(todo: list[RunSpec]) -> list[list[RunSpec]]:
+    """The worker's tasks, in queue_order: the runs that differ only in their approach's
+    bounded_params (KinectFusion's ICP caps) form one group, largest caps first, which run_group
+    runs sharing their common frames; every other run alone."""
+    from shelfscan.aggregator import approach_types
+
     cost = {spec.key: expected_cost_s(spec) for spec in todo}
     per_recording = collections.Counter()
+    groups: dict[tuple, list[RunSpec]] = {}
     for spec in todo:
         per_recording[spec.recording] += cost[spec.key]
-    return sorted(todo, key=lambda spec: (-per_recording[spec.recording], spec.recording, -cost[spec.key]))
+        bounded = getattr(approach_types(spec.approach)[1], "bounded_params", ())
+        rest = tuple(item for item in spec.params if item[0] not in bounded)
+        key = (spec.recording, spec.approach, rest, spec.downsample, spec.tf_drift_z_m_per_s) if bounded else spec.key
+        groups.setdefault(key, []).append(spec)
+
+    def caps(spec: RunSpec) -> list:
+        values = spec.params_dict()
+        return [values[name] for name in getattr(approach_types(spec.approach)[1], "bounded_params", ())]
+
+    ordered = [sorted(group, key=caps, reverse=True) for group in groups.values()]
+    return sorted(ordered, key=lambda group: (-per_recording[group[0].recording], group[0].recording,
+                                              -sum(cost[spec.key] for spec in group)))
 
 
 def execute(todo: list[RunSpec], dataset: Path, store: Store, *, workers: int | None = None,
@@ -217,7 +278,7 @@ def execute(todo: list[RunSpec], dataset: Path, store: Store, *, workers: int | 
     """Run the specs in queue_order on a local process pool (default), a Dask LocalCluster of
     dask_local workers, or the Dask scheduler at `scheduler`; the client alone writes the store.
     Returns how many failed."""
-    todo = queue_order(todo)
+    groups = queue_groups(todo)
     bar = Progress(todo) if progress and todo else None
     failed = 0
 
@@ -236,15 +297,17 @@ def execute(todo: list[RunSpec], dataset: Path, store: Store, *, workers: int | 
                                                       processes=True, dashboard_address=None)
         with Client(scheduler or cluster) as client:
             # the scheduler runs higher priorities first: the queue's order
-            futures = [client.submit(run_one, spec, dataset=args[0], artefacts=args[1], pure=False,
-                                     priority=len(todo) - i) for i, spec in enumerate(todo)]
+            futures = [client.submit(run_group, group, dataset=args[0], artefacts=args[1], pure=False,
+                                     priority=len(groups) - i) for i, group in enumerate(groups)]
             for future in dask_completed(futures):
-                record(future.result())
+                for row in future.result():
+                    record(row)
         if cluster is not None:
             cluster.close()
     elif todo:
         with ProcessPoolExecutor(max_workers=workers or os.cpu_count(), mp_context=get_context("spawn")) as pool:
-            futures = [pool.submit(run_one, spec, *args) for spec in todo]
+            futures = [pool.submit(run_group, group, *args) for group in groups]
             for future in as_completed(futures):
-                record(future.result())
+                for row in future.result():
+                    record(row)
     return failed
