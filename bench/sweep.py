@@ -97,7 +97,9 @@ def main() -> int:
         wall, rows = timed_sweep(sample, data, workers, references, warm_specs)
         per_approach = {}
         for row in rows:
-            per_approach.setdefault(row["approach"], []).append(row["run_time_s"])
+            # its own seconds: a run that shared frames with its group's first (run_group) counts them as
+            # on its own, though they were computed once
+            per_approach.setdefault(row["approach"], []).append(row["run_time_s"] - (row["shared_s"] or 0.0))
         results[workers] = (wall, rows, per_approach)
         print(f"{workers} worker(s): {len(rows)} runs in {wall:.1f} s", file=sys.stderr)
     wall1, rows1, per = results[1]

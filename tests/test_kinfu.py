@@ -217,3 +217,31 @@ def test_a_forked_model_is_independent_and_keeps_the_volume_layout():
     assert volume.tsdf[0, 0, 0] != 7 and volume.blocks_seen[0, 0, 0] == 0
     assert twin.params.icp_iterations == twin.tracker.params.icp_iterations == copy.params.icp_iterations == (5, 3, 2)
     assert model.params.icp_iterations != (5, 3, 2)
+
+
+
+def test_the_array_pool_reuses_only_arrays_nothing_else_holds():
+    from shelfscan.recon.memory import ArrayPool
+
+    def address(array):
+        return array.__array_interface__["data"][0]
+
+    pool = ArrayPool(max_free_bytes=3 * 800)
+    a = pool.empty((10, 20), np.float32)
+    a_address, view = address(a), a.T
+    b = pool.empty((10, 20), np.float32)
+    assert address(b) != a_address  # a is held
+    del a
+    c = pool.empty((10, 20), np.float32)
+    assert address(c) not in (a_address, address(b))  # a is still held through a view
+    del view
+    d = pool.empty((10, 20), np.float32)
+    assert address(d) == a_address and d.shape == (10, 20) and d.flags.c_contiguous
+    assert pool.empty((10, 20), np.int16).nbytes == 400  # another dtype: a new array
+    del b, c, d
+    assert pool.free_bytes == 3 * 800 + 400
+    pool.empty((5,), np.int16)  # the oldest free ones make room: within the limit once this is free
+    assert pool.free_bytes <= 3 * 800
+    off = ArrayPool()
+    kept = off.empty((4,), np.uint8)
+    assert off.free_bytes == 0 and kept.shape == (4,)  # off: plain np.empty, nothing kept

@@ -248,4 +248,5 @@ def test_runs_sharing_frames_equal_runs_alone(smoke_dir, tmp_path):
     frames = rows[0]["frames_integrated"] + rows[0]["frames_skipped"]
     assert [row["frames_shared"] for row in rows[:2]] == [0, frames]
     assert 1 < rows[2]["frames_shared"] < frames
+    assert rows[0]["shared_s"] == 0 and 0 < rows[2]["shared_s"] < rows[2]["run_time_s"]
     assert '"shared_prefix"' in next((shared / group[2].key).glob("*/summary.json")).read_text()

@@ -15,6 +15,7 @@ from shelfscan.errors import ConfigError, FrameSkipped
 from shelfscan.geometry import PinholeCamera
 from shelfscan.io.images import DepthFrame
 from shelfscan.recon.grid import VoxelGrid
+from shelfscan.recon import memory
 from shelfscan.recon.kernels import kinfu as k
 
 BYTES_PER_VOXEL = 3  # int16 TSDF + uint8 weight
@@ -55,8 +56,9 @@ class TsdfVolume:
                 "(use a larger voxel size or raise max_grid_bytes)")
         # x varies fastest in memory (Fortran order): the raycast's cells and steps then share cache
         # lines more often than with z fastest (measured: raycast 7.7 -> 6.3 ms a frame)
-        self.tsdf = np.full(dims[::-1], k.UNSEEN, np.int16).T
-        self.weight = np.zeros(dims[::-1], np.uint8).T
+        self.tsdf, self.weight = self._new_arrays()
+        self.tsdf.fill(k.UNSEEN)
+        self.weight.fill(0)
         self.blocks_seen = np.zeros(tuple(n // k.BLOCK for n in dims), np.uint8)
         self._updates = 0  # integrations and resets so far: what the surface cache is valid for
         self._surface: tuple[int, np.ndarray, np.ndarray] | None = None
@@ -65,14 +67,20 @@ class TsdfVolume:
     def nbytes(self) -> int:
         return self.tsdf.nbytes + self.weight.nbytes + self.blocks_seen.nbytes
 
+    def _new_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """TSDF and weight arrays of dims, x fastest, contents undefined (memory.VOLUMES: reused
+        memory where the process keeps it)."""
+        return (memory.VOLUMES.empty(self.dims[::-1], np.int16).T, memory.VOLUMES.empty(self.dims[::-1], np.uint8).T)
+
     def copy(self, params: KinfuParams) -> TsdfVolume:
         """An independent copy of this volume's state (same layout), continuing under params, which
         may differ from this volume's in what the volume does not read (ICP's iteration caps)."""
         twin = copy.copy(self)
         twin.params = params
-        # order="K": the copies keep the volume's x-fastest layout
-        twin.tsdf, twin.weight, twin.blocks_seen = (a.copy(order="K") for a in (self.tsdf, self.weight,
-                                                                                 self.blocks_seen))
+        twin.tsdf, twin.weight = twin._new_arrays()
+        np.copyto(twin.tsdf, self.tsdf)
+        np.copyto(twin.weight, self.weight)
+        twin.blocks_seen = self.blocks_seen.copy()
         return twin
 
     def reset(self) -> None:

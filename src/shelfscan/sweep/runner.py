@@ -66,6 +66,19 @@ def reference_projection(dataset: Path, meta: dict, voxel: float, cache: Path) -
 
 
 @functools.cache
+def _keep_volume_memory() -> None:
+    """A worker runs volume after volume of a few sizes: it keeps the memory of dropped ones for
+    the next (recon.memory: a 2 mm fork copied into fresh memory 0.65 s, into kept memory 0.04 s);
+    up to twice the 2 mm volumes of a group of four, which its next recording needs again."""
+    from shelfscan.recon import memory
+
+    memory.VOLUMES.max_free_bytes = VOLUME_MEMORY_KEPT_BYTES
+
+
+VOLUME_MEMORY_KEPT_BYTES = 2 * 2**30
+
+
+@functools.cache
 def _recordings():
     """This worker process's last recording, in memory for its next runs (the queue takes a
     recording's runs one after another); reference projections bypass it, so they do not evict the
@@ -109,6 +122,7 @@ def run_group(specs: list[RunSpec], dataset: str, artefacts: str) -> list[dict]:
     running each on its own (tested), with the shared frames computed once. Never raises."""
     from shelfscan.pipeline import can_share, replay, resume
 
+    _keep_volume_memory()
     leader, *followers = specs
     checkpoints = []
 
@@ -159,8 +173,9 @@ def _run(spec: RunSpec, dataset: str, artefacts: str, replay_run) -> dict:
         options = spec.replay_options()
         bag = dataset / meta["bag"]
         result = replay_run(bag, load_compartments(dataset / f"{spec.recording}.yaml"), params, options)
-        # the frames it took from the group's first run (run_group), whose time run_time_s includes
-        row["frames_shared"] = result.shared["frames"] if result.shared else 0
+        # the frames it took from the group's first run (run_group) and what they cost there
+        row["frames_shared"], row["shared_s"] = (result.shared["frames"], result.shared["seconds"]) if result.shared \
+            else (0, 0.0)
         run_dir = artefacts / spec.key
         summary = next(iter(write_outputs(result, run_dir, options, annotated_png=False, cloud=False).values()))
         reference = reference_projection(dataset, meta, params.voxel_size_m, artefacts / REFERENCE_FOLDER)
@@ -177,7 +192,7 @@ def _run(spec: RunSpec, dataset: str, artefacts: str, replay_run) -> dict:
     finally:
         row["peak_memory_mb"] = _peak_rss_mb()
         # a run that went on from a checkpoint also counts what its shared frames cost: as on its own
-        row["run_time_s"] = time.perf_counter() - start + (result.shared["seconds"] if result and result.shared else 0)
+        row["run_time_s"] = time.perf_counter() - start + row.get("shared_s", 0.0)
     return row
 
 

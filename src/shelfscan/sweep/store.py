@@ -11,7 +11,8 @@ from pathlib import Path
 from shelfscan.errors import InputError
 
 METRICS = ("ate_thesis_m", "ate_true_m", "mismatch_reference", "mismatch_analytic", "travel_estimated_m",
-           "travel_true_m", "frames_integrated", "frames_skipped", "run_time_s", "peak_memory_mb")
+           "travel_true_m", "frames_integrated", "frames_skipped", "run_time_s", "peak_memory_mb", "frames_shared",
+           "shared_s")
 BASE_COLUMNS = ("key", "recording", "mode", "direction", "arrangement", "approach", "downsample",
                 "tf_drift_z_m_per_s", "code_version", "status", "error", "params_json", "finished_at")
 
