@@ -43,7 +43,7 @@ bench-kinfu: $(STAMP)
 bench-sweep: $(STAMP)
 	$(PY) bench/sweep.py
 
-# the sample, then the whole thesis grid on 2 workers (~70 min here)
+# the sample, then the whole thesis grid on 2 workers (~55 min here)
 bench-sweep-full: $(STAMP)
 	$(PY) bench/sweep.py --full
 

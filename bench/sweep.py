@@ -10,15 +10,17 @@ preprocess each again. What a long sweep pays once is paid before the clock star
 cache is filled, every worker loads its kernels, and the ground-truth projections the sample needs
 (one per ideal recording and voxel size, shared by all runs of a store: 56 in the whole grid) are
 made and timed apart. The whole grid then extrapolates as: per approach, mean seconds per run x
-runs, plus the 56 references, divided by the 2-worker speed-up. --full measures it instead (about
-70 min here): a fresh store, the sweep's own engine, references and all, on warmed workers. Prints
-wall times, runs/s, the speed-up and the full-grid time; writes bench/results/sweep.md
-(sweep-full.md with --full).
+runs (a run's own seconds: those it shared with its group's first are counted once), plus the 56
+references, divided by the 2-worker speed-up. --full measures it instead (about 55 min here): a
+fresh store, the sweep's own engine, references and all, on warmed workers. Prints wall times,
+runs/s, the speed-up, the full-grid time and, per voxel size, where KinectFusion's seconds went;
+writes bench/results/sweep.md (sweep-full.md with --full).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 import tempfile
@@ -42,9 +44,30 @@ def _warm_worker(specs, dataset: str) -> None:
     shutil.rmtree(scratch, ignore_errors=True)
 
 
-def timed_sweep(specs, data: Path, workers: int, references: Path | None, warm_specs) -> tuple[float, list[dict]]:
-    """Wall seconds of `specs` on a LocalCluster of `workers` warmed workers, and the rows; the
-    store starts with the given references (None: the runs make their own, as a real sweep does)."""
+def stage_seconds(store: Store) -> dict[float, dict[str, float]]:
+    """Per voxel size, the KinectFusion runs' seconds in each stage (their summaries' per-frame
+    timings, the frames they computed themselves, and the direct projection)."""
+    stages: dict[float, dict[str, float]] = {}
+    for row in store.rows():
+        if row["approach"] != "kinfu" or row["status"] != "ok":
+            continue
+        summary = json.loads(next((store.artefacts / row["key"]).glob("*/summary.json")).read_text())
+        seconds = stages.setdefault(row["param_voxel_size_m"], dict.fromkeys(STAGES, 0.0) | {"run": 0.0})
+        # per_frame lists integrated frames; the shared ones (integrated, all of them) come first
+        for frame in summary["per_frame"][row["frames_shared"] or 0:]:
+            for stage in STAGES[:-1]:
+                seconds[stage] += frame.get(f"{stage}_ms", 0.0) / 1e3
+        seconds["projection"] += summary["timings_ms"]["projection"] / 1e3
+        seconds["run"] += row["run_time_s"] - (row["shared_s"] or 0.0)
+    return stages
+
+
+STAGES = ("preprocess", "track", "integrate", "raycast", "projection")
+
+
+def timed_sweep(specs, data: Path, workers: int, references: Path | None, warm_specs) -> tuple[float, Store]:
+    """Wall seconds of `specs` on a LocalCluster of `workers` warmed workers, and the store; it
+    starts with the given references (None: the runs make their own, as a real sweep does)."""
     from distributed import Client, LocalCluster
 
     store = Store(Path(tempfile.mkdtemp(prefix=f"sweep-bench-{workers}-")) / "r.sqlite")
@@ -56,14 +79,14 @@ def timed_sweep(specs, data: Path, workers: int, references: Path | None, warm_s
         start = time.perf_counter()
         execute(specs, data, store, scheduler=cluster.scheduler_address, progress=False)  # the sweep's own engine
         wall = time.perf_counter() - start
-    return wall, store.rows()
+    return wall, store
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--recordings", nargs="+", default=["ideal_left_2-boxes", "realistic_left_2-boxes"],
                         help="the recordings whose runs are the sample")
-    parser.add_argument("--full", action="store_true", help="then the whole thesis grid on 2 workers (~70 min)")
+    parser.add_argument("--full", action="store_true", help="then the whole thesis grid on 2 workers (~55 min)")
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "shelfscan-calibration")
     args = parser.parse_args()
     data = (args.work / "thesis").resolve()
@@ -94,7 +117,10 @@ def main() -> int:
 
     results = {}
     for workers in (1, 2):
-        wall, rows = timed_sweep(sample, data, workers, references, warm_specs)
+        wall, store = timed_sweep(sample, data, workers, references, warm_specs)
+        rows = store.rows()
+        if workers == 1:
+            stages = stage_seconds(store)
         per_approach = {}
         for row in rows:
             # its own seconds: a run that shared frames with its group's first (run_group) counts them as
@@ -119,13 +145,21 @@ def main() -> int:
              "Mean seconds per run (1 worker): " + ", ".join(f"{a} {m:.2f} s" for a, m in mean.items())
              + f"; a reference {mean_reference:.2f} s ({grid_references} in the grid).",
              f"Extrapolated full thesis grid ({len(full)} runs): {serial / 3600:.2f} h on 1 worker, "
-             f"{serial / speedup / 60:.0f} min on 2 (target: 45 min)."]
+             f"{serial / speedup / 60:.0f} min on 2 (target: 45 min).", "",
+             "Where the KinectFusion runs' own seconds went (1 worker; per-frame timings of the frames each "
+             "computed itself, and the direct projection):", "",
+             "| voxel | " + " | ".join(STAGES) + " | rest | run |", "|---:" * (len(STAGES) + 3) + "|"]
+    for voxel, seconds in sorted(stages.items()):
+        rest = seconds["run"] - sum(seconds[stage] for stage in STAGES)
+        lines.append(f"| {1e3 * voxel:g} mm | " + " | ".join(f"{seconds[stage]:.1f}" for stage in STAGES)
+                     + f" | {rest:.1f} | {seconds['run']:.1f} |")
     text = "\n".join(lines)
     print(text)
     (RESULTS / "sweep.md").write_text(text + "\n")
 
     if args.full:
-        wall, rows = timed_sweep(full, data, 2, None, warm_specs)
+        wall, store = timed_sweep(full, data, 2, None, warm_specs)
+        rows = store.rows()
         failed = sum(r["status"] != "ok" for r in rows)
         text = (f"Whole thesis grid on this machine (2 cores), `python bench/sweep.py --full`: {len(rows)} runs "
                 f"({failed} failed) on 2 warmed Dask workers, a fresh store, references made by the runs: "

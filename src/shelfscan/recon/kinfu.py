@@ -14,8 +14,8 @@ from shelfscan.config import Compartment, KinfuParams, ProjectionMethod
 from shelfscan.errors import ConfigError, FrameSkipped
 from shelfscan.geometry import PinholeCamera
 from shelfscan.io.images import DepthFrame
-from shelfscan.recon.grid import VoxelGrid
 from shelfscan.recon import memory
+from shelfscan.recon.grid import VoxelGrid
 from shelfscan.recon.kernels import kinfu as k
 
 BYTES_PER_VOXEL = 3  # int16 TSDF + uint8 weight
