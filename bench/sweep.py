@@ -54,7 +54,7 @@ def stage_seconds(store: Store) -> dict[float, dict[str, float]]:
         summary = json.loads(next((store.artefacts / row["key"]).glob("*/summary.json")).read_text())
         seconds = stages.setdefault(row["param_voxel_size_m"], dict.fromkeys(STAGES, 0.0) | {"run": 0.0})
         # per_frame lists integrated frames; the shared ones (integrated, all of them) come first
-        for frame in summary["per_frame"][row["frames_shared"] or 0:]:
+        for frame in summary["per_frame"][int(row["frames_shared"] or 0):]:
             for stage in STAGES[:-1]:
                 seconds[stage] += frame.get(f"{stage}_ms", 0.0) / 1e3
         seconds["projection"] += summary["timings_ms"]["projection"] / 1e3
