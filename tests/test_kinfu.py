@@ -204,6 +204,7 @@ def test_same_path_holds_while_no_level_needs_more_than_the_other_cap():
     assert same([2, 1], [False, False], (1, 1, 2))  # gave up at the middle level: the finest never ran
     assert not same([2, 1], [False, False], (1, 0, 2))
     assert not model.same_path(None, KinfuParams(voxel_size_m=0.02, icp_iterations=(10, 6, 4)))
+    assert not model.same_path({}, KinfuParams(voxel_size_m=0.02, icp_iterations=(10, 6, 4)))
     assert not same([1, 1], stopped[:2], (10, 6))  # another pyramid
 
 
@@ -217,7 +218,6 @@ def test_a_forked_model_is_independent_and_keeps_the_volume_layout():
     assert volume.tsdf[0, 0, 0] != 7 and volume.blocks_seen[0, 0, 0] == 0
     assert twin.params.icp_iterations == twin.tracker.params.icp_iterations == copy.params.icp_iterations == (5, 3, 2)
     assert model.params.icp_iterations != (5, 3, 2)
-
 
 
 def test_the_array_pool_reuses_only_arrays_nothing_else_holds():

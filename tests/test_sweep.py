@@ -209,7 +209,6 @@ def test_peak_memory_is_the_runs_own_peak_resident_memory():
     assert _peak_rss_mb() < grown - 250
 
 
-
 def test_runs_sharing_frames_equal_runs_alone(smoke_dir, tmp_path):
     """KinectFusion runs that differ only in ICP's iteration caps share the frames they track alike
     (run_group): each run's row, trajectory and projection equal the run's alone, for a run that took
@@ -230,15 +229,17 @@ def test_runs_sharing_frames_equal_runs_alone(smoke_dir, tmp_path):
     tracked = [f["iterations"][::-1] for f in summary["per_frame"] if "iterations" in f]  # fine first
     assert tracked and not any(any(f.get("capped", ())) for f in summary["per_frame"])
     every = tuple(max(column) for column in zip(*tracked))
-    fork_at = max(m for m in range(1, len(tracked))
-                  if any(a > max(b) for a, b in zip(tracked[m], zip(*tracked[:m]))))
+    fork_at = max((m for m in range(1, len(tracked))
+                   if any(a > max(b) for a, b in zip(tracked[m], zip(*tracked[:m])))), default=None)
+    assert fork_at is not None, "no frame needs more iterations than every frame before it"
     until = tuple(max(column) for column in zip(*tracked[:fork_at]))
     group = queue_groups([spec(until), first, spec(every)])[0]
     assert [s.params_dict()["icp_iterations"] for s in group] == [(40, 30, 20), every, until]
     shared = tmp_path / "shared"
     rows = run_group(group, str(smoke_dir), str(shared))
     for run, row in zip(group, rows):
-        own.setdefault(run.key, run_one(run, str(smoke_dir), str(alone)))
+        if run.key not in own:
+            own[run.key] = run_one(run, str(smoke_dir), str(alone))
         assert row["status"] == own[run.key]["status"] == "ok"
         columns = [c for c in SAME if c != "params_json"] + ["params", "frames_skipped", "travel_true_m"]
         assert {c: row[c] for c in columns} == {c: own[run.key][c] for c in columns}

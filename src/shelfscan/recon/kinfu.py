@@ -380,13 +380,13 @@ class KinfuModel:
         """Whether a run under params (differing from this one's in bounded_params only) would have
         tracked the frame whose ICP statistics are `stats` exactly as this run did: at each level ICP
         reached, it stopped before params' cap, or ran to a cap equal to params'. Unknown statistics
-        (None) never are."""
+        (None, or without the levels' counts) never are."""
         caps = params.icp_iterations
-        if stats is None or len(caps) != len(self.params.icp_iterations):
+        if stats is None or "capped" not in stats or len(caps) != len(self.params.icp_iterations):
             return False
         levels = reversed(range(len(caps)))  # the statistics run coarse to fine
         return all(done == caps[level] if capped else done <= caps[level]
-                   for level, done, capped in zip(levels, stats.get("iterations", ()), stats.get("capped", ())))
+                   for level, done, capped in zip(levels, stats["iterations"], stats["capped"]))
 
     def fork(self, params: KinfuParams) -> KinfuModel:
         """An independent model in this one's state, continuing under params (bounded_params only)."""
