@@ -41,6 +41,11 @@ def approach_types(name: str) -> tuple[type, type]:
         raise ConfigError(f"approach: unknown '{name}' (available: {', '.join(APPROACHES)})") from None
 
 
+def bounded_params(name: str) -> tuple[str, ...]:
+    """The approach's parameters whose values its runs can share frames across (none: every run alone)."""
+    return getattr(approach_types(name)[1], "bounded_params", ())
+
+
 @dataclass
 class CompartmentState:
     compartment: Compartment

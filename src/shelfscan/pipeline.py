@@ -139,9 +139,9 @@ class _PrefixSharing:
 
 def can_share(compartments: list[Compartment], approach: str, params, other) -> bool:
     """Whether a replay under params can make a checkpoint (share its frames) for a run under other."""
-    from shelfscan.aggregator import approach_types
+    from shelfscan.aggregator import bounded_params
 
-    bounded = getattr(approach_types(approach)[1], "bounded_params", ())
+    bounded = bounded_params(approach)
     if not bounded or len(compartments) != 1 or type(params) is not type(other):
         return False
     mine, theirs = params_to_dict(params), params_to_dict(other)

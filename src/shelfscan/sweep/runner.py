@@ -135,8 +135,9 @@ def run_group(specs: list[RunSpec], dataset: str, artefacts: str) -> list[dict]:
 
     rows = [_run(leader, dataset, artefacts, replay_leader)]
     for n, spec in enumerate(followers):
-        checkpoint = checkpoints[n] if checkpoints else None
-        checkpoints[n:n + 1] = [None] if checkpoints else []  # freed once taken: one volume fewer alive
+        checkpoint = None
+        if checkpoints:
+            checkpoint, checkpoints[n] = checkpoints[n], None  # freed once taken: one volume fewer alive
 
         def replay_follower(bag, compartments, params, options, spec=spec, checkpoint=checkpoint):
             if checkpoint is None:  # the first run failed or could not share: on its own
@@ -162,7 +163,7 @@ def _run(spec: RunSpec, dataset: str, artefacts: str, replay_run) -> dict:
     dataset, artefacts = Path(dataset), Path(artefacts)
     row = {"key": spec.key, "recording": spec.recording, "approach": spec.approach, "downsample": spec.downsample,
            "tf_drift_z_m_per_s": spec.tf_drift_z_m_per_s, "code_version": code_version(), "params": dict(spec.params)}
-    start, result = time.perf_counter(), None
+    start = time.perf_counter()
     # peak RSS, not tracemalloc: tracing every allocation cost ~10 % of a KinectFusion run
     _reset_peak_rss()
     try:
@@ -267,21 +268,21 @@ def queue_groups(todo: list[RunSpec]) -> list[list[RunSpec]]:
     """The worker's tasks, in queue_order: the runs that differ only in their approach's
     bounded_params (KinectFusion's ICP caps) form one group, largest caps first, which run_group
     runs sharing their common frames; every other run alone."""
-    from shelfscan.aggregator import approach_types
+    from shelfscan.aggregator import bounded_params
 
     cost = {spec.key: expected_cost_s(spec) for spec in todo}
     per_recording = collections.Counter()
     groups: dict[tuple, list[RunSpec]] = {}
     for spec in todo:
         per_recording[spec.recording] += cost[spec.key]
-        bounded = getattr(approach_types(spec.approach)[1], "bounded_params", ())
+        bounded = bounded_params(spec.approach)
         rest = tuple(item for item in spec.params if item[0] not in bounded)
         key = (spec.recording, spec.approach, rest, spec.downsample, spec.tf_drift_z_m_per_s) if bounded else spec.key
         groups.setdefault(key, []).append(spec)
 
     def caps(spec: RunSpec) -> list:
         values = spec.params_dict()
-        return [values[name] for name in getattr(approach_types(spec.approach)[1], "bounded_params", ())]
+        return [values[name] for name in bounded_params(spec.approach)]
 
     ordered = [sorted(group, key=caps, reverse=True) for group in groups.values()]
     return sorted(ordered, key=lambda group: (-per_recording[group[0].recording], group[0].recording,
