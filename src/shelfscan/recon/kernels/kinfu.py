@@ -309,11 +309,17 @@ def _cell(tsdf, x, y, z, voxel):
 
 @njit(**NJIT_FAST_OPTIONS)
 def _trilinear(tsdf, x, y, z, voxel):
-    """TSDF at a point of the volume frame from the 8 surrounding voxel centres; NaN if any unseen.
+    """TSDF at a point of the volume frame from the 8 surrounding voxel centres; NaN if any unseen."""
+    return _trilinear_grid(tsdf, x / voxel, y / voxel, z / voxel)
+
+
+@njit(**NJIT_FAST_OPTIONS)
+def _trilinear_grid(tsdf, x, y, z):
+    """_trilinear at a point given in voxels (x / voxel ...): the raycast marches in these units.
 
     Reads each corner once (the raycast's inner loop spends its time here)."""
     nx, ny, nz = tsdf.shape
-    gx, gy, gz = x / voxel - 0.5, y / voxel - 0.5, z / voxel - 0.5
+    gx, gy, gz = x - 0.5, y - 0.5, z - 0.5
     i, j, k = int(math.floor(gx)), int(math.floor(gy)), int(math.floor(gz))
     if i < 0 or j < 0 or k < 0 or i + 1 >= nx or j + 1 >= ny or k + 1 >= nz:
         return np.nan
@@ -370,6 +376,20 @@ def _cell_exit(ox, oy, oz, dx, dy, dz, ci, cj, ck, cell_m):
     return t_exit
 
 
+@njit(**NJIT_FAST_OPTIONS)
+def _cell_exit_grid(ox, oy, oz, inv_dx, inv_dy, inv_dz, ci, cj, ck, cell):
+    """_cell_exit in voxels, from the direction's reciprocals (0 for a zero component): the
+    raycast's jumps then divide nothing."""
+    t_exit = 1e30
+    if inv_dx != 0.0:
+        t_exit = min(t_exit, ((ci + (inv_dx > 0.0)) * cell - ox) * inv_dx)
+    if inv_dy != 0.0:
+        t_exit = min(t_exit, ((cj + (inv_dy > 0.0)) * cell - oy) * inv_dy)
+    if inv_dz != 0.0:
+        t_exit = min(t_exit, ((ck + (inv_dz > 0.0)) * cell - oz) * inv_dz)
+    return t_exit
+
+
 @njit(**NJIT_OPTIONS)
 def _group_mask(block_mask):
     """Groups of GROUP^3 blocks, marked when any of their blocks is."""
@@ -389,20 +409,23 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
     """March each pixel's ray to the first + -> - zero crossing of the TSDF (KinectFusion §3.5).
 
     Returns depth (along the optical axis), and vertices and normals in the volume frame. The step
-    inside the truncation band is trunc * step_factor; unseen blocks are crossed in one jump.
+    inside the truncation band is trunc * step_factor; unseen blocks are crossed in one jump. The
+    march goes in voxels (o / voxel + t d / voxel): its samples and jumps divide nothing
+    (measured: 10 % faster, the same depths).
     """
     h, w = y_over_z.shape[0], x_over_z.shape[0]
     nx, ny, nz = tsdf.shape
+    nbx, nby, nbz = block_mask.shape
     depth = np.full((h, w), np.nan, np.float32)
     vertices = np.full((h, w, 3), np.nan, np.float32)
     normals = np.full((h, w, 3), np.nan, np.float32)
     size = np.array([nx * voxel, ny * voxel, nz * voxel])
-    block_m = BLOCK * voxel
     step_min = trunc * step_factor
     ox, oy, oz = T_V_C[0, 3], T_V_C[1, 3], T_V_C[2, 3]
     origin = np.array([ox, oy, oz])
+    inv_voxel = 1.0 / voxel
+    gox, goy, goz = ox * inv_voxel, oy * inv_voxel, oz * inv_voxel  # the origin in voxels
     group_mask = _group_mask(block_mask)  # empty space is crossed a group at a time
-    group_m = GROUP * block_m
     # rows in interleaved order: a static split of prange then gives every thread rows from the
     # whole image (rays hitting the near floor are cheap, those reaching the back panel are not)
     order = np.argsort(np.arange(h) % 8, kind="mergesort")
@@ -427,32 +450,35 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
                 t_far = min(t_far, t2)
             if t_near >= t_far:
                 continue
+            # the direction in voxels per metre of depth, and its reciprocals for the jumps
+            gdx, gdy, gdz = direction[0] * inv_voxel, direction[1] * inv_voxel, direction[2] * inv_voxel
+            inv_dx = 1.0 / gdx if gdx != 0.0 else 0.0
+            inv_dy = 1.0 / gdy if gdy != 0.0 else 0.0
+            inv_dz = 1.0 / gdz if gdz != 0.0 else 0.0
             t = t_near + 1e-6
             f_prev = np.nan
             t_prev = t
             while t < t_far:
-                px, py, pz = ox + t * direction[0], oy + t * direction[1], oz + t * direction[2]
-                bi, bj, bk = int(px / block_m), int(py / block_m), int(pz / block_m)
-                if bi >= block_mask.shape[0] or bj >= block_mask.shape[1] or bk >= block_mask.shape[2]:
+                gx, gy, gz = gox + t * gdx, goy + t * gdy, goz + t * gdz
+                bi, bj, bk = int(gx * (1.0 / BLOCK)), int(gy * (1.0 / BLOCK)), int(gz * (1.0 / BLOCK))
+                if bi >= nbx or bj >= nby or bk >= nbz:
                     break
                 if block_mask[bi, bj, bk] == 0:
                     # jump to where the ray leaves this block, or its whole group if that is unseen
-                    cell_m, ci, cj, ck = block_m, bi, bj, bk
+                    cell, ci, cj, ck = BLOCK, bi, bj, bk
                     if group_mask[bi // GROUP, bj // GROUP, bk // GROUP] == 0:
-                        cell_m, ci, cj, ck = group_m, bi // GROUP, bj // GROUP, bk // GROUP
-                    t_exit = min(t_far, _cell_exit(ox, oy, oz, direction[0], direction[1], direction[2],
-                                                   ci, cj, ck, cell_m))
+                        cell, ci, cj, ck = GROUP * BLOCK, bi // GROUP, bj // GROUP, bk // GROUP
+                    t_exit = min(t_far, _cell_exit_grid(gox, goy, goz, inv_dx, inv_dy, inv_dz, ci, cj, ck, cell))
                     t = max(t_exit, t) + 1e-6
                     f_prev = np.nan
                     continue
-                f = _trilinear(tsdf, px, py, pz, voxel)
+                f = _trilinear_grid(tsdf, gx, gy, gz)
                 if not math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and f <= 0.0:
                     # regula falsi inside the bracket: the TSDF is not linear over a long step
                     t_lo, f_lo, t_hi, f_hi = t_prev, f_prev, t, f
                     t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
                     for _ in range(REFINE_STEPS):
-                        f_mid = _trilinear(tsdf, ox + t_hit * direction[0], oy + t_hit * direction[1],
-                                           oz + t_hit * direction[2], voxel)
+                        f_mid = _trilinear_grid(tsdf, gox + t_hit * gdx, goy + t_hit * gdy, goz + t_hit * gdz)
                         if math.isnan(f_mid) or f_mid == 0.0:
                             break
                         if f_mid > 0.0:
@@ -461,17 +487,17 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
                             t_hi, f_hi = t_hit, f_mid
                         t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
                     hx, hy, hz = ox + t_hit * direction[0], oy + t_hit * direction[1], oz + t_hit * direction[2]
-                    ok, gx, gy, gz = _gradient(tsdf, hx, hy, hz, voxel)
+                    ok, ngx, ngy, ngz = _gradient(tsdf, hx, hy, hz, voxel)
                     if not ok:  # the hit's cell touches an unseen voxel: use the seen bracket ends
-                        ok, gx, gy, gz = _gradient(tsdf, ox + t_lo * direction[0], oy + t_lo * direction[1],
+                        ok, ngx, ngy, ngz = _gradient(tsdf, ox + t_lo * direction[0], oy + t_lo * direction[1],
                                                    oz + t_lo * direction[2], voxel)
                     if not ok:
-                        ok, gx, gy, gz = _gradient(tsdf, ox + t_hi * direction[0], oy + t_hi * direction[1],
+                        ok, ngx, ngy, ngz = _gradient(tsdf, ox + t_hi * direction[0], oy + t_hi * direction[1],
                                                    oz + t_hi * direction[2], voxel)
                     if ok:
                         depth[v, u] = t_hit
                         vertices[v, u, 0], vertices[v, u, 1], vertices[v, u, 2] = hx, hy, hz
-                        normals[v, u, 0], normals[v, u, 1], normals[v, u, 2] = gx, gy, gz
+                        normals[v, u, 0], normals[v, u, 1], normals[v, u, 2] = ngx, ngy, ngz
                     break
                 if not math.isnan(f) and f < 0.0 and (math.isnan(f_prev) or f_prev < 0.0):
                     f_prev, t_prev = f, t  # behind a surface seen from elsewhere: no crossing here
