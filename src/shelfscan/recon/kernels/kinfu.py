@@ -700,8 +700,23 @@ def extract_surface_points(tsdf, voxel):
 
 
 @njit(**NJIT_OPTIONS)
-def _march_front(tsdf, block_mask, group_mask, voxel, near, T_V_P, x, z, y_front_m, step, n_steps, cell_m,
-                 axis_aligned=False):
+def _seen_below(block_mask):
+    """Per block, the j of the nearest seen block below it in its column (same i and k), -1 if none."""
+    nbx, nby, nbz = block_mask.shape
+    below = np.empty(block_mask.shape, np.int32)
+    for k in range(nbz):
+        for i in range(nbx):
+            last = -1
+            for j in range(nby):
+                below[i, j, k] = last
+                if block_mask[i, j, k]:
+                    last = j
+    return below
+
+
+@njit(**NJIT_OPTIONS)
+def _march_front(tsdf, block_mask, group_mask, seen_below, voxel, near, T_V_P, x, z, y_front_m, step, n_steps,
+                 cell_m, axis_aligned=False):
     """(y of the first surface on the line (x, z) marched from y_front along -y, or NaN; whether the
     march met a surface or free space — a seen voxel in front of any surface — before it stopped).
 
@@ -709,7 +724,8 @@ def _march_front(tsdf, block_mask, group_mask, voxel, near, T_V_P, x, z, y_front
     the first sample of its step grid beyond the block, or beyond its group where no block of the
     group is seen: the same samples, the same answer. Inside a seen block it looks up no block
     until a step before the march leaves it. axis_aligned (T_V_P a translation, so the line runs
-    along the volume's -y and its 8 interpolation corners lie in 4 fixed voxel columns): after a
+    along the volume's -y in one column of blocks, and its 8 interpolation corners lie in 4 fixed
+    voxel columns): from an unseen block it jumps to the next seen one below (seen_below); after a
     sample above `near`, the samples whose corners all lie above it change nothing but f_prev, so
     the march reads those columns' minimum voxel by voxel and interpolates again only at the last
     such sample: the same answer from a fraction of the reads."""
@@ -737,7 +753,9 @@ def _march_front(tsdf, block_mask, group_mask, voxel, near, T_V_P, x, z, y_front
                 else:
                     # metres along the march (direction -d) until the point leaves this block or group
                     gi, gj, gk = bi // GROUP, bj // GROUP, bk // GROUP
-                    if group_mask[gi, gj, gk] == 0:
+                    if axis_aligned:  # every block down to the next seen one in the column is unseen
+                        left = py - (seen_below[bi, bj, bk] + 1) * block_m
+                    elif group_mask[gi, gj, gk] == 0:
                         left = _cell_exit(px, py, pz, -dx, -dy, -dz, gi, gj, gk, GROUP * block_m)
                     else:
                         left = _cell_exit(px, py, pz, -dx, -dy, -dz, bi, bj, bk, block_m)
@@ -820,19 +838,21 @@ def front_projection(tsdf, block_mask, voxel, trunc, T_V_P, i_min, k_min, n_x, n
     group_mask = _group_mask(block_mask)
     offsets = np.array([[0.0, 0.0], [-0.45, 0.0], [0.45, 0.0], [0.0, -0.45], [0.0, 0.45]])
     # T_V_P a pure translation (KinectFusion's compartment frame is its world frame): lines skip
-    # their clear stretches (_march_front; skip_clear=False only to test that it changes nothing)
+    # their clear stretches and unseen blocks (_march_front; skip_clear=False only to test that it
+    # changes nothing)
     axis_aligned = skip_clear
     for a in range(3):
         for b in range(3):
             axis_aligned = axis_aligned and T_V_P[a, b] == (1.0 if a == b else 0.0)
+    seen_below = _seen_below(block_mask)
     for ii in prange(n_x):
         for kk in range(n_z):
             best = np.nan
             for o in range(offsets.shape[0]):
                 x = (ii + i_min + 0.5 + offsets[o, 0]) * cell_m
                 z = (kk + k_min + 0.5 + offsets[o, 1]) * cell_m
-                y, seen = _march_front(tsdf, block_mask, group_mask, voxel, near, T_V_P, x, z, y_front_m, step,
-                                       n_steps, cell_m, axis_aligned)
+                y, seen = _march_front(tsdf, block_mask, group_mask, seen_below, voxel, near, T_V_P, x, z,
+                                       y_front_m, step, n_steps, cell_m, axis_aligned)
                 observed[ii, kk] = observed[ii, kk] or seen
                 if not math.isnan(y) and (math.isnan(best) or y > best):
                     best = y
