@@ -279,12 +279,13 @@ def integrate_blocks(depth, fx, fy, cx, cy, T_C_V, voxel, trunc, trunc_behind, m
                     sdf = d - z_cam[n]
                     if sdf < -trunc_behind:
                         continue
-                    i = i0 + n
+                    # unsigned: the block lists are in the volume, so no negative-index wrap-around
+                    i, uj, uk = np.uintp(i0 + n), np.uintp(j), np.uintp(k)
                     value = min(1.0, sdf / trunc)
-                    w_old = 0.0 if tsdf[i, j, k] == UNSEEN else np.float64(weight[i, j, k])
-                    mean = (tsdf[i, j, k] / TSDF_SCALE * w_old + value) / (w_old + 1.0)
-                    tsdf[i, j, k] = np.int16(round(mean * TSDF_SCALE))
-                    weight[i, j, k] = np.uint8(min(w_old + 1.0, max_weight))
+                    w_old = 0.0 if tsdf[i, uj, uk] == UNSEEN else np.float64(weight[i, uj, uk])
+                    mean = (tsdf[i, uj, uk] / TSDF_SCALE * w_old + value) / (w_old + 1.0)
+                    tsdf[i, uj, uk] = np.int16(round(mean * TSDF_SCALE))
+                    weight[i, uj, uk] = np.uint8(min(w_old + 1.0, max_weight))
                     updated += 1
         per_block[b] = updated
     return per_block.sum()
