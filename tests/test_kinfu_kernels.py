@@ -107,6 +107,15 @@ def test_integrate_blocks_matches_naive(behind_fraction):
     assert a_t[seen].min() / k.TSDF_SCALE >= -behind_fraction - 1e-4
 
 
+def test_marked_blocks_list_the_mask_in_memory_order():
+    rng = np.random.default_rng(5)
+    for shape, share in (((7, 5, 3), 0.3), ((4, 4, 4), 0.0), ((1, 6, 2), 1.0)):
+        mask = (rng.random(shape) < share).astype(np.uint8)
+        blocks = k.marked_blocks(mask)
+        np.testing.assert_array_equal(blocks, np.argwhere(mask.T)[:, ::-1])  # x fastest, as the volume
+        assert blocks.shape == (int(mask.sum()), 3) and blocks.dtype == np.int64
+
+
 def test_carving_marks_match_naive():
     volume, (T,), (depth,) = _scene_volume()
     depth[::3, ::2] = np.nan

@@ -103,7 +103,7 @@ class TsdfVolume:
                                  self.blocks_seen, frame_blocks)
         # blocks in memory order (x fastest, as the volume): neighbouring blocks share cache lines
         # (measured: 2 mm integration 64 -> 51 ms a frame against np.argwhere's z-fastest order)
-        blocks = np.ascontiguousarray(np.argwhere(frame_blocks.T)[:, ::-1])
+        blocks = k.marked_blocks(frame_blocks)
         self.blocks_seen |= frame_blocks
         return k.integrate_blocks(depth, camera.fx, camera.fy, camera.cx, camera.cy, geometry.inverse(T_V_C),
                                   self.voxel, self.trunc, self.trunc_behind, float(self.params.max_weight), blocks,
