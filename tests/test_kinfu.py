@@ -245,3 +245,28 @@ def test_the_array_pool_reuses_only_arrays_nothing_else_holds():
     off = ArrayPool()
     kept = off.empty((4,), np.uint8)
     assert off.free_bytes == 0 and kept.shape == (4,)  # off: plain np.empty, nothing kept
+
+
+def test_freed_heap_memory_is_kept_for_the_next_frame_also_under_dasks_trim_setting():
+    """Dask's workers set MALLOC_TRIM_THRESHOLD_=65536: each freed 1 MiB array then goes back to the
+    system and its successor faults every page in again; memory.keep_freed_heap_memory (which the
+    sweep's workers call) keeps it. Counted in a fresh process with that setting."""
+    import subprocess
+    import sys
+
+    script = (
+        "import resource, numpy as np\n"
+        "from shelfscan.recon import memory\n"
+        "def faults():\n"
+        "    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+        "    for _ in range(100):\n"
+        "        np.empty(2**20, np.uint8).fill(1)\n"
+        "    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before\n"
+        "trimmed = faults()\n"
+        "assert memory.keep_freed_heap_memory()\n"
+        "faults()\n"  # the first allocation after the change may still fault
+        "print(trimmed, faults())\n")
+    env = {**os.environ, "MALLOC_TRIM_THRESHOLD_": "65536"}
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+    trimmed, kept = map(int, out.stdout.split())
+    assert trimmed > 100 * 200 and kept < trimmed / 20, (trimmed, kept)

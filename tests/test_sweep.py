@@ -251,3 +251,20 @@ def test_runs_sharing_frames_equal_runs_alone(smoke_dir, tmp_path):
     assert 1 < rows[2]["frames_shared"] < frames
     assert rows[0]["shared_s"] == 0 and 0 < rows[2]["shared_s"] < rows[2]["run_time_s"]
     assert '"shared_prefix"' in next((shared / group[2].key).glob("*/summary.json")).read_text()
+
+
+def test_progress_counts_runs_and_never_shows_a_negative_eta(smoke_dir):
+    """The bar's counts, and an ETA that ends at 0:00 (the expected costs, summed in queue order,
+    leave a rounding error below zero that once read -1:60)."""
+    import io
+
+    from shelfscan.sweep.runner import Progress, dataset_recordings, queue_groups
+
+    todo = expand(GRIDS["smoke"], dataset_recordings(smoke_dir))
+    out = io.StringIO()
+    bar = Progress(todo, stream=out)
+    for n, spec in enumerate(spec for group in queue_groups(todo) for spec in group):
+        bar.update({"key": spec.key, "status": "failed" if n == 3 else "ok"})
+    lines = out.getvalue().split("\r")[1:]
+    assert len(lines) == len(todo) and all("ETA -" not in line for line in lines)
+    assert lines[-1].startswith(f"[{'#' * 30}] {len(todo)}/{len(todo)} runs, 1 failed, ETA 0:00")

@@ -9,6 +9,9 @@ does not hold the memory of volumes it dropped; the sweep's workers switch it on
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+
 import sys
 
 import numpy as np
@@ -57,3 +60,24 @@ class ArrayPool:
 
 
 VOLUMES = ArrayPool()  # TsdfVolume's TSDF and weight arrays
+
+
+# glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+HEAP_MMAP_THRESHOLD_BYTES = 32 * 2**20  # glibc's largest: allocations below it come from the heap
+HEAP_TRIM_THRESHOLD_BYTES = 256 * 2**20
+
+
+def keep_freed_heap_memory() -> bool:
+    """Let glibc keep freed memory below 32 MiB for the next allocation instead of returning it to
+    the system at once. Dask's workers start with MALLOC_TRIM_THRESHOLD_=65536, which also pins
+    the mmap threshold at 128 KiB: every per-frame array above that (ICP's reduction buffers, the
+    raycast's maps) was then mapped fresh and paid its page faults on every call (measured: a 5 mm
+    KinectFusion run 3.6 s on its own, 4.5 s in a Dask worker or with that variable set). Returns
+    whether glibc took the setting (False elsewhere: nothing changes)."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(_M_MMAP_THRESHOLD, HEAP_MMAP_THRESHOLD_BYTES)) and \
+            bool(libc.mallopt(_M_TRIM_THRESHOLD, HEAP_TRIM_THRESHOLD_BYTES))
+    except (OSError, AttributeError):
+        return False

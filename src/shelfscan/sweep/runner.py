@@ -69,10 +69,13 @@ def reference_projection(dataset: Path, meta: dict, voxel: float, cache: Path) -
 def _keep_volume_memory() -> None:
     """A worker runs volume after volume of a few sizes: it keeps the memory of dropped ones for
     the next (recon.memory: a 2 mm fork copied into fresh memory 0.65 s, into kept memory 0.04 s);
-    up to twice the 2 mm volumes of a group of four, which its next recording needs again."""
+    up to twice the 2 mm volumes of a group of four, which its next recording needs again. And
+    glibc keeps freed per-frame arrays for the next frame, also in a Dask worker
+    (memory.keep_freed_heap_memory)."""
     from shelfscan.recon import memory
 
     memory.VOLUMES.max_free_bytes = VOLUME_MEMORY_KEPT_BYTES
+    memory.keep_freed_heap_memory()
 
 
 VOLUME_MEMORY_KEPT_BYTES = 2 * 2**30
@@ -233,7 +236,8 @@ class Progress:
         self.failed += row["status"] != "ok"
         self._cost_done += self._cost.get(row["key"], 0.0)
         elapsed = time.monotonic() - self.start
-        eta = elapsed / max(self._cost_done, 1e-9) * (self._cost_total - self._cost_done)
+        # (never below zero: the costs summed in another order leave a rounding error at the end)
+        eta = max(0.0, elapsed / max(self._cost_done, 1e-9) * (self._cost_total - self._cost_done))
         width = 30
         bar = "#" * int(width * self.done / max(self.total, 1))
         self.stream.write(f"\r[{bar:<{width}}] {self.done}/{self.total} runs, {self.failed} failed, "

@@ -432,7 +432,7 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
     Returns depth (along the optical axis), and vertices and normals in the volume frame. The step
     inside the truncation band is trunc * step_factor; unseen blocks are crossed in one jump. The
     march goes in voxels (o / voxel + t d / voxel): its samples and jumps divide nothing
-    (measured: 10 % faster, the same depths).
+    (measured: 8-10 % faster, the same maps).
     """
     h, w = y_over_z.shape[0], x_over_z.shape[0]
     nx, ny, nz = tsdf.shape
@@ -511,10 +511,10 @@ def raycast(T_V_C, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fact
                     ok, ngx, ngy, ngz = _gradient(tsdf, hx, hy, hz, voxel)
                     if not ok:  # the hit's cell touches an unseen voxel: use the seen bracket ends
                         ok, ngx, ngy, ngz = _gradient(tsdf, ox + t_lo * direction[0], oy + t_lo * direction[1],
-                                                   oz + t_lo * direction[2], voxel)
+                                                      oz + t_lo * direction[2], voxel)
                     if not ok:
                         ok, ngx, ngy, ngz = _gradient(tsdf, ox + t_hi * direction[0], oy + t_hi * direction[1],
-                                                   oz + t_hi * direction[2], voxel)
+                                                      oz + t_hi * direction[2], voxel)
                     if ok:
                         depth[v, u] = t_hit
                         vertices[v, u, 0], vertices[v, u, 1], vertices[v, u, 2] = hx, hy, hz
@@ -865,7 +865,7 @@ def front_projection(tsdf, block_mask, voxel, trunc, T_V_P, i_min, k_min, n_x, n
     for a in range(3):
         for b in range(3):
             axis_aligned = axis_aligned and T_V_P[a, b] == (1.0 if a == b else 0.0)
-    seen_below = _seen_below(block_mask)
+    seen_below = _seen_below(block_mask) if axis_aligned else np.zeros((0, 0, 0), np.int32)
     for ii in prange(n_x):
         for kk in range(n_z):
             best = np.nan
