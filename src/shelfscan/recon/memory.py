@@ -4,14 +4,14 @@ per fork, run after run, of a few sizes).
 Memory fresh from the OS costs a page fault per page on first write: measured in a sweep worker,
 copying the 2 mm volume (157 + 78 MB) into new memory took 0.62-0.72 s, into memory already mapped
 0.04 s. Off by default (max_free_bytes 0: plain np.empty), so a long-lived process (the live node)
-does not hold the memory of volumes it dropped; the sweep's workers switch it on.
+does not hold the memory of volumes it dropped; the sweep's workers switch it on. They also let
+glibc keep smaller freed arrays for reuse (keep_freed_heap_memory), up to 256 MiB before it trims.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
-
 import sys
 
 import numpy as np
