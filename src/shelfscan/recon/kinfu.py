@@ -114,9 +114,10 @@ class TsdfVolume:
         x_over_z, y_over_z = camera.rays()
         depth, vertices, normals = k.raycast(self.T_V_W @ T_W_C, x_over_z, y_over_z, self.tsdf, self.blocks_seen,
                                              self.voxel, self.trunc, self.params.raycast_step_factor, max_range_m)
-        R, t = self.T_W_V[:3, :3].astype(np.float32), self.T_W_V[:3, 3].astype(np.float32)
+        t = self.T_W_V[:3, 3].astype(np.float32)
         if (self.T_W_V[:3, :3] == np.eye(3)).all():  # KinectFusion's volume is not turned in the world
             return depth, vertices + t, normals
+        R = self.T_W_V[:3, :3].astype(np.float32)
         return depth, vertices @ R.T + t, normals @ R.T
 
     def surface_points(self) -> tuple[np.ndarray, np.ndarray]:
