@@ -1,4 +1,5 @@
-"""SceneAggregator: one model per compartment, fed by depth frames + tf; what every shell drives."""
+"""SceneAggregator: one model per compartment, fed by depth frames and a pose source (tf); what
+every shell drives (offline replay, the live node, the sweep)."""
 
 from __future__ import annotations
 
@@ -8,51 +9,30 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
-from shelfscan.config import AssistedParams, Compartment, FusedParams, KinfuParams
-from shelfscan.errors import ConfigError, FrameSkipped
+from shelfscan.compartment import Compartment
+from shelfscan.errors import ConfigError, FrameSkipped, SkipReason
 from shelfscan.io.images import DepthFrame
-from shelfscan.recon.assisted import AssistedModel
-from shelfscan.recon.fused import FusedModel
-from shelfscan.recon.kinfu import KinfuModel
-from shelfscan.tf import TfBuffer
-
-# approach name -> (parameter record, model class). A new approach registers here and nowhere else.
-# A model has: requires_pose_hint (whether integrate reads this frame's tf pose; else it gets None),
-# integrate(frame, T_C_S_hint) -> (T_C_S, diagnostics) (may raise FrameSkipped), projection(),
-# cloud() -> (points, normals | None, scalars), reset(), and optionally
-# T_C_W(): a correction applied to every pose of the trajectory when it is written (a model that
-# re-anchors its world frame in the compartment as it learns more). A model whose runs can share
-# frames (a sweep's runs differing only in an iteration cap) also has: bounded_params (those
-# parameters' names), same_path(stats, params), fork(params) and an on_tracked callback slot
-# (KinfuModel documents them); without bounded_params every run is its own.
-APPROACHES: dict[str, tuple[type, type]] = {
-    "assisted": (AssistedParams, AssistedModel),
-    "kinfu": (KinfuParams, KinfuModel),
-    "fused": (FusedParams, FusedModel),
-}
+from shelfscan.recon.approaches import approach as find_approach
+from shelfscan.recon.approaches.base import Model, Tracked
 
 
-def approach_types(name: str) -> tuple[type, type]:
-    try:
-        return APPROACHES[name]
-    except KeyError:
-        raise ConfigError(f"approach: unknown '{name}' (available: {', '.join(APPROACHES)})") from None
+class PoseSource(Protocol):
+    """Where the sensor was: a TfBuffer, a DriftingTf, or a TUM folder's first ground-truth pose."""
 
-
-def bounded_params(name: str) -> tuple[str, ...]:
-    """The approach's parameters whose values its runs can share frames across (none: every run alone)."""
-    return getattr(approach_types(name)[1], "bounded_params", ())
+    def lookup(self, target: str, source: str, stamp_ns: int) -> np.ndarray:
+        """T_target_source at stamp_ns; raises LookupFailed."""
 
 
 @dataclass
 class CompartmentState:
-    compartment: Compartment
-    model: object
+    compartment: Compartment | None  # None: a free volume (TUM RGB-D folder)
+    model: Model
     stamps_ns: list[int] = field(default_factory=list)
-    poses: list[np.ndarray] = field(default_factory=list)
+    poses: list[np.ndarray] = field(default_factory=list)  # T_M_S, the model frame's
     skipped: Counter = field(default_factory=Counter)
     skip_examples: dict[str, str] = field(default_factory=dict)
     integrate_s: list[float] = field(default_factory=list)
@@ -62,15 +42,14 @@ class CompartmentState:
     def frames_integrated(self) -> int:
         return len(self.stamps_ns)
 
-    def skip(self, reason: str, message: str) -> None:
+    def skip(self, reason: SkipReason, message: str) -> None:
         self.skipped[reason] += 1
         self.skip_examples.setdefault(reason, message)
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """(stamps, T_C_S poses): the model's poses placed in the compartment by its T_C_M."""
         poses = np.asarray(self.poses).reshape(-1, 4, 4)
-        if hasattr(self.model, "T_C_W"):
-            poses = self.model.T_C_W() @ poses
-        return np.asarray(self.stamps_ns, np.int64), poses
+        return np.asarray(self.stamps_ns, np.int64), self.model.T_C_M() @ poses
 
 
 @dataclass(frozen=True)
@@ -84,19 +63,25 @@ class Snapshot:
 
 
 class SceneAggregator:
-    def __init__(self, compartments: list[Compartment], approach: str, params, tf: TfBuffer) -> None:
-        params_type, model_type = approach_types(approach)
-        if not isinstance(params, params_type):
-            raise ConfigError(f"approach '{approach}' takes {params_type.__name__}, got {type(params).__name__}")
+    """models: frame_id -> model, for a region that is not a compartment (a TUM folder's volume);
+    by default one model of the approach per compartment."""
+
+    def __init__(self, compartments: list[Compartment], approach: str, params, poses: PoseSource,
+                 *, models: dict[str, Model] | None = None) -> None:
+        entry = find_approach(approach)
+        if type(params) is not entry.params_type:
+            raise ConfigError(f"approach '{approach}' takes {entry.params_type.__name__}, got {type(params).__name__}")
         self.approach = approach
         self.params = params
-        self.tf = tf
+        self.poses = poses
         self.lock = threading.Lock()
-        self._model_type = model_type
+        self._model_type = entry.model_type
         self.frames_seen = 0
         self.states: dict[str, CompartmentState] = {}
         for compartment in compartments:
             self.add_compartment(compartment)
+        for frame_id, model in (models or {}).items():
+            self.states[frame_id] = CompartmentState(model.compartment, model)
 
     def add_compartment(self, compartment: Compartment) -> None:
         with self.lock:
@@ -122,34 +107,49 @@ class SceneAggregator:
 
     def process(self, frame: DepthFrame) -> list[FrameSkipped]:
         """Integrate one frame into every compartment that can take it; returns why the others did not."""
-        failures = []
+        return self.commit(frame, self.track(frame))
+
+    def track(self, frame: DepthFrame) -> dict[str, Tracked | FrameSkipped]:
+        """Step one of process: each model's pose for the frame (or why it cannot take it), with
+        no model changed yet; the frame counts as seen."""
+        results = {}
         with self.lock:
             self.frames_seen += 1
             for frame_id, state in self.states.items():
                 start = time.perf_counter()
                 try:
                     # a tracking model after its first frame does without tf: nothing to look up
-                    # (measured: 0.6 ms a frame of a 5 mm KinectFusion run went to the lookup)
-                    T_C_S = self.tf.lookup(frame_id, frame.frame_id, frame.stamp_ns) \
+                    T_C_S = self.poses.lookup(frame_id, frame.frame_id, frame.stamp_ns) \
                         if state.model.requires_pose_hint else None
-                    pose, diagnostics = state.model.integrate(frame, T_C_S)
+                    tracked = state.model.track(frame, T_C_S)
+                    tracked.track_s = time.perf_counter() - start
+                    results[frame_id] = tracked
                 except FrameSkipped as err:
-                    state.skip(err.reason, str(err))
-                    failures.append(err)
+                    results[frame_id] = err
+        return results
+
+    def commit(self, frame: DepthFrame, tracked: dict[str, Tracked | FrameSkipped]) -> list[FrameSkipped]:
+        """Step two of process: integrate the frame at the poses track found."""
+        failures = []
+        with self.lock:
+            for frame_id, result in tracked.items():
+                state = self.states[frame_id]
+                if isinstance(result, FrameSkipped):
+                    state.skip(result.reason, str(result))
+                    failures.append(result)
                     continue
-                state.integrate_s.append(time.perf_counter() - start)
+                start = time.perf_counter()
+                diagnostics = state.model.commit(frame, result)
+                state.integrate_s.append(result.track_s + time.perf_counter() - start)
                 state.stamps_ns.append(frame.stamp_ns)
-                state.poses.append(pose)
+                state.poses.append(result.T_M_S)
                 state.diagnostics.append(diagnostics)
         return failures
 
     def fork(self, params, *, frame_in_progress: bool = False) -> SceneAggregator:
         """An independent aggregator in this one's state whose models continue under params (which
-        differ from this one's in the approach's bounded_params only). frame_in_progress: forked from
-        within process (a model's on_tracked, before the frame changed the model; one compartment
-        only): the twin stands before that frame, which it is to be given again."""
-        if frame_in_progress and len(self.states) != 1:
-            raise ValueError("forking within a frame needs a single compartment")
+        differ from this one's in the approach's bounded_params only). frame_in_progress: forked
+        between track and commit: the twin stands before that frame, which it is to be given again."""
         twin = copy.copy(self)
         twin.params, twin.lock = params, threading.Lock()
         twin.frames_seen -= frame_in_progress
@@ -161,7 +161,7 @@ class SceneAggregator:
             for frame_id, state in self.states.items()}
         return twin
 
-    def skip_frame(self, reason: str, message: str) -> None:
+    def skip_frame(self, reason: SkipReason, message: str) -> None:
         """A frame that could not be decoded counts as skipped for every compartment."""
         with self.lock:
             self.frames_seen += 1

@@ -7,27 +7,14 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from shelfscan.aggregator import APPROACHES
-from shelfscan.config import (AssistedParams, ReplayOptions, Topics, UpdateRule, load_compartments, load_yaml,
-                              make_params)
+from shelfscan.compartment import load_compartments
+from shelfscan.config import AssistedParams, ReplayOptions, Topics, UpdateRule, make_params
 from shelfscan.errors import ConfigError, ShelfscanError
+from shelfscan.files import load_yaml
+from shelfscan.recon.approaches import APPROACHES, approach
+from shelfscan.report.table import print_table
 
 EXIT_INPUT = 2
-
-
-def _fmt(value, digits=4) -> str:
-    if isinstance(value, float):
-        return f"{value:.{digits}f}" if abs(value) < 1e4 else f"{value:.3g}"
-    return str(value)
-
-
-def print_table(rows: list[dict], columns: list[str], out=sys.stdout) -> None:
-    cells = [[_fmt(r.get(c, "")) for c in columns] for r in rows]
-    widths = [max(len(c), *(len(row[n]) for row in cells)) for n, c in enumerate(columns)]
-    print("  ".join(c.ljust(w) for c, w in zip(columns, widths)), file=out)
-    print("  ".join("-" * w for w in widths), file=out)
-    for row in cells:
-        print("  ".join(v.ljust(w) for v, w in zip(row, widths)), file=out)
 
 
 def cmd_simulate(args) -> int:
@@ -43,9 +30,7 @@ def _approach_params(args):
     """The approach's parameter record: --params FILE, then --set NAME=VALUE, then the named options."""
     import yaml
 
-    from shelfscan.aggregator import approach_types
-
-    params_type, _ = approach_types(args.approach)
+    params_type = approach(args.approach).params_type
     values = {}
     if args.params:
         loaded = load_yaml(args.params)
@@ -66,26 +51,38 @@ def _approach_params(args):
 
 def _replay_options(args) -> ReplayOptions:
     topics = Topics(**{f.name: getattr(args, f"topic_{f.name}") or f.default for f in dataclasses.fields(Topics)})
-    defaults = ReplayOptions()
-    return ReplayOptions(topics=topics, downsample=args.downsample or defaults.downsample,
-                         tf_drift_z_m_per_s=args.tf_drift_z or defaults.tf_drift_z_m_per_s)
+    given = {"downsample": args.downsample, "tf_drift_z_m_per_s": args.tf_drift_z}
+    return ReplayOptions(topics=topics, **{name: value for name, value in given.items() if value is not None})
+
+
+def _intrinsics(text: str | None) -> tuple[float, float, float, float] | None:
+    if not text:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4:
+        raise ConfigError(f"--intrinsics {text!r}: expected fx,fy,cx,cy")
+    return values
 
 
 def cmd_reconstruct(args) -> int:
     from shelfscan.io.tum_rgbd import is_tum_folder
-    from shelfscan.pipeline import replay, write_outputs
+    from shelfscan.run import TumOptions, run_recording
 
     params = _approach_params(args)
     options = _replay_options(args)
-    if is_tum_folder(args.bag):
-        return _reconstruct_tum(args, params, options)
-    if args.compartments is None:
-        raise ConfigError("--compartments: required for a bag (only a TUM RGB-D folder does without)")
-    compartments = load_compartments(args.compartments)
-    result = replay(args.bag, compartments, args.approach, params, options)
-    summaries = write_outputs(result, args.out, options)
+    compartments = None
+    if not is_tum_folder(args.bag):
+        if args.compartments is None:
+            raise ConfigError("--compartments: required for a bag (only a TUM RGB-D folder does without)")
+        compartments = load_compartments(args.compartments)
+    run = run_recording(args.bag, approach=args.approach, params=params, compartments=compartments, options=options,
+                        out_dir=args.out, tum_options=TumOptions(volume_size_m=args.volume_size,
+                                                                 intrinsics=_intrinsics(args.intrinsics)))
     rows = []
-    for frame_id, s in summaries.items():
+    for frame_id, s in run.summaries.items():
         frames = s["frames"]
         rows.append({"compartment": frame_id, "integrated": frames["integrated"], "read": frames["read"],
                      "skipped": sum(frames["skipped"].values()),
@@ -93,43 +90,8 @@ def cmd_reconstruct(args) -> int:
                      "ms/frame": s["timings_ms"]["integrate"].get("median", float("nan"))})
     print_table(rows, ["compartment", "integrated", "read", "skipped", "why", "ms/frame"])
     print(f"outputs in {args.out}")
-    if result.error is not None:
-        raise result.error  # outputs above hold everything read before the damage
-    return 0
-
-
-def _reconstruct_tum(args, params, options) -> int:
-    from shelfscan.config import KinfuParams, params_to_dict
-    from shelfscan.io import outputs, tum
-    from shelfscan.pipeline import replay_tum
-
-    if not isinstance(params, KinfuParams):
-        raise ConfigError(f"--approach {args.approach}: a TUM RGB-D folder has no tf; use --approach kinfu")
-    intrinsics = None
-    if args.intrinsics:
-        try:
-            intrinsics = tuple(float(v) for v in args.intrinsics.split(","))
-        except ValueError:
-            intrinsics = ()
-        if len(intrinsics) != 4:
-            raise ConfigError(f"--intrinsics {args.intrinsics!r}: expected fx,fy,cx,cy")
-    run = replay_tum(args.bag, params, volume_size_m=args.volume_size, intrinsics=intrinsics, options=options)
-    args.out.mkdir(parents=True, exist_ok=True)
-    tum.write_tum(args.out / "trajectory.tum", run.stamps_ns, run.poses)
-    points, normals = run.tracker.volume.surface_points()
-    outputs.write_ply(args.out / "cloud.ply", points, normals=normals)
-    sequence = run.sequence
-    outputs.write_json(args.out / "summary.json", {
-        "recording": str(args.bag), "approach": args.approach, "parameters": params_to_dict(params),
-        "volume_size_m": args.volume_size, "intrinsics": sequence.intrinsics,
-        "frames": {"in_recording": len(sequence.entries), "integrated": len(run.stamps_ns), "skipped": run.skipped,
-                   "skip_examples": run.skip_examples},
-        "start": "first ground-truth pose" if sequence.gt_stamps_ns is not None else "identity",
-        "per_frame": [{"stamp_ns": int(s), **d} for s, d in zip(run.stamps_ns, run.diagnostics)]})
-    print_table([{"frames": len(sequence.entries), "tracked": len(run.stamps_ns),
-                  "skipped": ", ".join(f"{k}={v}" for k, v in run.skipped.items()) or "-"}],
-                ["frames", "tracked", "skipped"])
-    print(f"trajectory in {args.out / 'trajectory.tum'} (ground-truth frame)")
+    if run.error is not None:
+        raise run.error  # outputs above hold everything read before the damage
     return 0
 
 

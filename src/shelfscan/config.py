@@ -12,24 +12,7 @@ from typing import Any
 
 import yaml
 
-from shelfscan.errors import ConfigError, InputError
-
-
-@dataclass(frozen=True)
-class Compartment:
-    """A compartment frame: origin at the centre, z up, y towards the front (the robot)."""
-
-    frame_id: str
-    width_m: float  # along x
-    depth_m: float  # along y
-    height_m: float  # along z
-
-    @property
-    def half_extents_m(self) -> tuple[float, float, float]:
-        return (self.width_m / 2, self.depth_m / 2, self.height_m / 2)
-
-    def to_yaml_entry(self) -> dict[str, Any]:
-        return {"frame_id": self.frame_id, "size": [self.width_m, self.depth_m, self.height_m]}
+from shelfscan.errors import ConfigError
 
 
 class UpdateRule(str, enum.Enum):
@@ -71,8 +54,9 @@ class AssistedParams:
 
 
 @dataclass(frozen=True, kw_only=True)
-class KinfuParams:
-    """KinectFusion; defaults as OpenCV's kinfu::Params::defaultParams where it has the parameter."""
+class TsdfParams:
+    """What the TSDF approaches (KinectFusion, Fused) share; defaults as OpenCV's
+    kinfu::Params::defaultParams where it has the parameter."""
 
     voxel_size_m: float = 0.004
     truncation_voxels: float = 7.0  # truncation distance = 7 voxels
@@ -139,7 +123,12 @@ class KinfuParams:
 
 
 @dataclass(frozen=True, kw_only=True)
-class FusedParams(KinfuParams):
+class KinfuParams(TsdfParams):
+    """KinectFusion (Newcombe et al. 2011)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class FusedParams(TsdfParams):
     """Fused: KinectFusion's parts, with the tf/odometry increment as a prior and as the fallback in
     the directions the depth cannot constrain (solution remapping, Zhang, Kaess & Singh 2016)."""
 
@@ -280,54 +269,3 @@ def params_to_dict(params: Any) -> dict[str, Any]:
     return out
 
 
-def _positive_float(value: Any, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise InputError(f"{where}: expected a positive number of metres, got {value!r}")
-    return float(value)
-
-
-def parse_compartments(data: Any, source: str) -> list[Compartment]:
-    """Validate the `compartments:` list (fixed format, thesis §3) and name the bad field."""
-    if not isinstance(data, Mapping) or "compartments" not in data:
-        raise InputError(f"{source}: missing top-level key 'compartments'")
-    entries = data["compartments"]
-    if not isinstance(entries, list) or not entries:
-        raise InputError(f"{source}: 'compartments' must be a non-empty list")
-    compartments = []
-    seen = set()
-    for n, entry in enumerate(entries):
-        where = f"{source}: compartments[{n}]"
-        if not isinstance(entry, Mapping):
-            raise InputError(f"{where}: expected a mapping with 'frame_id' and 'size'")
-        frame_id = entry.get("frame_id")
-        if not isinstance(frame_id, str) or not frame_id.strip():
-            raise InputError(f"{where}.frame_id: expected a non-empty frame name, got {frame_id!r}")
-        frame_id = frame_id.lstrip("/")
-        if frame_id in seen:
-            raise InputError(f"{where}.frame_id: '{frame_id}' is listed twice")
-        seen.add(frame_id)
-        size = entry.get("size")
-        if not isinstance(size, list) or len(size) != 3:
-            raise InputError(f"{where}.size: expected [width, depth, height] in metres, got {size!r}")
-        width, depth, height = (_positive_float(v, f"{where}.size[{i}]") for i, v in enumerate(size))
-        compartments.append(Compartment(frame_id, width, depth, height))
-    return compartments
-
-
-def load_yaml(path: Path | str) -> Any:
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise InputError(f"{path}: cannot read ({err.strerror or err})") from err
-    try:
-        # libyaml's loader when present: a recording's YAML parses 10x faster (sweeps read thousands)
-        return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        at = f" at line {mark.line + 1}" if mark is not None else ""
-        raise InputError(f"{path}: not valid YAML{at}") from err
-
-
-def load_compartments(path: Path | str) -> list[Compartment]:
-    return parse_compartments(load_yaml(path), str(path))

@@ -5,8 +5,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shelfscan.config import AssistedParams, ReplayOptions, UpdateRule, load_compartments
-from shelfscan.evaluation.evaluate import evaluate_run
+from shelfscan.config import AssistedParams, ReplayOptions, UpdateRule
+from shelfscan.compartment import load_compartments
 from shelfscan.sim.datasets import DATASETS, recording_name, simulate_dataset
 
 # The smoke sensor (160x120) sees the back panel at ~7 mm per pixel: 1 cm voxels keep every voxel row hit.
@@ -21,8 +21,8 @@ approaches:
 
 
 def run_demo(out_dir: Path) -> list[dict]:
-    from shelfscan.cli import print_table
-    from shelfscan.pipeline import replay, write_outputs
+    from shelfscan.report.table import print_table
+    from shelfscan.run import run_recording
 
     data = out_dir / "data"
     if not all((data / f"{recording_name(*r)}.yaml").exists() for r in DATASETS["smoke"].recordings):
@@ -35,9 +35,9 @@ def run_demo(out_dir: Path) -> list[dict]:
         update = UpdateRule.HITS if mode == "realistic" else UpdateRule.BINARY
         params = AssistedParams(voxel_size_m=DEMO_VOXEL_SIZE_M, update=update)
         options = ReplayOptions()
-        run_dir = out_dir / "runs" / name
-        write_outputs(replay(data / f"{name}.bag", compartments, "assisted", params, options), run_dir, options)
-        for frame_id, m in evaluate_run(run_dir, yaml_path).items():
+        run = run_recording(data / f"{name}.bag", approach="assisted", params=params, compartments=compartments,
+                            options=options, out_dir=out_dir / "runs" / name, truth=yaml_path)
+        for m in run.scores.values():
             rows.append({"recording": name, "update": update.value, "frames": m["frames_integrated"],
                          "ATE_thesis_mm": 1e3 * m["ate_thesis_m"], "ATE_true_mm": 1e3 * m["ate_true_m"],
                          "mismatch_%": 100 * m["mismatch_analytic"],

@@ -13,8 +13,8 @@ from collections import Counter
 from dataclasses import dataclass
 
 from shelfscan.aggregator import SceneAggregator
-from shelfscan.config import Compartment
-from shelfscan.errors import FrameError, LookupFailed
+from shelfscan.compartment import Compartment
+from shelfscan.errors import FrameError, LookupFailed, SkipReason
 from shelfscan.io.messages import CameraInfoTrack, add_tf_message, frame_from_messages, stamp_ns
 from shelfscan.tf import TfBuffer
 
@@ -32,7 +32,7 @@ class LiveParams:
 
 class LiveAggregator:
     def __init__(self, compartments: list[Compartment], approach: str, params,
-                 live: LiveParams = LiveParams(), on_problem=None) -> None:
+                 live: LiveParams = LiveParams(), on_problem=None, on_reset=None) -> None:
         self.live = live
         self.tf = TfBuffer(cache_ns=int(live.tf_cache_s * S))
         self.cameras = CameraInfoTrack(max_entries=live.camera_info_kept)
@@ -42,8 +42,9 @@ class LiveAggregator:
         self.newest_tf_stamp_ns: int | None = None
         self.resets = 0
         self.last_reset = ""
-        self.problems: Counter = Counter()  # cause -> count, across all compartments
-        self._on_problem = on_problem or (lambda reason, message: None)
+        self.problems: Counter = Counter()  # SkipReason -> count, across all compartments
+        self._on_problem = on_problem or (lambda reason, message: None)  # a reason's first occurrence
+        self._on_reset = on_reset or (lambda why: None)
 
     # --- events ------------------------------------------------------------------------------
     def _time(self, stamp: int) -> None:
@@ -90,7 +91,7 @@ class LiveAggregator:
             try:
                 self.tf.lookup(frame_id, msg.header.frame_id, stamp)
             except LookupFailed as err:
-                if err.reason == "tf_after_buffer" and not tf_given_up:
+                if err.reason is SkipReason.TF_AFTER_BUFFER and not tf_given_up:
                     return False
         return True
 
@@ -121,4 +122,4 @@ class LiveAggregator:
         self.newest_stamp_ns = self.newest_tf_stamp_ns = None
         self.resets += 1
         self.last_reset = why
-        self._on_problem("reset", why)
+        self._on_reset(why)

@@ -1,18 +1,82 @@
-"""`shelfscan evaluate`: score a reconstruction run against a simulated recording's truth."""
+"""Scoring a run against a simulated recording's truth: in memory (score, what run_recording and
+the sweep call) or from a run's folder (evaluate_run, what `shelfscan evaluate` calls)."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from shelfscan.config import load_yaml
 from shelfscan.errors import InputError
 from shelfscan.evaluation import metrics
+from shelfscan.files import load_yaml
 from shelfscan.io import outputs, tum
 from shelfscan.sim.datasets import scene_from_yaml
-from shelfscan.sim.scene import analytic_projection, edge_mask
+from shelfscan.sim.scene import Scene, analytic_projection, edge_mask
+
+
+@dataclass(frozen=True)
+class Truth:
+    """What a simulated recording's NAME.yaml and NAME.gt.tum know: the scene, the true trajectory
+    and the localisation's start and end estimates (the thesis's ATE reference)."""
+
+    path: Path
+    scene: Scene
+    gt_stamps_ns: np.ndarray
+    gt_poses: np.ndarray
+    estimates: dict
+
+    @classmethod
+    def load(cls, recording_yaml: Path | str) -> Truth:
+        recording_yaml = Path(recording_yaml)
+        meta = load_yaml(recording_yaml)
+        if not isinstance(meta, dict) or "scene" not in meta or "localisation_estimates" not in meta:
+            raise InputError(f"{recording_yaml}: not a shelfscan recording description "
+                             "(no 'scene'/'localisation_estimates')")
+        gt_stamps, gt_poses = tum.read_tum(recording_yaml.parent / meta["ground_truth"])
+        return cls(recording_yaml, scene_from_yaml(meta), gt_stamps, gt_poses, meta["localisation_estimates"])
+
+    @property
+    def frame_id(self) -> str:
+        return self.scene.params.frame_id
+
+
+def score(truth: Truth, D: np.ndarray, stamps_ns: np.ndarray, poses: np.ndarray, voxel_size_m: float,
+          reference: np.ndarray | None = None, where: str = "projection") -> dict:
+    """The thesis's scores (§3.4) and ours of one compartment's projection and trajectory."""
+    D_true = analytic_projection(truth.scene, voxel_size_m)
+    if D_true.shape != D.shape:
+        raise InputError(f"{where}: shape {D.shape}, the recording's compartment gives {D_true.shape}")
+    est = truth.estimates
+    entry = {
+        "frames_integrated": int(len(stamps_ns)),
+        "voxel_size_m": voxel_size_m,
+        "ate_thesis_m": metrics.ate_thesis(stamps_ns, poses, tum.parse_stamp(est["start"]["stamp"]),
+                                           est["start"]["position"], tum.parse_stamp(est["end"]["stamp"]),
+                                           est["end"]["position"]) if len(stamps_ns) else float("nan"),
+        "ate_true_m": metrics.ate_true(stamps_ns, poses, truth.gt_stamps_ns, truth.gt_poses),
+        "mismatch_analytic": metrics.mismatch_ratio(D, D_true),
+        "within_voxel_analytic_interior": metrics.within_ratio(D, D_true, voxel_size_m,
+                                                               exclude=edge_mask(truth.scene, voxel_size_m)),
+        "travel_estimated_m": metrics.travel_length(poses),
+        "travel_true_m": metrics.true_travel(stamps_ns, truth.gt_stamps_ns, truth.gt_poses),
+    }
+    if reference is not None:
+        if reference.shape != D.shape:
+            raise InputError(f"reference projection: shape {reference.shape} differs from the run's {D.shape}")
+        entry["mismatch_reference"] = metrics.mismatch_ratio(D, reference)
+    return entry
+
+
+def load_reference(path: Path | str | None) -> np.ndarray | None:
+    if path is None:
+        return None
+    try:
+        return np.load(path)
+    except (OSError, ValueError) as err:
+        raise InputError(f"{path}: cannot read the reference projection ({err})") from err
 
 
 def _load_run(folder: Path) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
@@ -40,49 +104,21 @@ def run_folders(run_dir: Path) -> list[Path]:
 
 
 def evaluate_run(run_dir: Path | str, recording_yaml: Path | str, reference: Path | str | None = None) -> dict:
-    run_dir, recording_yaml = Path(run_dir), Path(recording_yaml)
-    meta = load_yaml(recording_yaml)
-    if not isinstance(meta, dict) or "scene" not in meta or "localisation_estimates" not in meta:
-        raise InputError(f"{recording_yaml}: not a shelfscan recording description (no 'scene'/'localisation_estimates')")
-    gt_stamps, gt_poses = tum.read_tum(recording_yaml.parent / meta["ground_truth"])
-    scene = scene_from_yaml(meta)
-    est = meta["localisation_estimates"]
-    ref_D = None
-    if reference is not None:
-        try:
-            ref_D = np.load(reference)
-        except (OSError, ValueError) as err:
-            raise InputError(f"{reference}: cannot read the reference projection ({err})") from err
+    """Score a run's folder; writes metrics.json per compartment and for the run."""
+    run_dir = Path(run_dir)
+    truth = Truth.load(recording_yaml)
+    ref_D = load_reference(reference)
     results = {}
     for folder in run_folders(run_dir):
         summary, D, stamps, poses = _load_run(folder)
-        frame_id = summary["compartment"]["frame_id"]
-        if frame_id != scene.params.frame_id:
+        compartment = summary.get("compartment") or {}
+        if compartment.get("frame_id") != truth.frame_id:
             continue
-        voxel = float(summary["parameters"]["voxel_size_m"])
-        D_true = analytic_projection(scene, voxel)
-        if D_true.shape != D.shape:
-            raise InputError(f"{folder / 'projection.npy'}: shape {D.shape}, the recording's compartment gives {D_true.shape}")
-        edges = edge_mask(scene, voxel)
-        entry = {
-            "frames_integrated": int(len(stamps)),
-            "voxel_size_m": voxel,
-            "ate_thesis_m": metrics.ate_thesis(stamps, poses, tum.parse_stamp(est["start"]["stamp"]),
-                                               est["start"]["position"], tum.parse_stamp(est["end"]["stamp"]),
-                                               est["end"]["position"]) if len(stamps) else float("nan"),
-            "ate_true_m": metrics.ate_true(stamps, poses, gt_stamps, gt_poses),
-            "mismatch_analytic": metrics.mismatch_ratio(D, D_true),
-            "within_voxel_analytic_interior": metrics.within_ratio(D, D_true, voxel, exclude=edges),
-            "travel_estimated_m": metrics.travel_length(poses),
-            "travel_true_m": metrics.true_travel(stamps, gt_stamps, gt_poses),
-        }
-        if ref_D is not None:
-            if ref_D.shape != D.shape:
-                raise InputError(f"{reference}: shape {ref_D.shape} differs from the run's {D.shape}")
-            entry["mismatch_reference"] = metrics.mismatch_ratio(D, ref_D)
-        results[frame_id] = entry
+        entry = score(truth, D, stamps, poses, float(summary["parameters"]["voxel_size_m"]), ref_D,
+                      where=str(folder / "projection.npy"))
+        results[truth.frame_id] = entry
         outputs.write_json(folder / "metrics.json", entry)
     if not results:
-        raise InputError(f"{run_dir}: no compartment '{scene.params.frame_id}' of {recording_yaml.name} in this run")
+        raise InputError(f"{run_dir}: no compartment '{truth.frame_id}' of {truth.path.name} in this run")
     outputs.write_json(run_dir / "metrics.json", results)
     return results

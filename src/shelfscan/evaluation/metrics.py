@@ -4,22 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from shelfscan.io.tum import associate
+
 MISMATCH_THRESHOLD_M = 0.10  # thesis §3.4: pixels differing by more than ten centimetres diverge
-ASSOCIATION_MAX_DIFF_NS = 10_000_000  # 10 ms, evo's default for matching stamps
-
-
-def associate(est_stamps_ns: np.ndarray, ref_stamps_ns: np.ndarray,
-              max_diff_ns: int = ASSOCIATION_MAX_DIFF_NS) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs (est, ref) of the nearest reference stamp within max_diff (each est at most once)."""
-    ref = np.asarray(ref_stamps_ns, np.int64)
-    est = np.asarray(est_stamps_ns, np.int64)
-    if len(ref) == 0 or len(est) == 0:
-        return np.zeros(0, int), np.zeros(0, int)
-    right = np.clip(np.searchsorted(ref, est), 0, len(ref) - 1)
-    left = np.clip(right - 1, 0, len(ref) - 1)
-    nearest = np.where(np.abs(ref[left] - est) <= np.abs(ref[right] - est), left, right)
-    ok = np.abs(ref[nearest] - est) <= max_diff_ns
-    return np.nonzero(ok)[0], nearest[ok]
 
 
 def rmse(differences: np.ndarray) -> float:

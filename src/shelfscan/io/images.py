@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shelfscan.errors import FrameError
+from shelfscan.errors import FrameError, SkipReason
 from shelfscan.geometry import PinholeCamera
 
 # encoding -> (numpy scalar type, metres per unit)
@@ -33,18 +33,18 @@ def decode_depth(*, encoding: str, height: int, width: int, step: int, is_bigend
     if encoding not in DEPTH_ENCODINGS:
         raise FrameError(
             f"image encoding '{encoding}' is not a depth encoding (supported: {', '.join(DEPTH_ENCODINGS)})",
-            reason="unsupported_encoding",
+            reason=SkipReason.UNSUPPORTED_ENCODING,
         )
     kind, scale = DEPTH_ENCODINGS[encoding]
     bytes_per_px = int(kind[1])
     if height <= 0 or width <= 0:
-        raise FrameError(f"image has no pixels ({width}x{height})", reason="broken_image")
+        raise FrameError(f"image has no pixels ({width}x{height})", reason=SkipReason.BROKEN_IMAGE)
     if step < width * bytes_per_px:
         raise FrameError(f"image step {step} is shorter than width*{bytes_per_px} = {width * bytes_per_px}",
-                         reason="broken_image")
+                         reason=SkipReason.BROKEN_IMAGE)
     raw = np.frombuffer(memoryview(data), dtype=np.uint8)
     if raw.size < step * height:
-        raise FrameError(f"image data has {raw.size} bytes, step*height needs {step * height}", reason="broken_image")
+        raise FrameError(f"image data has {raw.size} bytes, step*height needs {step * height}", reason=SkipReason.BROKEN_IMAGE)
     rows = raw[: step * height].reshape(height, step)[:, : width * bytes_per_px]
     dtype = np.dtype(kind).newbyteorder(">" if is_bigendian else "<")
     values = np.ascontiguousarray(rows).view(dtype).reshape(height, width)
@@ -79,5 +79,5 @@ def camera_from_info(*, width: int, height: int, K, P) -> PinholeCamera:
         fx, fy, cx, cy = K[0], K[4], K[2], K[5]
     else:
         raise FrameError("camera_info has neither a valid P nor K matrix (focal lengths must be > 0)",
-                         reason="bad_camera_info")
+                         reason=SkipReason.BAD_CAMERA_INFO)
     return PinholeCamera(int(width), int(height), float(fx), float(fy), float(cx), float(cy))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from shelfscan.errors import FrameError
+from shelfscan.errors import FrameError, SkipReason
 from shelfscan.geometry import PinholeCamera
 from shelfscan.io.images import DepthFrame, camera_from_info, decode_depth
 from shelfscan.tf import TfBuffer
@@ -31,7 +31,7 @@ def frame_from_messages(image, camera: PinholeCamera) -> DepthFrame:
     if (image.width, image.height) != (camera.width, camera.height):
         raise FrameError(
             f"image is {image.width}x{image.height} but its camera_info says {camera.width}x{camera.height}",
-            reason="size_mismatch",
+            reason=SkipReason.SIZE_MISMATCH,
         )
     depth = decode_depth(encoding=image.encoding, height=image.height, width=image.width, step=image.step,
                          is_bigendian=bool(image.is_bigendian), data=image.data)
@@ -77,5 +77,5 @@ class CameraInfoTrack:
             self._stamps = np.array(sorted(self._by_stamp), dtype=np.int64)
         i = int(np.searchsorted(self._stamps, stamp, side="right")) - 1
         if i < 0:
-            raise FrameError(f"no camera_info at or before image stamp {stamp / 1e9:.3f} s", reason="no_camera_info")
+            raise FrameError(f"no camera_info at or before image stamp {stamp / 1e9:.3f} s", reason=SkipReason.NO_CAMERA_INFO)
         return self._by_stamp[int(self._stamps[i])]

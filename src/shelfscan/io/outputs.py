@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shelfscan.config import Compartment
+from shelfscan.compartment import Compartment
 
 
 def front_view(D: np.ndarray) -> np.ndarray:

@@ -56,3 +56,20 @@ def read_tum(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
             raise InputError(f"{path}:{n}: not a number ({err})") from err
         poses.append(geometry.from_quat(values[:3], values[3:]))
     return np.asarray(stamps, dtype=np.int64), np.asarray(poses).reshape(-1, 4, 4)
+
+
+ASSOCIATION_MAX_DIFF_NS = 10_000_000  # 10 ms, evo's default for matching stamps
+
+
+def associate(est_stamps_ns: np.ndarray, ref_stamps_ns: np.ndarray,
+              max_diff_ns: int = ASSOCIATION_MAX_DIFF_NS) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (est, ref) of the nearest reference stamp within max_diff (each est at most once)."""
+    ref = np.asarray(ref_stamps_ns, np.int64)
+    est = np.asarray(est_stamps_ns, np.int64)
+    if len(ref) == 0 or len(est) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    right = np.clip(np.searchsorted(ref, est), 0, len(ref) - 1)
+    left = np.clip(right - 1, 0, len(ref) - 1)
+    nearest = np.where(np.abs(ref[left] - est) <= np.abs(ref[right] - est), left, right)
+    ok = np.abs(ref[nearest] - est) <= max_diff_ns
+    return np.nonzero(ok)[0], nearest[ok]

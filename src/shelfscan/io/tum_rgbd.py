@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from shelfscan.errors import FrameError, InputError
-from shelfscan.evaluation.metrics import associate
+from shelfscan.errors import FrameError, InputError, SkipReason
 from shelfscan.geometry import PinholeCamera
 from shelfscan.io import tum
+from shelfscan.io.tum import associate
 from shelfscan.io.images import DepthFrame
 
 DEPTH_SCALE = 5000.0  # PNG units per metre
@@ -79,11 +79,11 @@ class TumSequence:
                 with Image.open(path) as image:
                     raw = np.asarray(image)
             except (OSError, ValueError) as err:
-                yield FrameError(f"{path}: cannot read the depth PNG ({err})", reason="broken_image")
+                yield FrameError(f"{path}: cannot read the depth PNG ({err})", reason=SkipReason.BROKEN_IMAGE)
                 continue
             if raw.ndim != 2 or raw.dtype not in (np.uint16, np.int32, np.uint8):
                 yield FrameError(f"{path}: expected a 16-bit single-channel PNG, got {raw.dtype} {raw.shape}",
-                                 reason="unsupported_encoding")
+                                 reason=SkipReason.UNSUPPORTED_ENCODING)
                 continue
             depth = (raw.astype(np.float32) / np.float32(DEPTH_SCALE))
             depth[depth <= 0] = np.nan

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from shelfscan.config import Compartment
+from shelfscan.compartment import Compartment
 from shelfscan.errors import ConfigError
 
 # x / v is computed in floating point: 0.7 / 0.004 = 174.99999999999997. The thesis's floor() is
@@ -45,6 +45,12 @@ class VoxelGrid:
         """Eq. 2.13: D[i', j'] with i' = i - i_min along x and j' = k - k_min along z."""
         n_x, _, n_z = self.shape
         return (n_x, n_z)
+
+    @property
+    def fall_through_m(self) -> float:
+        """What eq. 2.13 reports for a voxel row with no surface: Alg. 2's walk ends one voxel
+        behind the back layer, v * (j_max - (j_min - 1)). The one definition every projection uses."""
+        return self.voxel_size_m * (self.j_max - self.j_min + 1)
 
     @property
     def n_voxels(self) -> int:

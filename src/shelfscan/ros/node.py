@@ -15,8 +15,9 @@ from collections import Counter
 
 import numpy as np
 
-from shelfscan.config import Compartment, params_to_dict
-from shelfscan.errors import ShelfscanError
+from shelfscan.config import params_to_dict
+from shelfscan.compartment import Compartment
+from shelfscan.errors import ShelfscanError, SkipReason
 from shelfscan.io.outputs import front_view
 from shelfscan.live import LiveAggregator
 from shelfscan.ros.settings import NodeSettings, load_settings
@@ -43,7 +44,8 @@ class SceneAggregatorNode:
         self.rospy = rospy
         self.settings = settings
         self.live = LiveAggregator(list(settings.compartments), settings.approach, settings.parameters,
-                                   settings.live, on_problem=self._report_problem)
+                                   settings.live, on_problem=self._report_problem,
+                                   on_reset=self._report_reset)
         self.events: queue.Queue = queue.Queue(maxsize=settings.queue_size)
         self.received: Counter = Counter()
         self.dropped = 0
@@ -77,7 +79,7 @@ class SceneAggregatorNode:
                 self.events.put_nowait(event)
             except queue.Full:
                 self.dropped += 1
-                self._report_problem("queue_full", f"integration queue full ({self.settings.queue_size}): "
+                self._report_problem(SkipReason.QUEUE_FULL, f"integration queue full ({self.settings.queue_size}): "
                                      "image dropped")
         else:
             self.events.put(event)  # tf and camera_info are small and must not be lost
@@ -101,11 +103,11 @@ class SceneAggregatorNode:
             except Exception as err:  # one bad message must not stop the node
                 self.rospy.logerr("%s: %s message not used: %s", NODE_NAME, kind, err)
 
-    def _report_problem(self, reason: str, message: str) -> None:
-        if reason == "reset":
-            self.rospy.logwarn("%s: models and tf history cleared: %s", NODE_NAME, message)
-        else:
-            self.rospy.logwarn("%s: %s (%s; logged once, counted in /diagnostics)", NODE_NAME, message, reason)
+    def _report_problem(self, reason: SkipReason, message: str) -> None:
+        self.rospy.logwarn("%s: %s (%s; logged once, counted in /diagnostics)", NODE_NAME, message, reason)
+
+    def _report_reset(self, why: str) -> None:
+        self.rospy.logwarn("%s: models and tf history cleared: %s", NODE_NAME, why)
 
     # --- services ----------------------------------------------------------------------------
     def _serve_projection(self, request):

@@ -15,9 +15,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from shelfscan.aggregator import approach_types
-from shelfscan.config import Compartment, Topics, load_yaml, make_params, parse_compartments
+from shelfscan.config import Topics, make_params
+from shelfscan.compartment import Compartment, parse_compartments
+from shelfscan.files import load_yaml
 from shelfscan.errors import ConfigError
+from shelfscan.recon.approaches import approach as find_approach
 from shelfscan.live import LiveParams
 
 KEYS = {"approach", "parameters", "compartments", "topics", "live", "queue_size", "publish_rate_hz"}
@@ -46,7 +48,7 @@ def parse_settings(data: Mapping, source: str) -> NodeSettings:
     if unknown:
         raise ConfigError(f"{source}: unknown key '{unknown[0]}' (known: {', '.join(sorted(KEYS))})")
     approach = data.get("approach", NodeSettings.approach)
-    params_type, _ = approach_types(approach)
+    params_type = find_approach(approach).params_type
     compartments = ()
     if data.get("compartments"):
         compartments = tuple(parse_compartments({"compartments": data["compartments"]}, source))

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shelfscan.config import Compartment
+from shelfscan.compartment import Compartment
 from shelfscan.recon.grid import VoxelGrid, cell_index
 
 ARRANGEMENTS = ("empty", "1-box", "1-stack", "2-boxes", "2-stacks", "4-boxes", "4-stacks")
@@ -123,7 +123,9 @@ def analytic_projection(scene: Scene, voxel_size_m: float) -> np.ndarray:
             continue
         view = best_j[i0 - grid.i_min: i1 - grid.i_min + 1, k0 - grid.k_min: k1 - grid.k_min + 1]
         np.maximum(view, j_front, out=view)
-    return (v * (grid.j_max - best_j)).astype(np.float32)
+    D = v * (grid.j_max - best_j)
+    D[best_j < grid.j_min] = grid.fall_through_m  # no solid in the row
+    return D.astype(np.float32)
 
 
 def edge_mask(scene: Scene, voxel_size_m: float, margin_cells: int = 1) -> np.ndarray:

@@ -9,7 +9,7 @@ A grid is a mapping (built in, or a YAML file of the same shape):
       assisted: {voxel_size_m: [0.002, 0.003, 0.004, 0.005]}
       kinfu:    {voxel_size_m: [...], icp_iterations: [[5, 3, 2], [10, 6, 4]], raycast_step_factor: [0.25]}
 
-Every approach registered in shelfscan.aggregator.APPROACHES can appear; each listed parameter is
+Every approach registered in shelfscan.recon.approaches.APPROACHES can appear; each listed parameter is
 an axis, every other parameter keeps its default.
 """
 
@@ -24,9 +24,10 @@ from pathlib import Path
 from typing import Any
 
 from shelfscan import code_version
-from shelfscan.aggregator import approach_types
-from shelfscan.config import ReplayOptions, load_yaml, make_params, params_to_dict
+from shelfscan.config import ReplayOptions, make_params, params_to_dict
+from shelfscan.files import load_yaml
 from shelfscan.errors import ConfigError
+from shelfscan.recon.approaches import approach
 
 VOXELS = [0.002, 0.003, 0.004, 0.005]
 GRIDS: dict[str, dict] = {
@@ -74,8 +75,7 @@ class RunSpec:
         return ReplayOptions(downsample=self.downsample, tf_drift_z_m_per_s=self.tf_drift_z_m_per_s)
 
     def make_params(self):
-        params_type, _ = approach_types(self.approach)
-        return make_params(params_type, dict(self.params), f"grid: approaches.{self.approach}")
+        return make_params(approach(self.approach).params_type, dict(self.params), f"grid: approaches.{self.approach}")
 
     def params_dict(self) -> dict:
         return params_to_dict(self.make_params())
@@ -105,14 +105,14 @@ def expand(grid: Mapping, recordings: list[str]) -> list[RunSpec]:
     downsamples = grid.get("downsample", [1])
     drifts = grid.get("tf_drift_z_m_per_s", [0.0])
     runs = []
-    for approach, axes in grid["approaches"].items():
-        approach_types(approach)  # unknown approach -> ConfigError naming it
+    for name, axes in grid["approaches"].items():
+        approach(name)  # unknown approach -> ConfigError naming it
         axes = dict(axes or {})
         names = sorted(axes)
         for values in itertools.product(*(axes[n] for n in names)):
             params = tuple((n, _tuple(v)) for n, v in zip(names, values))
             for recording, downsample, drift in itertools.product(recordings, downsamples, drifts):
-                spec = RunSpec(recording, approach, params, int(downsample), float(drift))
+                spec = RunSpec(recording, name, params, int(downsample), float(drift))
                 spec.make_params()  # a bad value fails here, before any run starts
                 spec.replay_options()
                 runs.append(spec)

@@ -22,10 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from shelfscan import code_version
-from shelfscan.config import load_yaml
+from shelfscan.files import load_yaml
 from shelfscan.errors import ConfigError
 from shelfscan.sweep.grid import RunSpec, expand, load_grid
 from shelfscan.sweep.store import Store
+from shelfscan.sweep.worker import init_worker
 
 
 def dataset_recordings(dataset: Path) -> list[str]:
@@ -47,17 +48,18 @@ def reference_projection(dataset: Path, meta: dict, voxel: float, cache: Path) -
     """The thesis's ground truth (§3.4): the Assisted projection of the ideal recording of the same
     arrangement and direction at the same voxel size; computed once, shared through the cache.
     None when the dataset has no such ideal recording."""
-    from shelfscan.config import AssistedParams, load_compartments
-    from shelfscan.pipeline import replay
+    from shelfscan.compartment import load_compartments
+    from shelfscan.config import AssistedParams
+    from shelfscan.run import run_recording
 
     name = f"ideal_{meta['direction']}_{meta['arrangement']}"
     if not (dataset / f"{name}.yaml").exists():
         return None
     path = cache / f"{name}-{voxel:g}.npy"
     if not path.exists():
-        result = replay(dataset / f"{name}.bag", load_compartments(dataset / f"{name}.yaml"), "assisted",
-                        AssistedParams(voxel_size_m=voxel))
-        D = next(iter(result.aggregator.states.values())).model.projection()
+        run = run_recording(dataset / f"{name}.bag", approach="assisted", params=AssistedParams(voxel_size_m=voxel),
+                            compartments=load_compartments(dataset / f"{name}.yaml"))
+        D = next(iter(run.projections.values()))
         cache.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
         np.save(tmp, D)
@@ -66,27 +68,11 @@ def reference_projection(dataset: Path, meta: dict, voxel: float, cache: Path) -
 
 
 @functools.cache
-def _keep_volume_memory() -> None:
-    """A worker runs volume after volume of a few sizes: it keeps the memory of dropped ones for
-    the next (recon.memory: a 2 mm fork copied into fresh memory 0.65 s, into kept memory 0.04 s);
-    up to twice the 2 mm volumes of a group of four, which its next recording needs again. And
-    glibc keeps freed per-frame arrays for the next frame, also in a Dask worker
-    (memory.keep_freed_heap_memory)."""
-    from shelfscan.recon import memory
-
-    memory.VOLUMES.max_free_bytes = VOLUME_MEMORY_KEPT_BYTES
-    memory.keep_freed_heap_memory()
-
-
-VOLUME_MEMORY_KEPT_BYTES = 2 * 2**30
-
-
-@functools.cache
 def _recordings():
     """This worker process's last recording, in memory for its next runs (the queue takes a
     recording's runs one after another); reference projections bypass it, so they do not evict the
     scan being run."""
-    from shelfscan.pipeline import RecordingCache
+    from shelfscan.replay import RecordingCache
 
     return RecordingCache()
 
@@ -121,74 +107,66 @@ def run_one(spec: RunSpec, dataset: str, artefacts: str) -> dict:
 def run_group(specs: list[RunSpec], dataset: str, artefacts: str) -> list[dict]:
     """The runs of one queue_groups group, in a worker, one after another; one row each. The first
     replays the recording and leaves each other run a checkpoint at the first frame that run would
-    have taken differently (pipeline.replay's share_with), from which it goes on: the same rows as
-    running each on its own (tested), with the shared frames computed once. Never raises."""
-    from shelfscan.pipeline import can_share, replay, resume
+    have taken differently (replay's share_with), from which it goes on: the same rows as running
+    each on its own (tested), with the shared frames computed once. Never raises."""
+    from shelfscan.replay import can_share
 
-    _keep_volume_memory()
+    init_worker()
     leader, *followers = specs
     checkpoints = []
 
-    def replay_leader(bag, compartments, params, options):
+    def share_with(compartments, params):
         others = [spec.make_params() for spec in followers]
-        share = others if all(can_share(compartments, leader.approach, params, o) for o in others) else ()
-        result = replay(bag, compartments, leader.approach, params, options, cache=_recordings(), share_with=share)
-        checkpoints.extend(result.checkpoints)
-        return result
+        return others if all(can_share(compartments, leader.approach, params, o) for o in others) else ()
 
-    rows = [_run(leader, dataset, artefacts, replay_leader)]
+    rows = [_run(leader, dataset, artefacts, share_with=share_with, checkpoints=checkpoints)]
     for n, spec in enumerate(followers):
         checkpoint = None
         if checkpoints:
             checkpoint, checkpoints[n] = checkpoints[n], None  # freed once taken: one volume fewer alive
-
-        def replay_follower(bag, compartments, params, options, spec=spec, checkpoint=checkpoint):
-            if checkpoint is None:  # the first run failed or could not share: on its own
-                return replay(bag, compartments, spec.approach, params, options, cache=_recordings())
-            return resume(checkpoint)
-
-        rows.append(_run(spec, dataset, artefacts, replay_follower))
+        rows.append(_run(spec, dataset, artefacts, checkpoint=checkpoint))
     return rows
 
 
-def _run(spec: RunSpec, dataset: str, artefacts: str, replay_run) -> dict:
-    """One run's row: replay_run(bag, compartments, params, options) -> ReplayResult, then its
-    outputs and scores. A failure becomes the row's error."""
-    import cv2
-    import numba
+def _run(spec: RunSpec, dataset: str, artefacts: str, *, share_with=None, checkpoints: list | None = None,
+         checkpoint=None) -> dict:
+    """One run's row: run_recording (on its own, sharing its frames with share_with(compartments,
+    params)'s runs, whose checkpoints it appends to `checkpoints`, or from a checkpoint), its outputs
+    and scores. A failure becomes the row's error."""
+    from shelfscan.compartment import load_compartments
+    from shelfscan.run import OutputOptions, run_recording
 
-    from shelfscan.config import load_compartments
-    from shelfscan.evaluation.evaluate import evaluate_run
-    from shelfscan.pipeline import write_outputs
-
-    numba.set_num_threads(1)
-    cv2.setNumThreads(1)
     dataset, artefacts = Path(dataset), Path(artefacts)
     row = {"key": spec.key, "recording": spec.recording, "approach": spec.approach, "downsample": spec.downsample,
            "tf_drift_z_m_per_s": spec.tf_drift_z_m_per_s, "code_version": code_version(), "params": dict(spec.params)}
     start = time.perf_counter()
-    # peak RSS, not tracemalloc: tracing every allocation cost ~10 % of a KinectFusion run
+    # peak RSS, not tracemalloc: tracing every allocation costs a share of a KinectFusion run
     _reset_peak_rss()
     try:
         meta = load_yaml(dataset / f"{spec.recording}.yaml")
         row.update(mode=meta["mode"], direction=meta["direction"], arrangement=meta["arrangement"])
         params = spec.make_params()
         row["params"] = spec.params_dict()
-        options = spec.replay_options()
-        bag = dataset / meta["bag"]
-        result = replay_run(bag, load_compartments(dataset / f"{spec.recording}.yaml"), params, options)
-        # the frames it took from the group's first run (run_group) and what they cost there
-        row["frames_shared"], row["shared_s"] = (result.shared["frames"], result.shared["seconds"]) if result.shared \
-            else (0, 0.0)
-        run_dir = artefacts / spec.key
-        summary = next(iter(write_outputs(result, run_dir, options, annotated_png=False, cloud=False).values()))
+        compartments = load_compartments(dataset / f"{spec.recording}.yaml")
         reference = reference_projection(dataset, meta, params.voxel_size_m, artefacts / REFERENCE_FOLDER)
-        metrics = next(iter(evaluate_run(run_dir, dataset / f"{spec.recording}.yaml", reference).values()))
+        run = run_recording(
+            dataset / meta["bag"], approach=spec.approach, params=params, compartments=compartments,
+            options=spec.replay_options(), out_dir=artefacts / spec.key, truth=dataset / f"{spec.recording}.yaml",
+            reference=None if reference is None else np.load(reference),
+            output=OutputOptions(annotated_png=False, cloud=False), cache=_recordings(),
+            share_with=share_with(compartments, params) if share_with else (), checkpoint=checkpoint)
+        if checkpoints is not None:
+            checkpoints.extend(run.replay.checkpoints)
+        # the frames it took from the group's first run (run_group) and what they cost there
+        shared = run.replay.shared
+        row["frames_shared"], row["shared_s"] = (shared["frames"], shared["seconds"]) if shared else (0, 0.0)
+        summary = next(iter(run.summaries.values()))
+        metrics = next(iter(run.scores.values()))
         row.update({k: metrics.get(k) for k in ("ate_thesis_m", "ate_true_m", "mismatch_reference",
                                                 "mismatch_analytic", "travel_estimated_m", "travel_true_m",
                                                 "frames_integrated")})
         row["frames_skipped"] = sum(summary["frames"]["skipped"].values())
-        row["status"], row["error"] = ("failed", str(result.error)) if result.error else ("ok", None)
+        row["status"], row["error"] = ("failed", str(run.error)) if run.error else ("ok", None)
     except Exception as err:  # the sweep goes on: the run is stored with its error
         row["status"] = "failed"
         text = str(err).strip().splitlines()
@@ -272,21 +250,21 @@ def queue_groups(todo: list[RunSpec]) -> list[list[RunSpec]]:
     """The worker's tasks, in queue_order: the runs that differ only in their approach's
     bounded_params (KinectFusion's ICP caps) form one group, largest caps first, which run_group
     runs sharing their common frames; every other run alone."""
-    from shelfscan.aggregator import bounded_params
+    from shelfscan.recon.approaches import approach
 
     cost = {spec.key: expected_cost_s(spec) for spec in todo}
     per_recording = collections.Counter()
     groups: dict[tuple, list[RunSpec]] = {}
     for spec in todo:
         per_recording[spec.recording] += cost[spec.key]
-        bounded = bounded_params(spec.approach)
+        bounded = approach(spec.approach).bounded_params
         rest = tuple(item for item in spec.params if item[0] not in bounded)
         key = (spec.recording, spec.approach, rest, spec.downsample, spec.tf_drift_z_m_per_s) if bounded else spec.key
         groups.setdefault(key, []).append(spec)
 
     def caps(spec: RunSpec) -> list:
         values = spec.params_dict()
-        return [values[name] for name in bounded_params(spec.approach)]
+        return [values[name] for name in approach(spec.approach).bounded_params]
 
     ordered = [sorted(group, key=caps, reverse=True) for group in groups.values()]
     return sorted(ordered, key=lambda group: (-per_recording[group[0].recording], group[0].recording,
@@ -325,7 +303,8 @@ def execute(todo: list[RunSpec], dataset: Path, store: Store, *, workers: int | 
         if cluster is not None:
             cluster.close()
     elif todo:
-        with ProcessPoolExecutor(max_workers=workers or os.cpu_count(), mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(max_workers=workers or os.cpu_count(), mp_context=get_context("spawn"),
+                                 initializer=init_worker) as pool:
             futures = [pool.submit(run_group, group, *args) for group in groups]
             for future in as_completed(futures):
                 for row in future.result():

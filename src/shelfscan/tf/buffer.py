@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from shelfscan import geometry
-from shelfscan.errors import LookupFailed
+from shelfscan.errors import LookupFailed, SkipReason
 
 DEFAULT_MAX_GAP_NS = 500_000_000  # 0.5 s: wider gaps between tf samples are a dropout, not motion
 
@@ -70,7 +70,7 @@ class _Link:
             late = len(stamps) == 0 or stamp_ns > stamps[-1]
             raise LookupFailed(
                 f"{self.parent} -> {child}: stamp {stamp_ns / 1e9:.3f} s outside the buffer {span}",
-                reason="tf_after_buffer" if late else "tf_before_buffer",
+                reason=SkipReason.TF_AFTER_BUFFER if late else SkipReason.TF_BEFORE_BUFFER,
             )
         i = int(np.searchsorted(stamps, stamp_ns, side="left"))
         if stamps[i] == stamp_ns:
@@ -79,7 +79,7 @@ class _Link:
         if t1 - t0 > max_gap_ns:
             raise LookupFailed(
                 f"{self.parent} -> {child}: gap of {(t1 - t0) / 1e9:.3f} s in tf around {stamp_ns / 1e9:.3f} s",
-                reason="tf_gap",
+                reason=SkipReason.TF_GAP,
             )
         alpha = (stamp_ns - t0) / (t1 - t0)
         q = geometry.slerp(quats[i - 1], quats[i], alpha)
@@ -137,7 +137,7 @@ class TfBuffer:
         while chain[-1] in self._links:
             parent = self._links[chain[-1]].parent
             if parent in chain:
-                raise LookupFailed(f"tf tree has a loop through '{parent}'", reason="tf_loop")
+                raise LookupFailed(f"tf tree has a loop through '{parent}'", reason=SkipReason.TF_LOOP)
             chain.append(parent)
         return chain
 
@@ -153,13 +153,13 @@ class TfBuffer:
         known = self.frames
         for name in (target, source):
             if name not in known:
-                raise LookupFailed(f"frame '{name}' does not exist in the tf tree", reason="tf_unknown_frame")
+                raise LookupFailed(f"frame '{name}' does not exist in the tf tree", reason=SkipReason.TF_UNKNOWN_FRAME)
         up_source = self._chain_to_root(source)
         up_target = self._chain_to_root(target)
         common = next((f for f in up_source if f in set(up_target)), None)
         if common is None:
             raise LookupFailed(
-                f"frames '{target}' and '{source}' are not connected in the tf tree", reason="tf_disconnected"
+                f"frames '{target}' and '{source}' are not connected in the tf tree", reason=SkipReason.TF_DISCONNECTED
             )
         T_common_source = self._compose_up(up_source[: up_source.index(common) + 1], stamp_ns)
         T_common_target = self._compose_up(up_target[: up_target.index(common) + 1], stamp_ns)

@@ -1,4 +1,6 @@
-"""Offline replay: a recording -> SceneAggregator -> per-compartment outputs. The CLI and sweep call this."""
+"""Offline replay: a recording (bag or TUM RGB-D folder) -> SceneAggregator. run.run_recording
+drives it for every shell; the sweep's groups share frames through checkpoints (replay's share_with,
+resume)."""
 
 from __future__ import annotations
 
@@ -10,19 +12,21 @@ from pathlib import Path
 
 import numpy as np
 
-from shelfscan import code_version
+from shelfscan import geometry
 from shelfscan.aggregator import SceneAggregator
-from shelfscan.config import Compartment, ReplayOptions, params_to_dict
-from shelfscan.errors import FrameError, InputError
-from shelfscan.io import outputs, tum
+from shelfscan.compartment import Compartment
+from shelfscan.config import ReplayOptions, params_to_dict
+from shelfscan.errors import FATAL_IF_FIRST, ConfigError, FrameError, FrameSkipped, InputError, TrackingLost
 from shelfscan.io.bag import BagRecording
 from shelfscan.io.messages import CameraInfoTrack
+from shelfscan.io.tum_rgbd import TumSequence
+from shelfscan.recon.approaches import approach as find_approach
+from shelfscan.recon.approaches.kinfu import KinfuModel
+from shelfscan.recon.tsdf.volume import TsdfVolume
 from shelfscan.tf import TfBuffer
 from shelfscan.tf.drift import DriftingTf
 
-# Before anything was integrated these mean the recording itself is wrong (fatal, exit 2);
-# later they are one bad frame among good ones (skipped and counted).
-FATAL_IF_FIRST = {"unsupported_encoding", "size_mismatch", "bad_camera_info"}
+TUM_REGION = "world"  # a TUM RGB-D folder's one model: a volume in the ground truth's frame
 
 
 @dataclass
@@ -32,6 +36,7 @@ class ReplayResult:
     images_in_recording: int
     read_s: float
     error: InputError | None = None  # a recording damaged part-way: outputs hold what came before
+    source: dict = dataclasses.field(default_factory=lambda: {"format": "bag"})  # what summary.json says of it
     checkpoints: list[Checkpoint] = dataclasses.field(default_factory=list)  # one per share_with, if shared
     shared: dict | None = None  # resumed from a checkpoint: the frames and seconds it took from another run
 
@@ -106,9 +111,9 @@ class Checkpoint:
 
 
 class _PrefixSharing:
-    """Watches a replay's single model for the runs in share_with (its parameters, differing only in
+    """Follows a replay's single model for the runs in share_with (its parameters, differing only in
     the approach's bounded_params) and forks each one's aggregator at the first frame that run would
-    have tracked differently (model.same_path); the rest at the end."""
+    have tracked differently (model.same_path), between that frame's track and commit; the rest at the end."""
 
     def __init__(self, aggregator: SceneAggregator, share_with, recording, path, options, start: float) -> None:
         (state,) = aggregator.states.values()
@@ -117,7 +122,6 @@ class _PrefixSharing:
         self.checkpoints: list[Checkpoint | None] = [None] * len(share_with)
         self._context = (recording, path, options)
         self.start, self.position = start, 0
-        self.model.on_tracked = self._tracked
 
     def _fork(self, index: int, frame_in_progress: bool) -> None:
         params = self.pending.pop(index)
@@ -125,23 +129,25 @@ class _PrefixSharing:
         self.checkpoints[index] = Checkpoint(self.aggregator.fork(params, frame_in_progress=frame_in_progress),
                                              *self._context, self.position, shared_s)
 
-    def _tracked(self, stats: dict | None) -> None:
-        for index, params in list(self.pending.items()):
-            if not self.model.same_path(stats, params):
-                self._fork(index, frame_in_progress=True)
+    def process(self, frame) -> None:
+        """The frame through the aggregator, forking first the runs that would track it otherwise."""
+        tracked = self.aggregator.track(frame)
+        (result,) = tracked.values()
+        if isinstance(result, TrackingLost) or not isinstance(result, FrameSkipped) and result.stats is not None:
+            for index, params in list(self.pending.items()):
+                if not self.model.same_path(result.stats, params):
+                    self._fork(index, frame_in_progress=True)
+        self.aggregator.commit(frame, tracked)
 
     def finish(self) -> list[Checkpoint]:
         for index in list(self.pending):
             self._fork(index, frame_in_progress=False)
-        self.model.on_tracked = None
         return self.checkpoints
 
 
 def can_share(compartments: list[Compartment], approach: str, params, other) -> bool:
     """Whether a replay under params can make a checkpoint (share its frames) for a run under other."""
-    from shelfscan.aggregator import bounded_params
-
-    bounded = bounded_params(approach)
+    bounded = find_approach(approach).bounded_params
     if not bounded or len(compartments) != 1 or type(params) is not type(other):
         return False
     mine, theirs = params_to_dict(params), params_to_dict(other)
@@ -192,7 +198,9 @@ def resume(checkpoint: Checkpoint) -> ReplayResult:
 
 def _replay(recording: _ReadRecording, frames, path: Path, compartments, approach: str, params,
             options: ReplayOptions, *, aggregator: SceneAggregator | None = None, share_with: tuple = (),
-            start: float = 0.0) -> ReplayResult:
+            start: float = 0.0, images: str | None = "topic") -> ReplayResult:
+    """images: how a fatal frame error names where the images come from ("topic": the bag's image
+    topic; None: the error names its file itself)."""
     if aggregator is None:
         tf = recording.tf
         view = DriftingTf(tf, options.tf_drift_z_m_per_s) if options.tf_drift_z_m_per_s else tf
@@ -203,8 +211,11 @@ def _replay(recording: _ReadRecording, frames, path: Path, compartments, approac
         for item in frames:
             if isinstance(item, FrameError):
                 if aggregator.frames_integrated == 0 and item.reason in FATAL_IF_FIRST:
-                    raise InputError(f"{path}: {options.topics.image}: {item}") from item
+                    where = f"{path}: {options.topics.image}: " if images == "topic" else ""
+                    raise InputError(f"{where}{item}") from item
                 aggregator.skip_frame(item.reason, str(item))
+            elif sharing:
+                sharing.process(item)
             else:
                 aggregator.process(item)
             if sharing:
@@ -219,109 +230,37 @@ def _replay(recording: _ReadRecording, frames, path: Path, compartments, approac
     return result
 
 
-def _stats_ms(seconds: list[float]) -> dict:
-    if not seconds:
-        return {"count": 0}
-    ms = np.asarray(seconds) * 1e3
-    return {"count": len(ms), "median": float(np.median(ms)), "mean": float(ms.mean()), "max": float(ms.max()),
-            "total": float(ms.sum())}
-
-
-def write_outputs(result: ReplayResult, out_dir: Path | str, options: ReplayOptions, *,
-                  annotated_png: bool = True, cloud: bool = True) -> dict[str, dict]:
-    """Per compartment: trajectory.tum, projection.npy/.png, cloud.ply, summary.json. Returns the summaries.
-    Sweeps write the bare projection picture (annotated_png=False) and no cloud (cloud=False: at 2 mm
-    extracting it took 0.85 s of a 7 s run, and nothing scores it)."""
-    out_dir = Path(out_dir)
-    summaries = {}
-    agg = result.aggregator
-    for frame_id, state in agg.states.items():
-        folder = out_dir / frame_id
-        folder.mkdir(parents=True, exist_ok=True)
-        stamps, poses = state.trajectory()
-        tum.write_tum(folder / "trajectory.tum", stamps, poses)
-        start = time.perf_counter()
-        D = state.model.projection()
-        projection_s = time.perf_counter() - start
-        np.save(folder / "projection.npy", D)
-        outputs.save_projection_png(folder / "projection.png", D, state.compartment,
-                                    title=f"{result.recording.name} · {frame_id} · {agg.approach}",
-                                    annotated=annotated_png)
-        if cloud:
-            points, normals, scalars = state.model.cloud()
-            outputs.write_ply(folder / "cloud.ply", points, normals=normals, scalars=scalars)
-        summary = {
-            "recording": str(result.recording),
-            "compartment": state.compartment.to_yaml_entry(),
-            "approach": agg.approach,
-            "parameters": params_to_dict(agg.params),
-            "replay": params_to_dict(options),
-            "code_version": code_version(),
-            "frames": {
-                "in_recording": result.images_in_recording,
-                "read": agg.frames_seen,
-                "integrated": state.frames_integrated,
-                "skipped": dict(state.skipped),
-                "skip_examples": state.skip_examples,
-            },
-            "grid": {"shape": list(state.model.grid.shape), "projection_shape": list(D.shape)},
-            "timings_ms": {"integrate": _stats_ms(state.integrate_s), "projection": projection_s * 1e3,
-                           "replay_total": result.read_s * 1e3},
-            "error": str(result.error) if result.error else None,
-            "per_frame": [{"stamp_ns": s, **d} for s, d in zip(state.stamps_ns, state.diagnostics)],
-        }
-        if hasattr(state.model, "summary"):
-            summary["model"] = state.model.summary()
-        if result.shared:
-            summary["shared_prefix"] = result.shared
-        outputs.write_json(folder / "summary.json", summary)
-        summaries[frame_id] = summary
-    return summaries
-
-
-@dataclass
-class TumResult:
-    tracker: object  # KinfuTracker
-    sequence: object  # TumSequence
-    stamps_ns: np.ndarray
-    poses: np.ndarray  # (N, 4, 4) in the ground truth's frame
-    skipped: dict
-    skip_examples: dict
-    diagnostics: list
-
-
-def replay_tum(folder: Path | str, params, *, volume_size_m: float, intrinsics=None,
-               options: ReplayOptions = ReplayOptions()) -> TumResult:
-    """KinectFusion on a TUM RGB-D folder: a cube of `volume_size_m` in front of the first camera,
-    starting from the first ground-truth pose (identity without ground truth), poses in the
-    ground truth's frame."""
-    from collections import Counter
-
-    from shelfscan import geometry
-    from shelfscan.errors import FrameSkipped
-    from shelfscan.io.tum_rgbd import TumSequence
-    from shelfscan.recon.kinfu import KinfuTracker, TsdfVolume
-
+def replay_tum(folder: Path | str, approach: str, params, *, volume_size_m: float, intrinsics=None,
+               options: ReplayOptions = ReplayOptions()) -> ReplayResult:
+    """KinectFusion on a TUM RGB-D folder through a SceneAggregator: one model (TUM_REGION), a cube
+    of `volume_size_m` in front of the first camera, starting from the first ground-truth pose
+    (identity without ground truth); poses in the ground truth's frame."""
+    if approach != "kinfu":
+        raise ConfigError(f"--approach {approach}: a TUM RGB-D folder has no tf or odometry for it; "
+                          "use --approach kinfu")
+    start = time.perf_counter()
     sequence = TumSequence.open(folder, intrinsics)
     first = sequence.ground_truth_at(sequence.entries[0][0])
-    T_W_C0 = np.eye(4) if first is None else first
+    T_W_S0 = np.eye(4) if first is None else first
     n = int(math.ceil(volume_size_m / params.voxel_size_m))
-    T_W_V = T_W_C0 @ geometry.transform(None, (-volume_size_m / 2, -volume_size_m / 2, 0.0))
-    tracker = KinfuTracker(TsdfVolume(T_W_V, (n, n, n), params), params)
-    stamps, poses, diagnostics, skipped, examples = [], [], [], Counter(), {}
-    for item in sequence.frames(options.downsample):
-        if isinstance(item, FrameError):
-            skipped[item.reason] += 1
-            examples.setdefault(item.reason, str(item))
-            continue
-        try:
-            T, diag = tracker.process(item.depth_m, item.camera, None if tracker.initialised else T_W_C0)
-        except FrameSkipped as err:
-            skipped[err.reason] += 1
-            examples.setdefault(err.reason, str(err))
-            continue
-        stamps.append(item.stamp_ns)
-        poses.append(T)
-        diagnostics.append(diag)
-    return TumResult(tracker, sequence, np.array(stamps, np.int64), np.array(poses).reshape(-1, 4, 4),
-                     dict(skipped), examples, diagnostics)
+    T_W_V = T_W_S0 @ geometry.transform(None, (-volume_size_m / 2, -volume_size_m / 2, 0.0))
+    model = KinfuModel(None, params, volume=TsdfVolume.for_params(T_W_V, (n, n, n), params))
+    aggregator = SceneAggregator([], approach, params, _FirstPose(T_W_S0), models={TUM_REGION: model})
+    source = {"format": "tum_rgbd", "intrinsics": list(sequence.intrinsics), "volume_size_m": volume_size_m,
+              "start": "first ground-truth pose" if first is not None else "identity"}
+    recording = _ReadRecording(None, None, len(sequence.entries), [], None, None)
+    result = _replay(recording, sequence.frames(options.downsample), Path(folder), None, None, None, options,
+                     aggregator=aggregator, images=None)
+    result.source = source
+    result.read_s = time.perf_counter() - start
+    return result
+
+
+class _FirstPose:
+    """A TUM folder's pose source: the first ground-truth pose, the only one KinectFusion reads."""
+
+    def __init__(self, T_W_S0: np.ndarray) -> None:
+        self.T_W_S0 = T_W_S0
+
+    def lookup(self, target: str, source: str, stamp_ns: int) -> np.ndarray:
+        return self.T_W_S0

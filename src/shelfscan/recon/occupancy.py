@@ -1,4 +1,5 @@
-"""Numba kernels of the Assisted approach. Public wrappers check inputs; private @njit loops do the work."""
+"""The occupancy grid's integration, thesis Alg. 1: a depth image's points mark the voxels they fall
+into (hit counts). Public wrapper keyword-only over a private @njit loop; numpy twin: tests/naive.py."""
 
 from __future__ import annotations
 
@@ -46,7 +47,7 @@ def _integrate_points(depth, x_over_z, y_over_z, T, voxel, i_min, j_min, k_min, 
     return inside
 
 
-def integrate_points(depth_m: np.ndarray, camera: PinholeCamera, T_C_S: np.ndarray, grid: VoxelGrid,
+def integrate_points(*, depth_m: np.ndarray, camera: PinholeCamera, T_C_S: np.ndarray, grid: VoxelGrid,
                      counts: np.ndarray) -> int:
     """Add one depth image's points to the hit counts; returns how many points fell inside the grid."""
     if depth_m.dtype != np.float32 or depth_m.ndim != 2:
@@ -61,37 +62,3 @@ def integrate_points(depth_m: np.ndarray, camera: PinholeCamera, T_C_S: np.ndarr
     x_over_z, y_over_z = camera.rays()
     return _integrate_points(depth_m, x_over_z, y_over_z, T, grid.voxel_size_m, grid.i_min, grid.j_min, grid.k_min,
                              counts)
-
-
-@njit(**NJIT_OPTIONS)
-def _project_first_hit(counts, min_hits, voxel):
-    # Alg. 2: from the front layer (j_max) walk back along y to the first occupied voxel. All rows k
-    # of one i walk together, so memory is read along its contiguous k axis.
-    n_x, n_y, n_z = counts.shape
-    D = np.empty((n_x, n_z), np.float32)
-    first = np.empty(n_z, np.int64)
-    for i in range(n_x):
-        first[:] = -1
-        remaining = n_z
-        for j in range(n_y - 1, -1, -1):
-            for k in range(n_z):
-                if first[k] < 0 and counts[i, j, k] >= min_hits:
-                    first[k] = j
-                    remaining -= 1
-            if remaining == 0:
-                break
-        for k in range(n_z):
-            D[i, k] = voxel * (n_y - 1 - first[k])
-    return D
-
-
-def project_first_hit(counts: np.ndarray, min_hits: int, voxel_size_m: float) -> np.ndarray:
-    """Eq. 2.13 by Alg. 2: D[i', j'] = v * (j_max - j) of the front-most voxel with >= min_hits points.
-
-    A row with no occupied voxel ends below j_min, as Alg. 2's loop does: v * (j_max - j_min + 1).
-    """
-    if counts.ndim != 3:
-        raise ValueError(f"counts must be 3-D, got shape {counts.shape}")
-    if min_hits < 1:
-        raise ValueError(f"min_hits must be >= 1, got {min_hits}")
-    return _project_first_hit(counts, int(min_hits), float(voxel_size_m))

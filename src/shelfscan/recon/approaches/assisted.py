@@ -4,16 +4,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from shelfscan.config import AssistedParams, Compartment, UpdateRule
+from shelfscan.compartment import Compartment
+from shelfscan.config import AssistedParams, UpdateRule
 from shelfscan.io.images import DepthFrame
+from shelfscan.recon.approaches.base import Tracked
 from shelfscan.recon.grid import VoxelGrid
-from shelfscan.recon.kernels.assisted import integrate_points, project_first_hit
+from shelfscan.recon.occupancy import integrate_points
+from shelfscan.recon.projection import project_first_hit
 
 
 class AssistedModel:
-    """One compartment's occupancy model. The pose hint from tf is taken as the pose."""
+    """One compartment's occupancy model. The pose hint from tf is taken as the pose (M = C)."""
 
     name = "assisted"
+    requires_pose_hint = True  # every pose comes from tf
+    bounded_params: tuple[str, ...] = ()
 
     def __init__(self, compartment: Compartment, params: AssistedParams) -> None:
         self.compartment = compartment
@@ -21,8 +26,6 @@ class AssistedModel:
         self.grid = VoxelGrid.for_compartment(compartment, params.voxel_size_m)
         self.grid.check_memory(np.dtype(np.uint16).itemsize, params.max_grid_bytes, "Assisted hit-count")
         self.counts = np.zeros(self.grid.shape, np.uint16)
-
-    requires_pose_hint = True  # every pose comes from tf
 
     @property
     def min_hits(self) -> int:
@@ -32,13 +35,16 @@ class AssistedModel:
     def reset(self) -> None:
         self.counts[:] = 0
 
-    def integrate(self, frame: DepthFrame, T_C_S_hint: np.ndarray) -> tuple[np.ndarray, dict]:
-        """Integrate one frame; returns the pose used and per-frame diagnostics."""
-        inside = integrate_points(frame.depth_m, frame.camera, T_C_S_hint, self.grid, self.counts)
-        return T_C_S_hint, {"points_in_grid": inside}
+    def track(self, frame: DepthFrame, T_C_S_hint: np.ndarray) -> Tracked:
+        return Tracked(T_C_S_hint)
+
+    def commit(self, frame: DepthFrame, tracked: Tracked) -> dict:
+        inside = integrate_points(depth_m=frame.depth_m, camera=frame.camera, T_C_S=tracked.T_M_S, grid=self.grid,
+                                  counts=self.counts)
+        return {"points_in_grid": inside}
 
     def projection(self) -> np.ndarray:
-        return project_first_hit(self.counts, self.min_hits, self.grid.voxel_size_m)
+        return project_first_hit(counts=self.counts, min_hits=self.min_hits, grid=self.grid)
 
     def cloud(self) -> tuple[np.ndarray, np.ndarray | None, dict]:
         """Centres of the occupied voxels in the compartment frame, with their hit counts."""
@@ -47,3 +53,9 @@ class AssistedModel:
         offset = np.array([g.i_min, g.j_min, g.k_min])
         centres = (idx + offset + 0.5) * g.voxel_size_m
         return centres, None, {"hits": self.counts[tuple(idx.T)].astype(np.float32)}
+
+    def T_C_M(self) -> np.ndarray:
+        return np.eye(4)
+
+    def summary(self) -> dict:
+        return {}

@@ -1,0 +1,191 @@
+"""The KinectFusion approach (Newcombe et al., ISMAR 2011): frame-to-model tracking and TSDF
+integration; tf gives the first pose only (§2.2.2). Its model frame M is the compartment frame."""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+
+import numpy as np
+
+from shelfscan import geometry
+from shelfscan.compartment import Compartment
+from shelfscan.config import KinfuParams, ProjectionMethod
+from shelfscan.errors import FrameSkipped, SkipReason
+from shelfscan.geometry import PinholeCamera
+from shelfscan.io.images import DepthFrame
+from shelfscan.recon.approaches.base import Tracked
+from shelfscan.recon.grid import VoxelGrid
+from shelfscan.recon.projection import direct_projection, project_points
+from shelfscan.recon.tracking.icp import ModelView, track_kinfu
+from shelfscan.recon.tracking.preprocess import FrameBuffers, prepare_levels, strided_camera
+from shelfscan.recon.tsdf.volume import TsdfVolume
+
+
+def _ms_since(start: float) -> float:
+    return 1e3 * (time.perf_counter() - start)
+
+
+class FrameToModel:
+    """KinectFusion's state over one TSDF volume: the last pose T_M_S and the model raycast there,
+    which the next frame is tracked against. Shared by the KinectFusion and Fused models, whose
+    tracking differs (tracking.icp.track_kinfu, tracking.prior.track_with_prior)."""
+
+    def __init__(self, volume: TsdfVolume, params) -> None:
+        self.volume = volume
+        self.params = params
+        self.T_M_S: np.ndarray | None = None
+        self.model: ModelView | None = None
+        self.buffers = FrameBuffers()
+
+    @property
+    def initialised(self) -> bool:
+        return self.T_M_S is not None
+
+    def reset(self) -> None:
+        self.volume.reset()
+        self.T_M_S = None
+        self.model = None
+
+    def fork(self, params) -> FrameToModel:
+        """An independent copy in this one's state, continuing under params (other ICP caps)."""
+        twin = copy.copy(self)
+        twin.params, twin.volume, twin.buffers = params, self.volume.copy(), FrameBuffers()
+        return twin  # the pose and the model maps are replaced frame by frame, never written: shared
+
+    def depth(self, frame: DepthFrame) -> np.ndarray:
+        """The frame's depth as the model takes it (beyond depth_truncation_m dropped)."""
+        limit = self.params.depth_truncation_m
+        if limit > 0:
+            return np.where(frame.depth_m <= limit, frame.depth_m, np.nan).astype(np.float32)
+        return frame.depth_m
+
+    def levels(self, depth_m: np.ndarray, frame: DepthFrame):
+        return prepare_levels(depth_m, frame.camera, self.params, self.buffers, frame.derived)
+
+    def first(self, frame: DepthFrame, T_M_S: np.ndarray | None) -> Tracked:
+        """The first frame: its pose is given (tf), not tracked."""
+        if T_M_S is None:
+            raise FrameSkipped("the first image needs a pose", reason=SkipReason.NO_INITIAL_POSE)
+        return Tracked(np.asarray(T_M_S, float), None, {}, self.depth(frame))
+
+    def commit(self, frame: DepthFrame, tracked: Tracked) -> dict:
+        timings = dict(tracked.timings_ms)
+        start = time.perf_counter()
+        updated = self.volume.integrate(tracked.depth_m, frame.camera, tracked.T_M_S)
+        timings["integrate_ms"] = _ms_since(start)
+        self.T_M_S = tracked.T_M_S
+        start = time.perf_counter()
+        self._render_model(frame.camera)
+        timings["raycast_ms"] = _ms_since(start)
+        return {**(tracked.stats or {}), "voxels_updated": int(updated), **timings}
+
+    def _render_model(self, camera: PinholeCamera) -> None:
+        """One raycast at every `model_stride`-th pixel; coarser levels take every 2^l-th pixel of it,
+        each with the intrinsics of its subsampling (not those of the block-averaged frame pyramid)."""
+        stride = self.params.model_stride
+        _, vertices, normals = self.volume.raycast(strided_camera(camera, stride), self.T_M_S)
+        levels = []
+        for level in range(self.params.pyramid_levels):
+            s = 2 ** level
+            levels.append((strided_camera(camera, s * stride), vertices[::s, ::s], normals[::s, ::s]))
+        self.model = ModelView(levels, self.T_M_S)
+
+
+def compartment_volume(compartment: Compartment, params) -> TsdfVolume:
+    """A TSDF volume over the compartment and volume_margin_m around it (its boards, back panel and
+    pillars), in the compartment frame."""
+    m = params.volume_margin_m
+    x_end, y_end, z_end = compartment.half_extents_m
+    dims = [math.ceil((2 * e + 2 * m) / params.voxel_size_m) for e in (x_end, y_end, z_end)]
+    T_C_V = geometry.transform(None, (-x_end - m, -y_end - m, -z_end - m))
+    return TsdfVolume.for_params(T_C_V, dims, params)
+
+
+def tsdf_projection(core: FrameToModel, grid: VoxelGrid, T_C_M: np.ndarray, params) -> tuple[np.ndarray, np.ndarray]:
+    """(D, observed) of a TSDF model whose frame M sits at T_C_M, by params.projection."""
+    if params.projection is ProjectionMethod.POINTS:
+        points, _ = core.volume.surface_points()
+        points_C = points @ T_C_M[:3, :3].T + T_C_M[:3, 3]
+        D = project_points(points_C=points_C, grid=grid)
+        return D, np.ones(D.shape, bool)
+    vol = core.volume
+    return direct_projection(tsdf=vol.tsdf, block_mask=vol.blocks_seen, voxel_size_m=vol.voxel, truncation_m=vol.trunc,
+                             T_V_C=vol.T_V_M @ geometry.inverse(T_C_M), grid=grid)
+
+
+def tsdf_cloud(core: FrameToModel, T_C_M: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+    points, normals = core.volume.surface_points()
+    return points @ T_C_M[:3, :3].T + T_C_M[:3, 3], normals @ T_C_M[:3, :3].T, {}
+
+
+class KinfuModel:
+    """One compartment (or a free volume: compartment None) reconstructed by KinectFusion."""
+
+    name = "kinfu"
+    # parameters that only cap how long a step may iterate: runs differing in nothing else compute
+    # the same frames until one of them tracks a frame differently (same_path), and fork there
+    bounded_params: tuple[str, ...] = ("icp_iterations",)
+
+    def __init__(self, compartment: Compartment | None, params: KinfuParams, volume: TsdfVolume | None = None) -> None:
+        self.compartment = compartment
+        self.params = params
+        self.grid = None if compartment is None else VoxelGrid.for_compartment(compartment, params.voxel_size_m)
+        if volume is None:
+            volume = compartment_volume(compartment, params)
+        self.core = FrameToModel(volume, params)
+
+    @property
+    def requires_pose_hint(self) -> bool:
+        return not self.core.initialised  # tf gives the first pose only (§2.2.2)
+
+    def reset(self) -> None:
+        self.core.reset()
+
+    def track(self, frame: DepthFrame, T_C_S_hint: np.ndarray | None) -> Tracked:
+        core = self.core
+        if not core.initialised:
+            return core.first(frame, T_C_S_hint)
+        start = time.perf_counter()
+        depth = core.depth(frame)
+        levels = core.levels(depth, frame)
+        timings = {"preprocess_ms": _ms_since(start)}
+        start = time.perf_counter()
+        T, stats = track_kinfu(levels, core.model, self.params)  # TrackingLost: nothing changed
+        timings["track_ms"] = _ms_since(start)
+        return Tracked(T, stats, timings, depth)
+
+    def commit(self, frame: DepthFrame, tracked: Tracked) -> dict:
+        return self.core.commit(frame, tracked)
+
+    def same_path(self, stats: dict | None, params: KinfuParams) -> bool:
+        """Whether a run under params (differing from this one's in bounded_params only) would have
+        tracked the frame whose ICP statistics are `stats` exactly as this run did: at each level ICP
+        reached, it stopped before params' cap, or ran to a cap equal to params'. Unknown statistics
+        (None, or without the levels' counts) never are."""
+        caps = params.icp_iterations
+        if stats is None or "capped" not in stats or len(caps) != len(self.params.icp_iterations):
+            return False
+        levels = reversed(range(len(caps)))  # the statistics run coarse to fine
+        return all(done == caps[level] if capped else done <= caps[level]
+                   for level, done, capped in zip(levels, stats["iterations"], stats["capped"]))
+
+    def fork(self, params: KinfuParams) -> KinfuModel:
+        """An independent model in this one's state, continuing under params (bounded_params only)."""
+        twin = copy.copy(self)
+        twin.params, twin.core = params, self.core.fork(params)
+        return twin
+
+    def T_C_M(self) -> np.ndarray:
+        return np.eye(4)  # the first tf pose anchors the model in the compartment for good
+
+    def projection(self) -> np.ndarray:
+        D, _ = tsdf_projection(self.core, self.grid, self.T_C_M(), self.params)
+        return D.astype(np.float32)
+
+    def cloud(self) -> tuple[np.ndarray, np.ndarray | None, dict]:
+        return tsdf_cloud(self.core, self.T_C_M())
+
+    def summary(self) -> dict:
+        return {}

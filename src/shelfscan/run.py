@@ -1,0 +1,146 @@
+"""One run of an approach over a recording: replay, outputs, scores. The CLI, the demo and the
+sweep all run a recording through run_recording; summary.json has one schema (README, "Outputs")."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from shelfscan import code_version
+from shelfscan.compartment import Compartment
+from shelfscan.config import ReplayOptions, params_to_dict
+from shelfscan.errors import ConfigError
+from shelfscan.evaluation.evaluate import Truth, score
+from shelfscan.io import outputs, tum
+from shelfscan.io.tum_rgbd import is_tum_folder
+from shelfscan.replay import Checkpoint, RecordingCache, ReplayResult, replay, replay_tum, resume
+
+
+@dataclass(frozen=True, kw_only=True)
+class OutputOptions:
+    """What a run writes besides trajectory.tum, projection.npy and summary.json."""
+
+    annotated_png: bool = True  # projection.png with axes, title and colour bar (else the bare image)
+    cloud: bool = True  # cloud.ply (extracting a 2 mm model's surface is a share of a sweep run's time)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TumOptions:
+    """A TUM RGB-D folder's volume and camera (it has no compartments and no camera_info)."""
+
+    volume_size_m: float = 3.0
+    intrinsics: tuple[float, float, float, float] | None = None  # None: the benchmark's defaults
+
+
+@dataclass
+class RunResult:
+    replay: ReplayResult
+    summaries: dict[str, dict] = field(default_factory=dict)  # per compartment: summary.json's content
+    scores: dict[str, dict] = field(default_factory=dict)  # per compartment: metrics.json's (with truth)
+    projections: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def error(self):
+        return self.replay.error
+
+
+def run_recording(recording: Path | str | None, *, approach: str, params, compartments: list[Compartment] | None = None,
+                  options: ReplayOptions = ReplayOptions(), out_dir: Path | str | None = None,
+                  truth: Path | str | Truth | None = None, reference: np.ndarray | None = None,
+                  output: OutputOptions = OutputOptions(), tum_options: TumOptions = TumOptions(),
+                  cache: RecordingCache | None = None, share_with: tuple = (),
+                  checkpoint: Checkpoint | None = None) -> RunResult:
+    """Replay a bag (with its compartments) or a TUM RGB-D folder, write the outputs to out_dir
+    (None: nothing written) and score each compartment against truth (a simulated recording's
+    NAME.yaml; None: no scores). cache, share_with: as replay's; checkpoint: finish that run
+    instead (recording and compartments are the checkpoint's). A recording damaged part-way still
+    writes what it read; its error is RunResult.error."""
+    if checkpoint is not None:
+        result = resume(checkpoint)
+    elif is_tum_folder(Path(recording)):
+        result = replay_tum(recording, approach, params, volume_size_m=tum_options.volume_size_m,
+                            intrinsics=tum_options.intrinsics, options=options)
+    else:
+        if not compartments:
+            raise ConfigError("--compartments: required for a bag (only a TUM RGB-D folder does without)")
+        result = replay(recording, compartments, approach, params, options, cache=cache, share_with=share_with)
+    run = RunResult(result)
+    for frame_id, state in result.aggregator.states.items():
+        stamps, poses = state.trajectory()
+        start = time.perf_counter()
+        D = state.model.projection() if state.compartment is not None else None
+        projection_s = time.perf_counter() - start
+        run.projections[frame_id] = D
+        summary = _summary(result, state, D, projection_s, options)
+        if out_dir is not None:
+            # a compartment's outputs in its folder; a TUM folder's one volume directly in out_dir
+            folder = Path(out_dir) / frame_id if state.compartment is not None else Path(out_dir)
+            _write(folder, state, stamps, poses, D, summary, result, output)
+        run.summaries[frame_id] = summary
+    if truth is not None:
+        truth = truth if isinstance(truth, Truth) else Truth.load(truth)
+        state = result.aggregator.states.get(truth.frame_id)
+        if state is not None:
+            stamps, poses = state.trajectory()
+            entry = score(truth, run.projections[truth.frame_id], stamps, poses, params.voxel_size_m, reference)
+            run.scores[truth.frame_id] = entry
+            if out_dir is not None:
+                folder = Path(out_dir) / truth.frame_id
+                outputs.write_json(folder / "metrics.json", entry)
+                outputs.write_json(Path(out_dir) / "metrics.json", run.scores)
+    return run
+
+
+def _write(folder: Path, state, stamps, poses, D, summary: dict, result: ReplayResult, output: OutputOptions) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    tum.write_tum(folder / "trajectory.tum", stamps, poses)
+    if D is not None:
+        np.save(folder / "projection.npy", D)
+        outputs.save_projection_png(folder / "projection.png", D, state.compartment,
+                                    title=f"{result.recording.name} · {state.compartment.frame_id} · "
+                                          f"{result.aggregator.approach}",
+                                    annotated=output.annotated_png)
+    if output.cloud:
+        points, normals, scalars = state.model.cloud()
+        outputs.write_ply(folder / "cloud.ply", points, normals=normals, scalars=scalars)
+    outputs.write_json(folder / "summary.json", summary)
+
+
+def _stats_ms(seconds: list[float]) -> dict:
+    if not seconds:
+        return {"count": 0}
+    ms = np.asarray(seconds) * 1e3
+    return {"count": len(ms), "median": float(np.median(ms)), "mean": float(ms.mean()), "max": float(ms.max()),
+            "total": float(ms.sum())}
+
+
+def _summary(result: ReplayResult, state, D: np.ndarray | None, projection_s: float, options: ReplayOptions) -> dict:
+    """summary.json: every field is documented in the README's "Outputs" section."""
+    agg = result.aggregator
+    grid = state.model.grid
+    return {
+        "recording": str(result.recording),
+        "source": result.source,
+        "compartment": state.compartment.to_yaml_entry() if state.compartment is not None else None,
+        "approach": agg.approach,
+        "parameters": params_to_dict(agg.params),
+        "replay": params_to_dict(options),
+        "code_version": code_version(),
+        "frames": {
+            "in_recording": result.images_in_recording,
+            "read": agg.frames_seen,
+            "integrated": state.frames_integrated,
+            "skipped": dict(state.skipped),
+            "skip_examples": state.skip_examples,
+        },
+        "grid": None if grid is None else {"shape": list(grid.shape), "projection_shape": list(D.shape)},
+        "timings_ms": {"integrate": _stats_ms(state.integrate_s), "projection": projection_s * 1e3,
+                       "replay_total": result.read_s * 1e3},
+        "error": str(result.error) if result.error else None,
+        "model": state.model.summary(),
+        "shared_prefix": result.shared,
+        "per_frame": [{"stamp_ns": s, **d} for s, d in zip(state.stamps_ns, state.diagnostics)],
+    }
