@@ -195,3 +195,115 @@ def mark_seen_in_front(depth, camera, T_V_C, voxel, trunc, stride, blocks_seen, 
             idx = idx[blocks_seen[idx[:, 0], idx[:, 1], idx[:, 2]] > 0]
             marks[idx[:, 0], idx[:, 1], idx[:, 2]] = 1
     return marks
+
+
+def mark_band_blocks(depth, camera, T_V_S, voxel, trunc, trunc_behind, stride, shape, block=8):
+    """Twin of the band marks: every block holding one of n_steps evenly spaced points of a sampled
+    pixel's band [d - trunc, d + trunc_behind] (at most half a block apart), in front of the camera."""
+    marks = np.zeros(shape, np.uint8)
+    x_over_z, y_over_z = camera.rays()
+    block_m = block * voxel
+    n_steps = int(np.ceil((trunc + trunc_behind) / (0.5 * block_m))) + 1
+    for v in range(0, depth.shape[0], stride):
+        for u in range(0, depth.shape[1], stride):
+            d = float(depth[v, u])
+            if not d > 0:
+                continue
+            t = d - trunc + (trunc + trunc_behind) * np.arange(n_steps) / (n_steps - 1)
+            t = t[t > 0]
+            p = t[:, None] * np.array([x_over_z[u], y_over_z[v], 1.0]) @ T_V_S[:3, :3].T + T_V_S[:3, 3]
+            idx = np.floor(p / block_m).astype(int)
+            idx = idx[np.all((idx >= 0) & (idx < shape), axis=1)]
+            marks[idx[:, 0], idx[:, 1], idx[:, 2]] = 1
+    return marks
+
+
+def trilinear_gradient(tsdf, p, voxel):
+    """(ok, unit gradient) of the trilinear interpolant at points p (N, 3): the derivative inside
+    the cell of 8 voxel centres around each point; not ok where one is unseen or outside. The kernel
+    may divide by the voxel as a multiplication by its reciprocal (fastmath "arcp"): so does this,
+    which picks the same cell for a point on a voxel centre's plane."""
+    g = p * (1.0 / voxel) - 0.5
+    i0 = np.floor(g).astype(int)
+    f = g - i0
+    ok = ~np.any((i0 < 0) | (i0 + 1 >= np.array(tsdf.shape)), axis=1)
+    i0 = np.where(ok[:, None], i0, 0)
+    grad = np.zeros((len(p), 3))
+    for corner in np.ndindex(2, 2, 2):
+        c = np.array(corner)
+        value = tsdf[tuple((i0 + c).T)].astype(np.float64)
+        ok &= value != UNSEEN
+        weights = np.where(c, f, 1 - f)
+        for axis in range(3):
+            others = np.prod(np.delete(weights, axis, axis=1), axis=1)
+            grad[:, axis] += (1.0 if c[axis] else -1.0) * others * value
+    norm = np.linalg.norm(grad, axis=1)
+    ok &= norm > 0
+    return ok, grad / np.where(norm > 0, norm, 1.0)[:, None]
+
+
+def surface_points(tsdf, voxel):
+    """Zero crossings between neighbouring seen voxel centres along each axis (vectorised), with the
+    interpolant's unit gradient; those whose gradient is undefined are left out. Unordered."""
+    points = []
+    f = tsdf.astype(np.float64) / TSDF_SCALE
+    seen = tsdf != UNSEEN
+    for axis in range(3):
+        a = [slice(None)] * 3
+        b = [slice(None)] * 3
+        a[axis], b[axis] = slice(0, -1), slice(1, None)
+        f0, f1 = f[tuple(a)], f[tuple(b)]
+        cross = seen[tuple(a)] & seen[tuple(b)] & ((f0 > 0) != (f1 > 0)) & (f0 != f1)
+        idx = np.argwhere(cross)
+        s = f0[cross] / (f0[cross] - f1[cross])
+        p = (idx + 0.5).astype(np.float64)
+        p[:, axis] += s
+        points.append(p * voxel)
+    points = np.concatenate(points)
+    ok, normals = trilinear_gradient(tsdf, points, voxel)
+    return points[ok], normals[ok]
+
+
+def front_projection(tsdf, voxel, trunc, T_V_C, grid):
+    """Twin of the direct projection: each cell's five lines along -y (centre and 0.45 cell towards
+    each side) marched at every half voxel from the front face with no skipping; a line's surface is
+    its first + -> - crossing (linear between the samples), or where it first came within half a cell
+    of a surface it never crossed for a whole cell. The cell's surface is its lines' front-most; D as
+    v * (j_max - j) of the cell holding it, the fall-through where none. Also returns `observed`:
+    whether any line met a surface or a seen voxel in front of one."""
+    v = grid.voxel_size_m
+    n_x, n_z = grid.projection_shape
+    y_front, y_back = (grid.j_max + 1) * v, grid.j_min * v
+    step = 0.5 * voxel
+    near = 0.5 * v / trunc
+    ys = y_front - step * np.arange(int(np.ceil((y_front - y_back) / step)) + 1)
+    D = np.full((n_x, n_z), grid.fall_through_m)
+    observed = np.zeros((n_x, n_z), bool)
+    offsets = [(0.0, 0.0), (-0.45, 0.0), (0.45, 0.0), (0.0, -0.45), (0.0, 0.45)]
+    for ii in range(n_x):
+        for kk in range(n_z):
+            best = np.nan
+            for ox, oz in offsets:
+                x = (ii + grid.i_min + 0.5 + ox) * v
+                z = (kk + grid.k_min + 0.5 + oz) * v
+                p_C = np.stack([np.full_like(ys, x), ys, np.full_like(ys, z)], axis=1)
+                f = trilinear(tsdf, p_C @ T_V_C[:3, :3].T + T_V_C[:3, 3], voxel)
+                y_line, close = np.nan, np.nan
+                for n in range(len(ys)):
+                    if n and f[n - 1] > 0 and f[n] <= 0:
+                        y_line = ys[n - 1] + (ys[n] - ys[n - 1]) * f[n - 1] / (f[n - 1] - f[n])
+                        break
+                    if np.isnan(close) and abs(f[n]) <= near:
+                        close = ys[n]
+                    if not np.isnan(close) and close - ys[n] > v:
+                        y_line = close
+                        break
+                else:
+                    y_line = close
+                met = np.any(f[: n + 1] > 0) or not np.isnan(y_line)
+                observed[ii, kk] |= bool(met)
+                if not np.isnan(y_line) and (np.isnan(best) or y_line > best):
+                    best = y_line
+            if not np.isnan(best):
+                D[ii, kk] = v * (grid.j_max - np.floor(best / v + 1e-9))
+    return D, observed

@@ -8,12 +8,14 @@ import yaml
 from rosbags.rosbag1 import Writer
 
 from shelfscan import geometry
-from shelfscan.config import AssistedParams, Compartment, ReplayOptions, Topics, UpdateRule, load_compartments
+from shelfscan.config import AssistedParams, ReplayOptions, Topics, UpdateRule
+from shelfscan.compartment import Compartment, load_compartments
 from shelfscan.evaluation import metrics
 from shelfscan.evaluation.evaluate import evaluate_run
 from shelfscan.io import tum
 from shelfscan.io.bag import typestore_for
-from shelfscan.pipeline import replay, write_outputs
+from shelfscan.replay import replay
+from shelfscan.run import write_outputs
 from shelfscan.sim.datasets import DATASETS, simulate_recording
 from shelfscan.sim.scene import SceneParams, analytic_projection, build_scene, edge_mask
 from shelfscan.sim.sensor import render_depth

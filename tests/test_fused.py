@@ -6,9 +6,10 @@ import numpy as np
 import yaml
 
 from conftest import run_cli
-from shelfscan.config import Compartment, FusedParams, KinfuParams, load_compartments
+from shelfscan.config import FusedParams, KinfuParams
+from shelfscan.compartment import Compartment, load_compartments
 from shelfscan.evaluation import metrics
-from shelfscan.pipeline import replay
+from shelfscan.replay import replay
 from shelfscan.sim.datasets import DATASETS, simulate_recording
 
 
@@ -56,62 +57,67 @@ def test_anchor_is_the_least_squares_fit_of_tracked_to_tf_poses():
     from scipy.spatial.transform import Rotation
 
     from shelfscan import geometry
-    from shelfscan.recon.fused import FusedTracker
-    from shelfscan.recon.kinfu import TsdfVolume
+    from shelfscan.recon.anchor import TfAnchor
 
     rng = np.random.default_rng(3)
-    params = FusedParams(voxel_size_m=0.02)
-    tracker = FusedTracker(TsdfVolume(np.eye(4), (8, 8, 8), params), params)
-    assert np.array_equal(tracker.T_C_W(), np.eye(4))
-    T_C_W_true = geometry.transform(Rotation.from_rotvec([0.002, -0.001, 0.003]).as_matrix(), [0.004, -0.003, 0.001])
+    trend = FusedParams().reanchor_max_trend_m
+    anchor = TfAnchor()
+    assert np.array_equal(anchor.T_C_M(trend), np.eye(4))
+    T_C_M_true = geometry.transform(Rotation.from_rotvec([0.002, -0.001, 0.003]).as_matrix(), [0.004, -0.003, 0.001])
     hints, tracked = [], []
     for n in range(60):  # a scan along x, tf off by a few mm of zero-mean noise per frame
-        T_W = geometry.transform(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), [-0.7 + 0.02 * n, 0.45, 0.15])
+        T_M = geometry.transform(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), [-0.7 + 0.02 * n, 0.45, 0.15])
         noise = geometry.transform(Rotation.from_rotvec(rng.normal(0, 0.0005, 3)).as_matrix(), rng.normal(0, 0.0025, 3))
-        hints.append(noise @ T_C_W_true @ T_W)
-        tracked.append(T_W)
-        tracker._add_anchor_pair(int(n * 33e6), hints[-1], T_W)
-    T = tracker.T_C_W()
+        hints.append(noise @ T_C_M_true @ T_M)
+        tracked.append(T_M)
+        anchor.add(int(n * 33e6), hints[-1], T_M)
+    T = anchor.T_C_M(trend)
     # the same estimator written out: scipy's rotation mean, then the mean translation residual
     R = Rotation.from_matrix(np.array([h[:3, :3] @ t[:3, :3].T for h, t in zip(hints, tracked)])).mean().as_matrix()
     t = np.mean([h[:3, 3] - R @ w[:3, 3] for h, w in zip(hints, tracked)], axis=0)
     np.testing.assert_allclose(T[:3, :3], R, atol=1e-12)
     np.testing.assert_allclose(T[:3, 3], t, atol=1e-12)
     # and it recovers the true offset to about the noise / sqrt(frames)
-    assert np.linalg.norm(T[:3, 3] - T_C_W_true[:3, 3]) < 3 * 0.0025 * np.sqrt(3 / 60)
+    assert np.linalg.norm(T[:3, 3] - T_C_M_true[:3, 3]) < 3 * 0.0025 * np.sqrt(3 / 60)
     # a tf drifting up at 2 cm/s (4 cm over the 2 s): z keeps the first frame's offset, x and y still average
-    drifting = FusedTracker(TsdfVolume(np.eye(4), (8, 8, 8), params), params)
+    drifting = TfAnchor()
     for n, (h, w) in enumerate(zip(hints, tracked)):
         up = geometry.transform(None, [0.0, 0.0, 0.02 * n * 0.033])
-        drifting._add_anchor_pair(int(n * 33e6), up @ h, w)
-    D = drifting.T_C_W()
+        drifting.add(int(n * 33e6), up @ h, w)
+    D = drifting.T_C_M(trend)
     np.testing.assert_allclose(D[:2, 3], T[:2, 3], atol=1e-3)  # the drift's lever arm through R only
-    assert abs(D[2, 3] - T_C_W_true[2, 3]) < 3 * 2 * 0.0025 / np.sqrt(60)  # the trend line's intercept
-    assert abs(T[2, 3] - T_C_W_true[2, 3]) < 3 * 0.0025 / np.sqrt(60)  # (the undrifted anchor, for scale)
-    off = FusedTracker(TsdfVolume(np.eye(4), (8, 8, 8), FusedParams(voxel_size_m=0.02, reanchor=False)),
-                       FusedParams(voxel_size_m=0.02, reanchor=False))
-    off._add_anchor_pair(0, hints[0], tracked[0])
-    off._add_anchor_pair(33_000_000, hints[1], tracked[1])
-    assert np.array_equal(off.T_C_W(), np.eye(4))
+    assert abs(D[2, 3] - T_C_M_true[2, 3]) < 3 * 2 * 0.0025 / np.sqrt(60)  # the trend line's intercept
+    assert abs(T[2, 3] - T_C_M_true[2, 3]) < 3 * 0.0025 / np.sqrt(60)  # (the undrifted anchor, for scale)
+    one = TfAnchor()  # a single frame: no fit yet
+    one.add(0, hints[0], tracked[0])
+    assert np.array_equal(one.T_C_M(trend), np.eye(4))
+    # re-anchoring off: the model frame stays where the first tf pose put it
+    from shelfscan.recon.approaches.fused import FusedModel
+
+    off = FusedModel(Compartment("c", 0.4, 0.3, 0.2), FusedParams(voxel_size_m=0.02, reanchor=False,
+                                                                  structure_anchor=False))
+    off.anchor.add(0, hints[0], tracked[0])
+    off.anchor.add(33_000_000, hints[1], tracked[1])
+    assert np.array_equal(off.T_C_M(), np.eye(4))
 
 
 def test_reanchoring_moves_trajectory_projection_and_cloud_together(tmp_path):
     """Written outputs all use the anchor: trajectory, projection and cloud agree with each other."""
     _, state = _travel_ratio(tmp_path, "fused", FusedParams(voxel_size_m=0.01), arrangement="2-boxes")
     model = state.model
-    T = model.T_C_W()
+    T = model.T_C_M()
     assert not np.allclose(T, np.eye(4))  # realistic tf: the anchor moved
     _, poses = state.trajectory()
-    np.testing.assert_allclose(poses[-1], T @ model.tracker.T_W_C, atol=1e-12)
+    np.testing.assert_allclose(poses[-1], T @ model.core.T_M_S, atol=1e-12)
     points, _, _ = model.cloud()
-    raw, _ = model.tracker.volume.surface_points()
+    raw, _ = model.core.volume.surface_points()
     np.testing.assert_allclose(points, raw @ T[:3, :3].T + T[:3, 3], atol=1e-9)
 
 
 def _face_points(compartment, offset, rng, n=400):
     """Points on the compartment's faces moved by `offset` (a model placed that far off), normals facing
     in, plus distractors: box faces inside the compartment and a face just outside the window."""
-    from shelfscan.recon.fused import compartment_faces
+    from shelfscan.recon.anchor import compartment_faces
 
     points, normals = [], []
     w, d, h = compartment.half_extents_m
@@ -134,7 +140,7 @@ def _face_points(compartment, offset, rng, n=400):
 
 
 def test_structure_offset_puts_the_model_faces_on_the_compartment():
-    from shelfscan.recon.fused import structure_offset
+    from shelfscan.recon.anchor import structure_offset
 
     compartment = Compartment("shelf_1_c2", 1.4, 0.5, 0.36)  # the thesis compartment
     rng = np.random.default_rng(0)
@@ -177,7 +183,7 @@ def test_structure_anchor_moves_every_output_and_is_reported(tmp_path):
     assert "structure_offset_m" not in runs[False]
     offset = np.array(runs[True]["structure_offset_m"])
     assert 0 < np.abs(offset).max() < 0.01 and min(runs[True]["structure_points"]) >= 200
-    T_off, T_on = np.array(runs[False]["T_C_W"]), np.array(runs[True]["T_C_W"])
+    T_off, T_on = np.array(runs[False]["T_C_M"]), np.array(runs[True]["T_C_M"])
     np.testing.assert_allclose(T_on[:3, 3], T_off[:3, 3] + offset, atol=1e-12)
 
 
@@ -186,7 +192,7 @@ def test_structure_prior_fills_only_unobserved_wall_cells(tmp_path):
     and columns (boards and pillars), the back panel elsewhere; observed cells keep what was seen."""
     import dataclasses
 
-    from shelfscan.recon.fused import FusedModel
+    from shelfscan.recon.approaches.fused import FusedModel
 
     compartment = Compartment("shelf_1_c2", 1.4, 0.5, 0.36)
     blank = FusedModel(compartment, FusedParams(voxel_size_m=0.01))  # nothing integrated: nothing observed
@@ -215,13 +221,13 @@ def test_structure_anchor_weighs_each_axis_by_what_the_depth_constrained(tmp_pat
     shares = {}
     for arrangement in ("empty", "4-boxes"):
         _, state = _travel_ratio(tmp_path / arrangement, "fused", FusedParams(voxel_size_m=0.01), arrangement)
-        tracker = state.model.tracker
+        anchor = state.model.anchor
         per_frame = np.array([d["degenerate_xyz"] for d in state.diagnostics if "degenerate_xyz" in d])
         assert len(per_frame) == 48 and ((per_frame >= 0) & (per_frame <= 1 + 1e-9)).all()
-        np.testing.assert_allclose(tracker.degenerate_share, per_frame.mean(axis=0), atol=1e-3)
-        shares[arrangement] = tracker.degenerate_share
+        np.testing.assert_allclose(anchor.degenerate_share, per_frame.mean(axis=0), atol=1e-3)
+        shares[arrangement] = anchor.degenerate_share
         info = state.model.summary()["anchor"]
-        np.testing.assert_allclose(info["structure_weight"], 1 - tracker.degenerate_share)
+        np.testing.assert_allclose(info["structure_weight"], 1 - anchor.degenerate_share)
         # the reported offset is the weighted one: unweighted, it is the faces' offset alone
         state.model.params = dataclasses.replace(state.model.params, structure_weight_by_constraint=False)
         raw = state.model.summary()["anchor"]
@@ -239,22 +245,20 @@ def test_plane_motion_prior_pulls_turns_and_cross_shelf_motion_towards_none(tmp_
     from scipy.spatial.transform import Rotation
 
     from shelfscan import geometry
-    from shelfscan.recon.fused import FusedTracker
-    from shelfscan.recon.kinfu import TsdfVolume
+    from shelfscan.recon.tracking.prior import prior_information, with_plane_motion
 
     params = FusedParams(voxel_size_m=0.01, plane_motion_prior=True)
-    tracker = FusedTracker(TsdfVolume(np.eye(4), (10, 10, 10), params), params)
-    tracker.T_W_C = geometry.transform(None, (0.1, 0.7, 0.15))
+    T_before = geometry.transform(None, (0.1, 0.7, 0.15))
     step = geometry.transform(Rotation.from_euler("z", 0.2, degrees=True).as_matrix(), (0.01, 0.002, 0.001))
-    T_prior = tracker.T_W_C @ step
+    T_prior = T_before @ step
     dt = 1 / 30
-    info_tf = tracker.prior_information(0.01, dt)
-    T, info = tracker._with_plane_motion(T_prior, info_tf, dt)
+    info_tf = prior_information(0.01, dt, params)
+    T, info = with_plane_motion(T_prior, info_tf, dt, T_before, params)
     share_r = (info[0, 0] - info_tf[0, 0]) / info[0, 0]
     share_y = (info[4, 4] - info_tf[4, 4]) / info[4, 4]
     assert 0 < share_r < 1 and 0 < share_y < 1
-    turn = Rotation.from_matrix(T[:3, :3] @ tracker.T_W_C[:3, :3].T).as_rotvec()
-    turn_tf = Rotation.from_matrix(T_prior[:3, :3] @ tracker.T_W_C[:3, :3].T).as_rotvec()
+    turn = Rotation.from_matrix(T[:3, :3] @ T_before[:3, :3].T).as_rotvec()
+    turn_tf = Rotation.from_matrix(T_prior[:3, :3] @ T_before[:3, :3].T).as_rotvec()
     np.testing.assert_allclose(turn, (1 - share_r) * turn_tf, atol=1e-9)
     np.testing.assert_allclose(T[1, 3] - 0.7, (1 - share_y) * (T_prior[1, 3] - 0.7), atol=1e-12)
     np.testing.assert_allclose(T[[0, 2], 3], T_prior[[0, 2], 3], atol=1e-12)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from shelfscan import geometry
-from shelfscan.config import load_compartments
+from shelfscan.compartment import load_compartments
 from shelfscan.errors import FrameError, InputError
 from shelfscan.io import outputs, tum
 from shelfscan.io.images import decode_depth, encode_depth

@@ -1,14 +1,15 @@
-"""Each numba kernel against its numpy twin, on small inputs with NaN/zero/negative/inf depth."""
+"""The occupancy kernels (Alg. 1 and 2) against their numpy twins, on small inputs with NaN/zero/negative/inf depth."""
 
 import numpy as np
 import pytest
 
 import naive
 from shelfscan import geometry
-from shelfscan.config import Compartment
+from shelfscan.compartment import Compartment
 from shelfscan.geometry import PinholeCamera
 from shelfscan.recon.grid import VoxelGrid
-from shelfscan.recon.kernels.assisted import integrate_points, project_first_hit
+from shelfscan.recon.occupancy import integrate_points
+from shelfscan.recon.projection import project_first_hit
 
 CAMERA = PinholeCamera(12, 9, 10.0, 11.0, 5.5, 4.0)
 GRID = VoxelGrid.for_compartment(Compartment("c", 0.4, 0.3, 0.2), 0.02)
@@ -29,7 +30,7 @@ def test_integrate_matches_naive(seed):
     depth = _depth(rng)
     a = np.zeros(GRID.shape, np.uint16)
     b = np.zeros(GRID.shape, np.uint16)
-    n_fast = integrate_points(depth, CAMERA, T_C_S, GRID, a)
+    n_fast = integrate_points(depth_m=depth, camera=CAMERA, T_C_S=T_C_S, grid=GRID, counts=a)
     n_slow = naive.integrate_points(depth, CAMERA, T_C_S, GRID, b)
     assert n_fast == n_slow > 0
     np.testing.assert_array_equal(a, b)
@@ -48,7 +49,7 @@ def test_integrate_points_on_voxel_borders(seed):
         T[1, 3] = 0.5
         depth = np.full((1, 1), 0.5 - face, np.float32)  # optical axis = -y_C: lands at y = face
         counts = np.zeros(GRID.shape, np.uint16)
-        assert integrate_points(depth, one_pixel, T, GRID, counts) == 1
+        assert integrate_points(depth_m=depth, camera=one_pixel, T_C_S=T, grid=GRID, counts=counts) == 1
         got = np.argwhere(counts)[0] + (GRID.i_min, GRID.j_min, GRID.k_min)
         p = T[:3, :3] @ np.array([0.0, 0.0, float(depth[0, 0])]) + T[:3, 3]
         q = p / GRID.voxel_size_m
@@ -59,29 +60,29 @@ def test_integrate_points_on_voxel_borders(seed):
 def test_integrate_invalid_only_and_empty_view():
     counts = np.zeros(GRID.shape, np.uint16)
     invalid = np.array([np.nan, 0, -1, np.inf], np.float32)[np.arange(CAMERA.width * CAMERA.height) % 4]
-    assert integrate_points(invalid.reshape(CAMERA.height, CAMERA.width), CAMERA, T_C_S, GRID, counts) == 0
+    assert integrate_points(depth_m=invalid.reshape(CAMERA.height, CAMERA.width), camera=CAMERA, T_C_S=T_C_S, grid=GRID, counts=counts) == 0
     # a sensor 5 m away: every point falls outside the compartment
     depth = np.full((CAMERA.height, CAMERA.width), 0.6, np.float32)
     far = geometry.transform(None, (0, 5.0, 0)) @ T_C_S
-    assert integrate_points(depth, CAMERA, far, GRID, counts) == naive.integrate_points(depth, CAMERA, far, GRID, counts) == 0
+    assert integrate_points(depth_m=depth, camera=CAMERA, T_C_S=far, grid=GRID, counts=counts) == naive.integrate_points(depth, CAMERA, far, GRID, counts) == 0
     assert counts.sum() == 0
 
 
 def test_integrate_saturates_instead_of_wrapping():
     counts = np.full(GRID.shape, 65535, np.uint16)
     depth = np.full((CAMERA.height, CAMERA.width), 0.6, np.float32)
-    integrate_points(depth, CAMERA, T_C_S, GRID, counts)
+    integrate_points(depth_m=depth, camera=CAMERA, T_C_S=T_C_S, grid=GRID, counts=counts)
     assert counts.min() == 65535
 
 
 def test_integrate_rejects_wrong_inputs():
     counts = np.zeros(GRID.shape, np.uint16)
     with pytest.raises(TypeError, match="float32"):
-        integrate_points(np.zeros((9, 12)), CAMERA, T_C_S, GRID, counts)
+        integrate_points(depth_m=np.zeros((9, 12)), camera=CAMERA, T_C_S=T_C_S, grid=GRID, counts=counts)
     with pytest.raises(ValueError, match="camera"):
-        integrate_points(np.zeros((8, 12), np.float32), CAMERA, T_C_S, GRID, counts)
+        integrate_points(depth_m=np.zeros((8, 12), np.float32), camera=CAMERA, T_C_S=T_C_S, grid=GRID, counts=counts)
     with pytest.raises(TypeError, match="uint16"):
-        integrate_points(np.zeros((9, 12), np.float32), CAMERA, T_C_S, GRID, counts.astype(np.int32))
+        integrate_points(depth_m=np.zeros((9, 12), np.float32), camera=CAMERA, T_C_S=T_C_S, grid=GRID, counts=counts.astype(np.int32))
 
 
 @pytest.mark.parametrize("min_hits", [1, 2, 5])
@@ -90,23 +91,24 @@ def test_projection_matches_naive(seed, min_hits):
     rng = np.random.default_rng(seed)
     counts = (rng.random(GRID.shape) < 0.05).astype(np.uint16) * rng.integers(1, 7, GRID.shape).astype(np.uint16)
     counts[3] = 0  # a whole slice of empty rows
-    np.testing.assert_array_equal(project_first_hit(counts, min_hits, 0.02),
+    np.testing.assert_array_equal(project_first_hit(counts=counts, min_hits=min_hits, grid=GRID),
                                   naive.project_first_hit(counts, min_hits, 0.02))
 
 
 def test_projection_of_empty_grid_is_alg2_fallthrough():
     counts = np.zeros(GRID.shape, np.uint16)
-    D = project_first_hit(counts, 1, GRID.voxel_size_m)
+    D = project_first_hit(counts=counts, min_hits=1, grid=GRID)
     assert D.shape == GRID.projection_shape
-    # Alg. 2's loop ends below j_min: v * (j_max - j_min + 1)
+    # Alg. 2's loop ends below j_min: v * (j_max - j_min + 1), the grid's one fall-through value
     np.testing.assert_allclose(D, 0.02 * (GRID.j_max - GRID.j_min + 1))
+    assert D[0, 0] == np.float32(GRID.fall_through_m)
 
 
 def test_projection_front_layer_is_zero_distance():
     counts = np.zeros(GRID.shape, np.uint16)
     counts[:, -1, :] = 1
     counts[:, 0, :] = 1
-    np.testing.assert_array_equal(project_first_hit(counts, 1, 0.02), 0.0)
+    np.testing.assert_array_equal(project_first_hit(counts=counts, min_hits=1, grid=GRID), 0.0)
 
 
 def test_renderer_matches_naive():

@@ -12,12 +12,13 @@ import pytest
 
 from conftest import run_cli
 from shelfscan.aggregator import SceneAggregator
-from shelfscan.config import Compartment, KinfuParams, ProjectionMethod, load_compartments
+from shelfscan.config import KinfuParams, ProjectionMethod
+from shelfscan.compartment import Compartment, load_compartments
 from shelfscan.evaluation import metrics
 from shelfscan.io.bag import BagRecording
 from shelfscan.io.images import DepthFrame
-from shelfscan.pipeline import replay
-from shelfscan.recon.kinfu import KinfuModel
+from shelfscan.replay import replay
+from shelfscan.recon.approaches.kinfu import KinfuModel
 from shelfscan.sim.datasets import scene_from_yaml
 from shelfscan.sim.scene import analytic_projection, edge_mask
 from shelfscan.tf import TfBuffer
@@ -128,7 +129,7 @@ def test_kinfu_needs_tf_for_the_first_frame_only(smoke_dir):
 
 def test_volume_at_2mm_fits_300MB():
     model = KinfuModel(Compartment("c", 1.40, 0.50, 0.36), KinfuParams(voxel_size_m=0.002))
-    assert model.tracker.volume.nbytes <= 300 * 1024**2
+    assert model.core.volume.nbytes <= 300 * 1024**2
 
 
 def test_cli_kinfu_with_parameters(smoke_dir, tmp_path):
@@ -160,7 +161,7 @@ def test_replay_from_a_recording_cache_equals_streaming_it(smoke_dir):
     projection as streaming the bag, for every approach and downsampling; KinectFusion's later runs
     take the preprocessed levels its first run left with the frames instead of making them again."""
     from shelfscan.config import AssistedParams, FusedParams, ReplayOptions
-    from shelfscan.pipeline import RecordingCache
+    from shelfscan.replay import RecordingCache
 
     name = "realistic_left_2-boxes"
     bag, compartments = smoke_dir / f"{name}.bag", load_compartments(smoke_dir / f"{name}.yaml")
@@ -211,12 +212,12 @@ def test_same_path_holds_while_no_level_needs_more_than_the_other_cap():
 def test_a_forked_model_is_independent_and_keeps_the_volume_layout():
     model = KinfuModel(Compartment("c", 0.4, 0.3, 0.2), KinfuParams(voxel_size_m=0.02))
     twin = model.fork(KinfuParams(voxel_size_m=0.02, icp_iterations=(5, 3, 2)))
-    volume, copy = model.tracker.volume, twin.tracker.volume
+    volume, copy = model.core.volume, twin.core.volume
     assert copy.tsdf.flags.f_contiguous and copy.tsdf.strides == volume.tsdf.strides
     copy.tsdf[0, 0, 0] = 7
     copy.blocks_seen[0, 0, 0] = 1
     assert volume.tsdf[0, 0, 0] != 7 and volume.blocks_seen[0, 0, 0] == 0
-    assert twin.params.icp_iterations == twin.tracker.params.icp_iterations == copy.params.icp_iterations == (5, 3, 2)
+    assert twin.params.icp_iterations == twin.core.params.icp_iterations == (5, 3, 2)
     assert model.params.icp_iterations != (5, 3, 2)
 
 

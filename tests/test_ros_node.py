@@ -15,9 +15,10 @@ import pytest
 
 from conftest import ROOT
 from shelfscan.aggregator import SceneAggregator
-from shelfscan.config import AssistedParams, load_compartments
+from shelfscan.config import AssistedParams
+from shelfscan.compartment import load_compartments
 from shelfscan.io.bag import BagRecording
-from shelfscan.pipeline import replay
+from shelfscan.replay import replay
 from shelfscan.tf import TfBuffer
 
 NAME = "realistic_left_2-boxes"

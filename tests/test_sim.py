@@ -5,7 +5,7 @@ import pytest
 import yaml
 from rosbags.highlevel import AnyReader
 
-from shelfscan.config import load_compartments
+from shelfscan.compartment import load_compartments
 from shelfscan.io import tum
 from shelfscan.io.bag import typestore_for
 from shelfscan.sim.datasets import DATASETS, recording_name, scene_from_yaml, simulate_recording

@@ -72,7 +72,7 @@ def test_code_version_follows_the_sources(tmp_path):
     shutil.copytree(package, copy, ignore=shutil.ignore_patterns("__pycache__"))
     digest = shelfscan.source_digest(copy)
     assert shelfscan.code_version() == f"{shelfscan.__version__}+{digest}"
-    kernel = copy / "recon" / "kernels" / "kinfu.py"
+    kernel = copy / "recon" / "tsdf" / "integrate.py"
     kernel.write_text(kernel.read_text() + "\n# one more comment\n")
     assert shelfscan.source_digest(copy) != digest
 
@@ -100,8 +100,9 @@ def test_drift_axis_expands_like_any_other_and_keeps_undrifted_keys():
 
 
 def test_tf_drift_raises_the_assisted_trajectory_by_rate_times_time(smoke_dir):
-    from shelfscan.config import AssistedParams, ReplayOptions, load_compartments
-    from shelfscan.pipeline import replay
+    from shelfscan.config import AssistedParams, ReplayOptions
+    from shelfscan.compartment import load_compartments
+    from shelfscan.replay import replay
 
     name = recording_name("realistic", "left", "2-boxes")
     compartments = load_compartments(smoke_dir / f"{name}.yaml")

@@ -58,6 +58,8 @@ def run_recording(recording: Path | str | None, *, approach: str, params, compar
     NAME.yaml; None: no scores). cache, share_with: as replay's; checkpoint: finish that run
     instead (recording and compartments are the checkpoint's). A recording damaged part-way still
     writes what it read; its error is RunResult.error."""
+    if truth is not None and not isinstance(truth, Truth):
+        truth = Truth.load(truth)  # a bad description fails before the replay
     if checkpoint is not None:
         result = resume(checkpoint)
     elif is_tum_folder(Path(recording)):
@@ -68,20 +70,8 @@ def run_recording(recording: Path | str | None, *, approach: str, params, compar
             raise ConfigError("--compartments: required for a bag (only a TUM RGB-D folder does without)")
         result = replay(recording, compartments, approach, params, options, cache=cache, share_with=share_with)
     run = RunResult(result)
-    for frame_id, state in result.aggregator.states.items():
-        stamps, poses = state.trajectory()
-        start = time.perf_counter()
-        D = state.model.projection() if state.compartment is not None else None
-        projection_s = time.perf_counter() - start
-        run.projections[frame_id] = D
-        summary = _summary(result, state, D, projection_s, options)
-        if out_dir is not None:
-            # a compartment's outputs in its folder; a TUM folder's one volume directly in out_dir
-            folder = Path(out_dir) / frame_id if state.compartment is not None else Path(out_dir)
-            _write(folder, state, stamps, poses, D, summary, result, output)
-        run.summaries[frame_id] = summary
+    run.summaries, run.projections = _outputs(result, out_dir, options, output)
     if truth is not None:
-        truth = truth if isinstance(truth, Truth) else Truth.load(truth)
         state = result.aggregator.states.get(truth.frame_id)
         if state is not None:
             stamps, poses = state.trajectory()
@@ -92,6 +82,31 @@ def run_recording(recording: Path | str | None, *, approach: str, params, compar
                 outputs.write_json(folder / "metrics.json", entry)
                 outputs.write_json(Path(out_dir) / "metrics.json", run.scores)
     return run
+
+
+def write_outputs(result: ReplayResult, out_dir: Path | str | None, options: ReplayOptions,
+                  output: OutputOptions = OutputOptions()) -> dict[str, dict]:
+    """Per compartment: trajectory.tum, projection.npy/.png, cloud.ply and summary.json in
+    out_dir/FRAME_ID (a TUM folder's one volume: in out_dir; None: nothing written). Returns the
+    summaries."""
+    return _outputs(result, out_dir, options, output)[0]
+
+
+def _outputs(result: ReplayResult, out_dir: Path | str | None, options: ReplayOptions, output: OutputOptions
+             ) -> tuple[dict[str, dict], dict[str, np.ndarray | None]]:
+    """write_outputs, also returning the projections (None for a volume that is not a compartment)."""
+    summaries, projections = {}, {}
+    for frame_id, state in result.aggregator.states.items():
+        stamps, poses = state.trajectory()
+        start = time.perf_counter()
+        D = state.model.projection() if state.compartment is not None else None
+        projection_s = time.perf_counter() - start
+        summary = _summary(result, state, D, projection_s, options)
+        if out_dir is not None:
+            folder = Path(out_dir) / frame_id if state.compartment is not None else Path(out_dir)
+            _write(folder, state, stamps, poses, D, summary, result, output)
+        summaries[frame_id], projections[frame_id] = summary, D
+    return summaries, projections
 
 
 def _write(folder: Path, state, stamps, poses, D, summary: dict, result: ReplayResult, output: OutputOptions) -> None:

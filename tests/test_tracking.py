@@ -1,0 +1,125 @@
+"""The tracking kernels (preprocessing, ICP) against their numpy twins (tests/naive.py), with
+NaN/zero depth and empty views; and the stateless ICP loop."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+import naive
+from shelfscan import geometry
+from shelfscan.config import KinfuParams
+from shelfscan.recon.tracking import preprocess
+from shelfscan.recon.tracking.icp import ModelView, icp_normal_equations, track
+from test_tsdf import CAM, scene_volume
+
+
+def _noisy_depth(rng, shape=(30, 40), holes=0.2):
+    depth = (0.8 + 0.1 * np.sin(np.arange(shape[1]) / 5)[None, :] + rng.normal(0, 0.005, shape)).astype(np.float32)
+    depth[rng.random(shape) < holes] = np.nan
+    depth[rng.random(shape) < 0.05] = 0.0
+    depth[:, 25:] += 0.3  # a depth step the filters must not smear across
+    return depth
+
+
+def _bilateral(depth, **kwargs):
+    return preprocess.bilateral_filter(depth_m=depth, kernel_size=7, sigma_depth_m=0.04, sigma_spatial_px=4.5, **kwargs)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_bilateral_matches_naive(seed):
+    depth = _noisy_depth(np.random.default_rng(seed))
+    fast = _bilateral(depth)
+    # OpenCV tabulates the range weights and sums in float32; the twin evaluates exp() exactly
+    np.testing.assert_allclose(fast, naive.bilateral_filter(depth, 7, 0.04, 4.5), rtol=0, atol=1e-5)
+    assert np.isnan(fast[~(depth > 0)]).all()
+    assert np.isnan(_bilateral(np.full((5, 6), np.nan, np.float32))).all()
+
+
+def test_bilateral_strips_equal_one_pass():
+    """The filter splits rows into one strip per numba thread; the seams must not show, whether the
+    strips run on an owner's pool (FrameBuffers, closed with it) or on one made for the call."""
+    import numba
+
+    depth = _noisy_depth(np.random.default_rng(7), shape=(97, 50))
+    before = numba.get_num_threads()
+    buffers = preprocess.FrameBuffers()
+    try:
+        numba.set_num_threads(1)
+        whole = _bilateral(depth)
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        assert numba.get_num_threads() > 1, "needs two numba threads"
+        split = _bilateral(depth)
+        pooled = _bilateral(depth, buffers=buffers)
+    finally:
+        numba.set_num_threads(before)
+    np.testing.assert_array_equal(split, whole)
+    np.testing.assert_array_equal(pooled, whole)
+    pool = buffers._pool
+    buffers.close()
+    assert pool._shutdown
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_pyramid_matches_naive(seed):
+    depth = _noisy_depth(np.random.default_rng(seed), shape=(31, 40))
+    np.testing.assert_allclose(preprocess.pyramid_down(depth_m=depth, max_diff_m=0.12), naive.pyramid_down(depth, 0.12),
+                               rtol=1e-6)
+    assert np.isnan(preprocess.pyramid_down(depth_m=np.zeros((4, 4), np.float32), max_diff_m=0.12)).all()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_vertex_normal_maps_match_naive(seed):
+    depth = _noisy_depth(np.random.default_rng(seed))
+    v1, n1 = preprocess.vertex_normal_maps(depth_m=depth, camera=CAM)
+    v2, n2 = naive.vertex_normal_maps(depth, CAM)
+    np.testing.assert_allclose(v1, v2, rtol=1e-6)
+    np.testing.assert_allclose(n1, n2, atol=1e-5)
+    assert np.isfinite(n1[..., 0]).sum() > 100
+
+
+@pytest.mark.parametrize("seed, huber", [(0, 0.0), (1, 0.0), (2, 0.002), (3, 0.0005)])
+def test_icp_normal_equations_match_naive(seed, huber):
+    rng = np.random.default_rng(seed)
+    volume, (T0, T1), (d0, d1) = scene_volume(frames=2)
+    volume.integrate(d0, CAM, T0)
+    _, model_v, model_n = volume.raycast(CAM, T0)
+    vertices, normals = preprocess.vertex_normal_maps(depth_m=d1, camera=CAM)
+    guess = T1 @ geometry.from_euler(rng.normal(0, 0.005, 3), roll=rng.normal(0, 0.01))
+    T_R_M = geometry.inverse(T0)
+    fast = icp_normal_equations(vertices=vertices, normals=normals, T_M_S=guess, model_vertices=model_v,
+                                model_normals=model_n, T_R_M=T_R_M, model_camera=CAM, distance_threshold_m=0.1,
+                                cos_angle_threshold=math.cos(math.radians(30)), n_chunks=8, huber_delta_m=huber)
+    slow = naive.icp_reduce(vertices, normals, guess, model_v, model_n, T_R_M, CAM, 0.1,
+                            math.cos(math.radians(30)), huber)
+    assert fast[2] == slow[2] > 200
+    np.testing.assert_allclose(fast[0], slow[0], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(fast[1], slow[1], rtol=1e-6, atol=1e-9)
+    assert fast[3] == pytest.approx(slow[3], rel=1e-6)
+    # no model (empty view): no correspondences, a zero system
+    empty = np.full_like(model_v, np.nan)
+    A, b, n, sse = icp_normal_equations(vertices=vertices, normals=normals, T_M_S=guess, model_vertices=empty,
+                                        model_normals=empty, T_R_M=T_R_M, model_camera=CAM, distance_threshold_m=0.1,
+                                        cos_angle_threshold=0.8, n_chunks=3)
+    assert n == 0 and not A.any() and not b.any()
+
+
+def test_icp_stops_when_an_update_undoes_the_one_before():
+    """Projective association can flip between two sets, the pose between two states one update
+    apart: the level stops at the first update that undoes the one before, halfway between them."""
+    params = KinfuParams(voxel_size_m=0.01, icp_iterations=(10,))
+    no_points = np.full((CAM.height, CAM.width, 3), np.nan, np.float32)
+    model = ModelView([(CAM, no_points, no_points)], np.eye(4))
+    step = np.array([0.0, 0.0, 0.0, 1e-3, 0.0, 0.0])  # 1 mm along x, then back, ...
+
+    def flipping(A, b, inliers, level, T):
+        flipping.calls += 1
+        return step if flipping.calls % 2 else -step
+
+    for stop_on_cycle, iterations, x_m in [(True, 2, 0.5e-3), (False, 10, 0.0)]:
+        flipping.calls = 0
+        T, stats = track([(CAM, no_points, no_points)], model, np.eye(4), flipping,
+                         dataclasses.replace(params, icp_stop_on_cycle=stop_on_cycle))
+        assert stats["iterations"] == [iterations]
+        np.testing.assert_allclose(T[:3, 3], [x_m, 0.0, 0.0], atol=1e-12)
