@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
+.PHONY: demo test lint bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON_SYS) -m venv --system-site-packages $(VENV)
@@ -22,7 +22,12 @@ demo: $(STAMP)
 ros: $(STAMP)
 	bash ros/setup.sh $(PY)
 
-test: $(STAMP) ros
+# lint and format check first (seconds), then the suite; the layer contracts run inside it (tests/test_layers.py)
+lint: $(STAMP)
+	$(VENV)/bin/ruff check src tests bench tools
+	$(VENV)/bin/ruff format --check src tests bench tools
+
+test: $(STAMP) ros lint
 	bash tools/system-deps.sh
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 

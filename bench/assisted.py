@@ -18,8 +18,9 @@ import numpy as np
 
 from shelfscan.config import AssistedParams
 from shelfscan.io.images import DepthFrame
-from shelfscan.recon.assisted import AssistedModel
-from shelfscan.recon.kernels.assisted import integrate_points, project_first_hit
+from shelfscan.recon.approaches.assisted import AssistedModel
+from shelfscan.recon.occupancy import integrate_points
+from shelfscan.recon.projection import project_first_hit
 from shelfscan.sim.datasets import RECORD_EPOCH_S
 from shelfscan.sim.robot import RobotErrorParams, RobotParams, RobotRun
 from shelfscan.sim.scene import SceneParams, build_scene
@@ -76,8 +77,15 @@ def main() -> int:
     scene_params = SceneParams()
     scene = build_scene("4-stacks", scene_params, np.random.default_rng(0))
     sensor = SensorParams()
-    run = RobotRun(RobotParams(), RobotErrorParams.ideal(), x_start_m=-0.725, x_end_m=0.725,
-                   front_y_m=scene_params.depth_m / 2, t0_s=RECORD_EPOCH_S, rng=np.random.default_rng(0))
+    run = RobotRun(
+        RobotParams(),
+        RobotErrorParams.ideal(),
+        x_start_m=-0.725,
+        x_end_m=0.725,
+        front_y_m=scene_params.depth_m / 2,
+        t0_s=RECORD_EPOCH_S,
+        rng=np.random.default_rng(0),
+    )
     lo, hi, _ = scene.as_arrays()
     # a stretch of the real scan: distinct frames, so caches see what a replay gives them
     frames = []
@@ -92,24 +100,33 @@ def main() -> int:
         # both implementations must agree before they are timed
         a, b = np.zeros_like(model.counts), np.zeros_like(model.counts)
         for frame, T in frames:
-            integrate_points(frame.depth_m, frame.camera, T, grid, a)
+            integrate_points(depth_m=frame.depth_m, camera=frame.camera, T_C_S=T, grid=grid, counts=a)
             numpy_integrate(frame.depth_m, frame.camera, T, grid, b)
         # they may differ only for points on a voxel face, which floating point puts on either side
         moved = int(np.abs(a.astype(np.int64) - b).sum())
         assert moved <= 1e-4 * a.sum(), f"numba and numpy disagree on {moved} points"
-        print(f"{voxel * 1e3:.0f} mm: {moved} of {int(a.sum())} points on voxel faces fell to the other side",
-              file=sys.stderr)
-        assert np.array_equal(project_first_hit(a, 1, voxel), numpy_project(a, 1, voxel))
-        fast = per_frame_ms(lambda f, T: integrate_points(f.depth_m, f.camera, T, grid, model.counts), frames)
+        print(
+            f"{voxel * 1e3:.0f} mm: {moved} of {int(a.sum())} points on voxel faces fell to the other side",
+            file=sys.stderr,
+        )
+        assert np.array_equal(project_first_hit(counts=a, min_hits=1, grid=grid), numpy_project(a, 1, voxel))
+        fast = per_frame_ms(
+            lambda f, T: integrate_points(depth_m=f.depth_m, camera=f.camera, T_C_S=T, grid=grid, counts=model.counts),
+            frames,
+        )
         slow = per_frame_ms(lambda f, T: numpy_integrate(f.depth_m, f.camera, T, grid, model.counts), frames)
         rows.append((f"integrate 640x480 frame, {voxel * 1e3:.0f} mm", fast, slow))
-        fast = median_ms(lambda: project_first_hit(a, 1, voxel))
+        fast = median_ms(lambda: project_first_hit(counts=a, min_hits=1, grid=grid))
         slow = median_ms(lambda: numpy_project(a, 1, voxel), REPEATS // 4)
         rows.append((f"projection {grid.shape[0]}x{grid.shape[2]} (Alg. 2), {voxel * 1e3:.0f} mm", fast, slow))
-    lines = [f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
-             f"integration: median over {FRAMES} distinct frames x 3 passes; projection: median of {REPEATS} "
-             f"runs (numpy {REPEATS // 4}). Kernels single-threaded.", "",
-             "| step | numba ms | numpy ms | numpy / numba |", "|---|---:|---:|---:|"]
+    lines = [
+        f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
+        f"integration: median over {FRAMES} distinct frames x 3 passes; projection: median of {REPEATS} "
+        f"runs (numpy {REPEATS // 4}). Kernels single-threaded.",
+        "",
+        "| step | numba ms | numpy ms | numpy / numba |",
+        "|---|---:|---:|---:|",
+    ]
     lines += [f"| {name} | {fast:.2f} | {slow:.2f} | {slow / fast:.1f}x |" for name, fast, slow in rows]
     text = "\n".join(lines)
     print(text)

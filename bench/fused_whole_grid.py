@@ -37,12 +37,16 @@ def _settings(rows: list[dict], mode: str):
     for r in rows:
         if r["mode"] == mode:
             by.setdefault((r["param_voxel_size_m"], r["downsample"]), {}).setdefault(r["recording"], {})[
-                r["approach"]] = r
+                r["approach"]
+            ] = r
     for setting in sorted(by):
         runs = by[setting]
         failed = sum(r["status"] != "ok" for v in runs.values() for r in v.values())
-        ok = {name: (v["assisted"], v["fused"]) for name, v in runs.items()
-              if v.get("assisted", {}).get("status") == "ok" and v.get("fused", {}).get("status") == "ok"}
+        ok = {
+            name: (v["assisted"], v["fused"])
+            for name, v in runs.items()
+            if v.get("assisted", {}).get("status") == "ok" and v.get("fused", {}).get("status") == "ok"
+        }
         if ok:
             yield setting, ok, failed
 
@@ -56,9 +60,12 @@ def _empty_travel(ok: dict) -> str:
 
 
 def summarise_ideal(rows: list[dict]) -> list[str]:
-    lines = ["| voxel mm | downsample | Assisted ATE mm | Fused ATE mm | largest excess over Assisted mm | "
-             "Fused mismatch % | Assisted hits mismatch % | empty travel err % (left, right) | failed | "
-             "recordings beyond one voxel |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    lines = [
+        "| voxel mm | downsample | Assisted ATE mm | Fused ATE mm | largest excess over Assisted mm | "
+        "Fused mismatch % | Assisted hits mismatch % | empty travel err % (left, right) | failed | "
+        "recordings beyond one voxel |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
     for (voxel, ds), ok, failed in _settings(rows, "ideal"):
         A = 1e3 * np.mean([a["ate_true_m"] for a, _ in ok.values()])
         F = 1e3 * np.mean([f["ate_true_m"] for _, f in ok.values()])
@@ -66,16 +73,21 @@ def summarise_ideal(rows: list[dict]) -> list[str]:
         beyond = [f"{n} (+{1e3 * e:.2f} mm)" for n, e in sorted(excess.items()) if e > voxel]
         mismatch = 100 * np.mean([f["mismatch_analytic"] for _, f in ok.values()])
         assisted_mismatch = 100 * np.mean([a["mismatch_analytic"] for a, _ in ok.values()])
-        lines.append(f"| {voxel * 1e3:g} | {ds} | {A:.2f} | {F:.2f} | {1e3 * max(excess.values()):.2f} | "
-                     f"{mismatch:.2f} | {assisted_mismatch:.2f} | {_empty_travel(ok)} | {failed} | "
-                     f"{', '.join(beyond) or '-'} |")
+        lines.append(
+            f"| {voxel * 1e3:g} | {ds} | {A:.2f} | {F:.2f} | {1e3 * max(excess.values()):.2f} | "
+            f"{mismatch:.2f} | {assisted_mismatch:.2f} | {_empty_travel(ok)} | {failed} | "
+            f"{', '.join(beyond) or '-'} |"
+        )
     return lines
 
 
 def summarise(rows: list[dict]) -> list[str]:
-    lines = ["| voxel mm | downsample | Assisted ATE mm | Fused ATE mm | ratio | worst recording ratio | "
-             "Fused mismatch % | Assisted hits mismatch % | empty travel err % (left, right) | failed | "
-             f"recordings > {WORSE_BY}x Assisted |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    lines = [
+        "| voxel mm | downsample | Assisted ATE mm | Fused ATE mm | ratio | worst recording ratio | "
+        "Fused mismatch % | Assisted hits mismatch % | empty travel err % (left, right) | failed | "
+        f"recordings > {WORSE_BY}x Assisted |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
     means = []
     for (voxel, ds), ok, failed in _settings(rows, "realistic"):
         A = 1e3 * np.mean([a["ate_true_m"] for a, _ in ok.values()])
@@ -84,14 +96,22 @@ def summarise(rows: list[dict]) -> list[str]:
         mismatch = 100 * np.mean([f["mismatch_analytic"] for _, f in ok.values()])
         assisted_mismatch = 100 * np.mean([a["mismatch_analytic"] for a, _ in ok.values()])
         empty = _empty_travel(ok)
-        worse = [f"{n} ({1e3 * f['ate_true_m']:.2f} vs {1e3 * a['ate_true_m']:.2f} mm)"
-                 for n, (a, f) in sorted(ok.items()) if f["ate_true_m"] > WORSE_BY * a["ate_true_m"]]
+        worse = [
+            f"{n} ({1e3 * f['ate_true_m']:.2f} vs {1e3 * a['ate_true_m']:.2f} mm)"
+            for n, (a, f) in sorted(ok.items())
+            if f["ate_true_m"] > WORSE_BY * a["ate_true_m"]
+        ]
         means.append((A, F, mismatch))
-        lines.append(f"| {voxel * 1e3:g} | {ds} | {A:.2f} | {F:.2f} | {F / A:.2f} | {worst:.2f} | {mismatch:.2f} | "
-                     f"{assisted_mismatch:.2f} | {empty} | {failed} | {', '.join(worse) or '-'} |")
+        lines.append(
+            f"| {voxel * 1e3:g} | {ds} | {A:.2f} | {F:.2f} | {F / A:.2f} | {worst:.2f} | {mismatch:.2f} | "
+            f"{assisted_mismatch:.2f} | {empty} | {failed} | {', '.join(worse) or '-'} |"
+        )
     m = np.array(means)
-    lines += ["", f"Over all {len(m)} settings: mean Assisted true ATE {m[:, 0].mean():.2f} mm, Fused "
-              f"{m[:, 1].mean():.2f} mm ({m[:, 1].mean() / m[:, 0].mean():.2f}x), Fused mismatch {m[:, 2].mean():.2f} %."]
+    lines += [
+        "",
+        f"Over all {len(m)} settings: mean Assisted true ATE {m[:, 0].mean():.2f} mm, Fused "
+        f"{m[:, 1].mean():.2f} mm ({m[:, 1].mean() / m[:, 0].mean():.2f}x), Fused mismatch {m[:, 2].mean():.2f} %.",
+    ]
     return lines
 
 
@@ -102,16 +122,24 @@ def main() -> int:
     parser.add_argument("--workers", type=int)
     args = parser.parse_args()
     data = args.work / "thesis"
-    names = ensure_recordings(data, "thesis")
+    ensure_recordings(data, "thesis")
     db = args.db or args.work / "whole.sqlite"
     result = run_sweep(data, db, GRID, workers=args.workers)
     rows = Store(db).rows()
-    lines = [f"Fused beside Assisted (hits) over the thesis grid's voxel sizes and downsampling rates, all 28 "
-             f"recordings (`python bench/fused_whole_grid.py`, grid bench/{GRID.name}; last call: {result.ran} "
-             f"runs, {result.failed} failed, {result.wall_s:.0f} s on this machine). Means over the recordings "
-             "per setting; 'worst recording ratio' is the largest Fused/Assisted true ATE of one recording.", "",
-             "**realistic** (14 recordings)", ""] + summarise(rows) + ["", "**ideal** (14 recordings)", ""] \
+    lines = (
+        [
+            f"Fused beside Assisted (hits) over the thesis grid's voxel sizes and downsampling rates, all 28 "
+            f"recordings (`python bench/fused_whole_grid.py`, grid bench/{GRID.name}; last call: {result.ran} "
+            f"runs, {result.failed} failed, {result.wall_s:.0f} s on this machine). Means over the recordings "
+            "per setting; 'worst recording ratio' is the largest Fused/Assisted true ATE of one recording.",
+            "",
+            "**realistic** (14 recordings)",
+            "",
+        ]
+        + summarise(rows)
+        + ["", "**ideal** (14 recordings)", ""]
         + summarise_ideal(rows)
+    )
     print("\n".join(lines))
     (Path(__file__).parent / "results" / "fused-whole-grid.md").write_text("\n".join(lines) + "\n")
     return 0

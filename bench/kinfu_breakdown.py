@@ -24,8 +24,17 @@ import yaml
 sys.path.insert(0, str(Path(__file__).parent))
 from peers import ICP_ITERATIONS, load_sequence  # noqa: E402
 
-KERNELS = ("bilateral_filter", "pyramid_down", "vertex_normal_maps", "icp_reduce", "raycast", "mark_blocks",
-           "integrate_blocks")
+# (module, function): each stage's public kernel wrappers, looked up by their callers at call time
+KERNELS = (
+    ("shelfscan.recon.tracking.preprocess", "bilateral_filter"),
+    ("shelfscan.recon.tracking.preprocess", "pyramid_down"),
+    ("shelfscan.recon.tracking.preprocess", "vertex_normal_maps"),
+    ("shelfscan.recon.tracking.icp", "icp_normal_equations"),
+    ("shelfscan.recon.tsdf.raycast", "raycast"),
+    ("shelfscan.recon.tsdf.integrate", "mark_band_blocks"),
+    ("shelfscan.recon.tsdf.integrate", "mark_seen_in_front"),
+    ("shelfscan.recon.tsdf.integrate", "integrate_blocks"),
+)
 
 
 def main() -> int:
@@ -36,11 +45,13 @@ def main() -> int:
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "shelfscan-peers")
     args = parser.parse_args()
 
+    import importlib
+
     from shelfscan.config import KinfuParams, make_params
     from shelfscan.evaluation.metrics import ate_true
     from shelfscan.io import tum
-    from shelfscan.recon.kernels import kinfu as kernels
-    from shelfscan.recon.kinfu import KinfuModel
+    from shelfscan.recon.approaches.base import integrate
+    from shelfscan.recon.approaches.kinfu import KinfuModel
 
     recording = args.work / args.recording
     if not recording.with_suffix(".yaml").exists():
@@ -55,23 +66,25 @@ def main() -> int:
     compartment, frames, first = load_sequence(recording, None)
 
     spent = defaultdict(float)
-    for name in KERNELS:
-        kernel = getattr(kernels, name)
+    for module_name, name in KERNELS:
+        module = importlib.import_module(module_name)
+        kernel = getattr(module, name)
 
         def timed(*a, _kernel=kernel, _name=name, **kw):
             start = time.perf_counter()
             result = _kernel(*a, **kw)
             spent[_name] += time.perf_counter() - start
             return result
-        setattr(kernels, name, timed)
 
-    for run in ("warm-up", "measured"):
+        setattr(module, name, timed)
+
+    for _run in ("warm-up", "measured"):
         spent.clear()
         model = KinfuModel(compartment, params)
         totals, poses, diagnostics = [], [], []
         for n, frame in enumerate(frames):
             start = time.perf_counter()
-            pose, diag = model.integrate(frame, first if n == 0 else None)
+            pose, diag = integrate(model, frame, first if n == 0 else None)
             totals.append(time.perf_counter() - start)
             poses.append(pose)
             diagnostics.append(diag)
@@ -79,9 +92,11 @@ def main() -> int:
     stamps = np.array([f.stamp_ns for f in frames])
     n = len(frames)
     print(f"{args.recording}, {args.voxel_size * 1e3:g} mm, {n} frames; parameters {values}")
-    print(f"median total {1e3 * statistics.median(totals):.1f} ms per frame "
-          f"(sum of kernels {1e3 * sum(spent.values()) / n:.1f} ms, the rest is Python)")
-    for name in KERNELS:
+    print(
+        f"median total {1e3 * statistics.median(totals):.1f} ms per frame "
+        f"(sum of kernels {1e3 * sum(spent.values()) / n:.1f} ms, the rest is Python)"
+    )
+    for _, name in KERNELS:
         print(f"  {name:20s} {1e3 * spent[name] / n:6.2f} ms per frame")
     tracked = [d["iterations"] for d in diagnostics[1:] if "iterations" in d]
     per_level = np.mean(tracked, axis=0)[::-1]  # stored coarse first

@@ -7,7 +7,8 @@ recording, starting from the first true pose, with KinFu's parameters (truncatio
 weight 64, raycast step 0.25, ICP 10-5-4 fine -> coarse). Prints median ms per frame (integrate,
 raycast, track, total), peak RSS, true ATE and travel ratio; writes bench/results/peers.md.
 OpenCV is a core dependency (shelfscan's bilateral filter is cv2's), Open3D the optional `peers`
-extra (open3d-cpu); a missing one is listed as such. Known quirks handled as ../shared/docs/peers.md describes: OpenCV gets float32 metres and
+extra (open3d-cpu); a missing one is listed as such. Known quirks handled as ../shared/docs/peers.md
+describes: OpenCV gets float32 metres and
 (L, L) iteration counts, and its pose is moved +1 voxel along the volume's z when integrating (its
 surface otherwise sits a voxel too near); Open3D integrates depth into a VoxelBlockGrid and tracks
 point-to-plane against the raycast depth, criteria listed coarsest first.
@@ -33,7 +34,7 @@ ICP_ITERATIONS = (10, 5, 4)  # fine -> coarse
 
 
 def load_sequence(recording: Path, limit: int | None):
-    from shelfscan.config import load_compartments
+    from shelfscan.compartment import load_compartments
     from shelfscan.io.bag import BagRecording
     from shelfscan.io.images import DepthFrame
     from shelfscan.tf import TfBuffer
@@ -50,26 +51,37 @@ def load_sequence(recording: Path, limit: int | None):
 
 def run_shelfscan(compartment, frames, first, voxel):
     from shelfscan.config import KinfuParams
-    from shelfscan.recon.kinfu import KinfuModel
+    from shelfscan.recon.approaches.base import integrate
+    from shelfscan.recon.approaches.kinfu import KinfuModel
 
     model = KinfuModel(compartment, KinfuParams(voxel_size_m=voxel, icp_iterations=ICP_ITERATIONS))
     poses, timings = [], []
     for n, frame in enumerate(frames):
         start = time.perf_counter()
-        pose, diag = model.integrate(frame, first if n == 0 else None)
+        pose, diag = integrate(model, frame, first if n == 0 else None)
         total = 1e3 * (time.perf_counter() - start)
         poses.append(pose)
-        timings.append({"integrate": diag["integrate_ms"], "raycast": diag["raycast_ms"],
-                        "track": diag.get("track_ms", 0.0) + diag.get("preprocess_ms", 0.0), "total": total})
+        timings.append(
+            {
+                "integrate": diag["integrate_ms"],
+                "raycast": diag["raycast_ms"],
+                "track": diag.get("track_ms", 0.0) + diag.get("preprocess_ms", 0.0),
+                "total": total,
+            }
+        )
     return poses, timings
 
 
 def _volume_box(compartment, voxel, margin=0.10):
-    dims = [int(np.ceil((s + 2 * margin) / voxel)) for s in (compartment.width_m, compartment.depth_m,
-                                                             compartment.height_m)]
+    dims = [
+        int(np.ceil((s + 2 * margin) / voxel)) for s in (compartment.width_m, compartment.depth_m, compartment.height_m)
+    ]
     T_C_V = np.eye(4)
-    T_C_V[:3, 3] = [-compartment.width_m / 2 - margin, -compartment.depth_m / 2 - margin,
-                    -compartment.height_m / 2 - margin]
+    T_C_V[:3, 3] = [
+        -compartment.width_m / 2 - margin,
+        -compartment.depth_m / 2 - margin,
+        -compartment.height_m / 2 - margin,
+    ]
     return dims, T_C_V
 
 
@@ -125,8 +137,9 @@ def run_opencv(compartment, frames, first, voxel):
         model = cv2.OdometryFrame(depth=np.ascontiguousarray(points[..., 2]))
         t2 = time.perf_counter()
         poses.append(pose.copy())
-        timings.append({"integrate": 1e3 * (t1 - t0), "raycast": 1e3 * (t2 - t1), "track": track,
-                        "total": 1e3 * (t2 - start)})
+        timings.append(
+            {"integrate": 1e3 * (t1 - t0), "raycast": 1e3 * (t2 - t1), "track": track, "total": 1e3 * (t2 - start)}
+        )
     return poses, timings
 
 
@@ -137,9 +150,15 @@ def run_open3d(compartment, frames, first, voxel):
     device = o3c.Device("CPU:0")
     cam = frames[0].camera
     K = o3c.Tensor(np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1]]), o3c.float64)
-    grid = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32),
-                                         attr_channels=((1), (1)), voxel_size=voxel, block_resolution=8,
-                                         block_count=40000, device=device)
+    grid = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight"),
+        attr_dtypes=(o3c.float32, o3c.float32),
+        attr_channels=((1), (1)),
+        voxel_size=voxel,
+        block_resolution=8,
+        block_count=40000,
+        device=device,
+    )
     odo = o3d.t.pipelines.odometry
     criteria = [odo.OdometryConvergenceCriteria(n) for n in reversed(ICP_ITERATIONS)]  # coarsest first
     colour = o3d.t.geometry.Image(o3c.Tensor(np.zeros((cam.height, cam.width, 3), np.float32)))
@@ -151,8 +170,15 @@ def run_open3d(compartment, frames, first, voxel):
         track = 0.0
         if model_depth is not None:
             result = odo.rgbd_odometry_multi_scale(
-                o3d.t.geometry.RGBDImage(colour, depth), o3d.t.geometry.RGBDImage(colour, model_depth), K,
-                o3c.Tensor(np.eye(4)), 1.0, 3.0, criteria, odo.Method.PointToPlane)
+                o3d.t.geometry.RGBDImage(colour, depth),
+                o3d.t.geometry.RGBDImage(colour, model_depth),
+                K,
+                o3c.Tensor(np.eye(4)),
+                1.0,
+                3.0,
+                criteria,
+                odo.Method.PointToPlane,
+            )
             pose = pose @ result.transformation.numpy()
             track = 1e3 * (time.perf_counter() - start)
         extrinsic = o3c.Tensor(np.linalg.inv(pose))
@@ -164,8 +190,9 @@ def run_open3d(compartment, frames, first, voxel):
         model_depth = o3d.t.geometry.Image(rendered["depth"])
         t2 = time.perf_counter()
         poses.append(pose.copy())
-        timings.append({"integrate": 1e3 * (t1 - t0), "raycast": 1e3 * (t2 - t1), "track": track,
-                        "total": 1e3 * (t2 - start)})
+        timings.append(
+            {"integrate": 1e3 * (t1 - t0), "raycast": 1e3 * (t2 - t1), "track": track, "total": 1e3 * (t2 - start)}
+        )
     return poses, timings
 
 
@@ -175,19 +202,25 @@ def worker(system: str, recording: Path, voxel: float, limit: int | None, out: P
 
     compartment, frames, first = load_sequence(recording, limit)
     poses, timings = {"shelfscan": run_shelfscan, "opencv": run_opencv, "open3d": run_open3d}[system](
-        compartment, frames, first, voxel)
+        compartment, frames, first, voxel
+    )
     stamps = np.array([f.stamp_ns for f in frames])
     poses = np.array(poses)
     gt_stamps, gt_poses = tum.read_tum(recording.with_suffix(".gt.tum"))
-    i, j = metrics.associate(stamps, gt_stamps)
+    i, j = tum.associate(stamps, gt_stamps)
     later = timings[1:]  # frame 0 has no tracking and pays one-off costs
-    out.write_text(json.dumps({
-        "system": system, "frames": len(frames),
-        "ms": {k: statistics.median(t[k] for t in later) for k in ("integrate", "raycast", "track", "total")},
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "ate_true_m": metrics.ate_true(stamps, poses, gt_stamps, gt_poses),
-        "travel_ratio": metrics.travel_length(poses[i]) / metrics.travel_length(gt_poses[j]),
-    }))
+    out.write_text(
+        json.dumps(
+            {
+                "system": system,
+                "frames": len(frames),
+                "ms": {k: statistics.median(t[k] for t in later) for k in ("integrate", "raycast", "track", "total")},
+                "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                "ate_true_m": metrics.ate_true(stamps, poses, gt_stamps, gt_poses),
+                "travel_ratio": metrics.travel_length(poses[i]) / metrics.travel_length(gt_poses[j]),
+            }
+        )
+    )
 
 
 def main() -> int:
@@ -211,8 +244,20 @@ def main() -> int:
     for system in SYSTEMS:
         result = args.work / f"{system}.json"
         result.unlink(missing_ok=True)
-        cmd = [sys.executable, __file__, "--worker", system, "--recording", args.recording, "--voxel-size",
-               str(args.voxel_size), "--work", str(args.work), "--result", str(result)]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--worker",
+            system,
+            "--recording",
+            args.recording,
+            "--voxel-size",
+            str(args.voxel_size),
+            "--work",
+            str(args.work),
+            "--result",
+            str(result),
+        ]
         if args.frames:
             cmd += ["--frames", str(args.frames)]
         proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -225,21 +270,30 @@ def main() -> int:
         print(f"{system}: done", file=sys.stderr)
     done = [r for r in rows if "ms" in r]
     fastest_peer = min((r["ms"]["total"] for r in done if r["system"] != "shelfscan"), default=None)
-    lines = [f"KinectFusion on `{args.recording}` (640x480, {args.voxel_size * 1e3:g} mm voxels), "
-             f"{platform.machine()}, 2 cores, one run (`make bench-peers`).", "",
-             "| system | frames | integrate ms | raycast ms | track ms | total ms | vs fastest peer | "
-             "peak RSS MB | true ATE mm | travel ratio |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        f"KinectFusion on `{args.recording}` (640x480, {args.voxel_size * 1e3:g} mm voxels), "
+        f"{platform.machine()}, 2 cores, one run (`make bench-peers`).",
+        "",
+        "| system | frames | integrate ms | raycast ms | track ms | total ms | vs fastest peer | "
+        "peak RSS MB | true ATE mm | travel ratio |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for r in rows:
         if "ms" not in r:
             lines.append(f"| {r['system']} | failed: {r['error']} |")
             continue
         ms = r["ms"]
         ratio = f"{fastest_peer / ms['total']:.2f}x" if fastest_peer else "-"
-        lines.append(f"| {r['system']} | {r['frames']} | {ms['integrate']:.1f} | {ms['raycast']:.1f} | "
-                     f"{ms['track']:.1f} | {ms['total']:.1f} | {ratio} | {r['peak_rss_mb']:.0f} | "
-                     f"{1e3 * r['ate_true_m']:.2f} | {r['travel_ratio']:.3f} |")
-    lines += ["", "shelfscan's track column includes its bilateral filter, pyramid and normals (the peers "
-              "do theirs inside odometry); 'vs fastest peer' = the fastest peer's total / this total."]
+        lines.append(
+            f"| {r['system']} | {r['frames']} | {ms['integrate']:.1f} | {ms['raycast']:.1f} | "
+            f"{ms['track']:.1f} | {ms['total']:.1f} | {ratio} | {r['peak_rss_mb']:.0f} | "
+            f"{1e3 * r['ate_true_m']:.2f} | {r['travel_ratio']:.3f} |"
+        )
+    lines += [
+        "",
+        "shelfscan's track column includes its bilateral filter, pyramid and normals (the peers "
+        "do theirs inside odometry); 'vs fastest peer' = the fastest peer's total / this total.",
+    ]
     text = "\n".join(lines)
     print(text)
     (Path(__file__).parent / "results" / "peers.md").write_text(text + "\n")

@@ -27,7 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from shelfscan.config import load_yaml
+from shelfscan.files import load_yaml
 from shelfscan.sim.datasets import ensure_recordings
 from shelfscan.sweep.grid import GRIDS, expand
 from shelfscan.sweep.runner import REFERENCE_FOLDER, execute, expected_cost_s, reference_projection, run_one
@@ -54,7 +54,7 @@ def stage_seconds(store: Store) -> dict[float, dict[str, float]]:
         summary = json.loads(next((store.artefacts / row["key"]).glob("*/summary.json")).read_text())
         seconds = stages.setdefault(row["param_voxel_size_m"], dict.fromkeys(STAGES, 0.0) | {"run": 0.0})
         # per_frame lists integrated frames; the shared ones (integrated, all of them) come first
-        for frame in summary["per_frame"][int(row["frames_shared"] or 0):]:
+        for frame in summary["per_frame"][int(row["frames_shared"] or 0) :]:
             for stage in STAGES[:-1]:
                 seconds[stage] += frame.get(f"{stage}_ms", 0.0) / 1e3
         seconds["projection"] += summary["timings_ms"]["projection"] / 1e3
@@ -73,8 +73,10 @@ def timed_sweep(specs, data: Path, workers: int, references: Path | None, warm_s
     store = Store(Path(tempfile.mkdtemp(prefix=f"sweep-bench-{workers}-")) / "r.sqlite")
     if references is not None:
         shutil.copytree(references, store.artefacts / REFERENCE_FOLDER)
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-            Client(cluster) as client:
+    with (
+        LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+        Client(cluster) as client,
+    ):
         client.run(_warm_worker, warm_specs, str(data))
         start = time.perf_counter()
         execute(specs, data, store, scheduler=cluster.scheduler_address, progress=False)  # the sweep's own engine
@@ -84,8 +86,12 @@ def timed_sweep(specs, data: Path, workers: int, references: Path | None, warm_s
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--recordings", nargs="+", default=["ideal_left_2-boxes", "realistic_left_2-boxes"],
-                        help="the recordings whose runs are the sample")
+    parser.add_argument(
+        "--recordings",
+        nargs="+",
+        default=["ideal_left_2-boxes", "realistic_left_2-boxes"],
+        help="the recordings whose runs are the sample",
+    )
     parser.add_argument("--full", action="store_true", help="then the whole thesis grid on 2 workers (~55 min)")
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "shelfscan-calibration")
     args = parser.parse_args()
@@ -97,8 +103,10 @@ def main() -> int:
         parser.error(f"--recordings: {', '.join(unknown)} not in the thesis dataset ({', '.join(names)})")
     sample = [s for s in full if s.recording in args.recordings]
     # warmed on a recording outside the sample: its workers' first recordings are read on the clock
-    warm_specs = [min((s for s in full if s.approach == a and s.recording not in args.recordings),
-                      key=expected_cost_s) for a in sorted({s.approach for s in full})]
+    warm_specs = [
+        min((s for s in full if s.approach == a and s.recording not in args.recordings), key=expected_cost_s)
+        for a in sorted({s.approach for s in full})
+    ]
 
     # numba's cache, then the sample's references, each timed
     _warm_worker(warm_specs, str(data))
@@ -135,24 +143,36 @@ def main() -> int:
     mean_reference = sum(reference_s) / max(1, len(reference_s))
     serial = sum(mean[a] * counts[a] for a in mean) + grid_references * mean_reference
     speedup = wall1 / wall2
-    lines = ["Sweep throughput on this machine (2 cores), `python bench/sweep.py --recordings "
-             f"{' '.join(args.recordings)}`: every thesis-grid run of these recordings, one sweep with 1 and "
-             "one with 2 Dask workers (warmed workers; the sample's references made beforehand).", "",
-             "| workers | runs | wall s | runs/s |", "|---:|---:|---:|---:|",
-             f"| 1 | {len(rows1)} | {wall1:.1f} | {len(rows1) / wall1:.3f} |",
-             f"| 2 | {len(rows2)} | {wall2:.1f} | {len(rows2) / wall2:.3f} |", "",
-             f"Speed-up of 2 workers over 1: {speedup:.2f}x.",
-             "Mean seconds per run (1 worker): " + ", ".join(f"{a} {m:.2f} s" for a, m in mean.items())
-             + f"; a reference {mean_reference:.2f} s ({grid_references} in the grid).",
-             f"Extrapolated full thesis grid ({len(full)} runs): {serial / 3600:.2f} h on 1 worker, "
-             f"{serial / speedup / 60:.0f} min on 2 (target: 45 min).", "",
-             "Where the KinectFusion runs' own seconds went (1 worker; per-frame timings of the frames each "
-             "computed itself, and the direct projection):", "",
-             "| voxel | " + " | ".join(STAGES) + " | rest | run |", "|---:" * (len(STAGES) + 3) + "|"]
+    lines = [
+        "Sweep throughput on this machine (2 cores), `python bench/sweep.py --recordings "
+        f"{' '.join(args.recordings)}`: every thesis-grid run of these recordings, one sweep with 1 and "
+        "one with 2 Dask workers (warmed workers; the sample's references made beforehand).",
+        "",
+        "| workers | runs | wall s | runs/s |",
+        "|---:|---:|---:|---:|",
+        f"| 1 | {len(rows1)} | {wall1:.1f} | {len(rows1) / wall1:.3f} |",
+        f"| 2 | {len(rows2)} | {wall2:.1f} | {len(rows2) / wall2:.3f} |",
+        "",
+        f"Speed-up of 2 workers over 1: {speedup:.2f}x.",
+        "Mean seconds per run (1 worker): "
+        + ", ".join(f"{a} {m:.2f} s" for a, m in mean.items())
+        + f"; a reference {mean_reference:.2f} s ({grid_references} in the grid).",
+        f"Extrapolated full thesis grid ({len(full)} runs): {serial / 3600:.2f} h on 1 worker, "
+        f"{serial / speedup / 60:.0f} min on 2 (target: 45 min).",
+        "",
+        "Where the KinectFusion runs' own seconds went (1 worker; per-frame timings of the frames each "
+        "computed itself, and the direct projection):",
+        "",
+        "| voxel | " + " | ".join(STAGES) + " | rest | run |",
+        "|---:" * (len(STAGES) + 3) + "|",
+    ]
     for voxel, seconds in sorted(stages.items()):
         rest = seconds["run"] - sum(seconds[stage] for stage in STAGES)
-        lines.append(f"| {1e3 * voxel:g} mm | " + " | ".join(f"{seconds[stage]:.1f}" for stage in STAGES)
-                     + f" | {rest:.1f} | {seconds['run']:.1f} |")
+        lines.append(
+            f"| {1e3 * voxel:g} mm | "
+            + " | ".join(f"{seconds[stage]:.1f}" for stage in STAGES)
+            + f" | {rest:.1f} | {seconds['run']:.1f} |"
+        )
     text = "\n".join(lines)
     print(text)
     (RESULTS / "sweep.md").write_text(text + "\n")
@@ -161,10 +181,12 @@ def main() -> int:
         wall, store = timed_sweep(full, data, 2, None, warm_specs)
         rows = store.rows()
         failed = sum(r["status"] != "ok" for r in rows)
-        text = (f"Whole thesis grid on this machine (2 cores), `python bench/sweep.py --full`: {len(rows)} runs "
-                f"({failed} failed) on 2 warmed Dask workers, a fresh store, references made by the runs: "
-                f"{wall:.0f} s = {wall / 60:.1f} min wall, {len(rows) / wall:.3f} runs/s (target: 45 min; "
-                f"the sample above extrapolated {serial / speedup / 60:.0f} min).")
+        text = (
+            f"Whole thesis grid on this machine (2 cores), `python bench/sweep.py --full`: {len(rows)} runs "
+            f"({failed} failed) on 2 warmed Dask workers, a fresh store, references made by the runs: "
+            f"{wall:.0f} s = {wall / 60:.1f} min wall, {len(rows) / wall:.3f} runs/s (target: 45 min; "
+            f"the sample above extrapolated {serial / speedup / 60:.0f} min)."
+        )
         print(text)
         (RESULTS / "sweep-full.md").write_text(text + "\n")
     return 0

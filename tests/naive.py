@@ -61,15 +61,15 @@ def bilateral_filter(depth, kernel_size, sigma_depth, sigma_spatial):
     filled = np.where(depth > 0, depth, 0.0).astype(np.float64)
     padded = np.pad(filled, r, mode="reflect")  # numpy's "reflect" is OpenCV's REFLECT_101
     out = np.full_like(depth, np.nan)
-    dv, du = np.mgrid[-r: r + 1, -r: r + 1]
-    inside = du ** 2 + dv ** 2 <= r * r
+    dv, du = np.mgrid[-r : r + 1, -r : r + 1]
+    inside = du**2 + dv**2 <= r * r
     for v in range(h):
         for u in range(w):
             d0 = filled[v, u]
             if not d0 > 0:
                 continue
-            win = padded[v: v + 2 * r + 1, u: u + 2 * r + 1]
-            wgt = np.exp(-(du ** 2 + dv ** 2) / (2 * sigma_spatial ** 2) - (win - d0) ** 2 / (2 * sigma_depth ** 2))
+            win = padded[v : v + 2 * r + 1, u : u + 2 * r + 1]
+            wgt = np.exp(-(du**2 + dv**2) / (2 * sigma_spatial**2) - (win - d0) ** 2 / (2 * sigma_depth**2))
             wgt = np.where(inside, wgt, 0.0)
             out[v, u] = (wgt * win).sum() / wgt.sum()
     return out
@@ -102,8 +102,13 @@ def vertex_normal_maps(depth, camera):
 
 def integrate_blocks(depth, camera, T_C_V, voxel, trunc, max_weight, blocks, tsdf, weight, block=8, trunc_behind=None):
     for bi, bj, bk in blocks:
-        idx = np.stack(np.meshgrid(*[np.arange(b * block, min((b + 1) * block, n)) for b, n in
-                                     zip((bi, bj, bk), tsdf.shape)], indexing="ij"), -1).reshape(-1, 3)
+        idx = np.stack(
+            np.meshgrid(
+                *[np.arange(b * block, min((b + 1) * block, n)) for b, n in zip((bi, bj, bk), tsdf.shape)],
+                indexing="ij",
+            ),
+            -1,
+        ).reshape(-1, 3)
         p = ((idx + 0.5) * voxel) @ T_C_V[:3, :3].T + T_C_V[:3, 3]
         front = p[:, 2] > 0
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -155,8 +160,9 @@ def raycast_depth(T_V_C, camera, tsdf, voxel, max_range, step):
     return out.reshape(camera.height, camera.width)
 
 
-def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, model_camera, dist, cos_angle,
-               huber_delta=0.0):
+def icp_reduce(
+    vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, model_camera, dist, cos_angle, huber_delta=0.0
+):
     ok = np.isfinite(normals[..., 0])
     v, n = vertices[ok].astype(np.float64), normals[ok].astype(np.float64)
     p = v @ T_W_C[:3, :3].T + T_W_C[:3, 3]
@@ -169,7 +175,7 @@ def icp_reduce(vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, m
     p, rn, mu, mv = p[inside], rn[inside], mu[inside].astype(int), mv[inside].astype(int)
     m, mn = model_vertices[mv, mu].astype(np.float64), model_normals[mv, mu].astype(np.float64)
     diff = m - p
-    use = np.isfinite(mn[:, 0]) & (np.sum(diff ** 2, 1) <= dist ** 2) & (np.sum(rn * mn, 1) >= cos_angle)
+    use = np.isfinite(mn[:, 0]) & (np.sum(diff**2, 1) <= dist**2) & (np.sum(rn * mn, 1) >= cos_angle)
     p, mn, diff = p[use], mn[use], diff[use]
     J = np.hstack([np.cross(p, mn), mn])
     r = np.sum(mn * diff, 1)

@@ -8,8 +8,8 @@ import yaml
 from rosbags.rosbag1 import Writer
 
 from shelfscan import geometry
-from shelfscan.config import AssistedParams, ReplayOptions, Topics, UpdateRule
 from shelfscan.compartment import Compartment, load_compartments
+from shelfscan.config import AssistedParams, ReplayOptions, Topics, UpdateRule
 from shelfscan.evaluation import metrics
 from shelfscan.evaluation.evaluate import evaluate_run
 from shelfscan.io import tum
@@ -47,8 +47,7 @@ def test_downsampled_travel_is_measured_over_the_same_frames(thesis_pair, tmp_pa
     """Every 8th image ends the run up to 7 images before the recording does: the true travel it is
     scored against is the truth's over the frames the run integrated, not the recording's."""
     name = "ideal_left_4-stacks"
-    _, m = _run(thesis_pair / f"{name}.bag", thesis_pair / f"{name}.yaml", tmp_path, voxel_size_m=0.004,
-                downsample=8)
+    _, m = _run(thesis_pair / f"{name}.bag", thesis_pair / f"{name}.yaml", tmp_path, voxel_size_m=0.004, downsample=8)
     assert m["frames_integrated"] == 19
     assert m["travel_estimated_m"] == pytest.approx(m["travel_true_m"], abs=1e-4)
     whole_recording = yaml.safe_load((thesis_pair / f"{name}.yaml").read_text())["true_travel_m"]
@@ -91,8 +90,7 @@ def test_ros2_bags_give_the_same_projection(tmp_path, fmt):
 
 def test_downsampling_keeps_every_nth_image(smoke_dir, tmp_path):
     name = "ideal_left_2-boxes"
-    result, m = _run(smoke_dir / f"{name}.bag", smoke_dir / f"{name}.yaml", tmp_path, voxel_size_m=0.01,
-                     downsample=4)
+    result, m = _run(smoke_dir / f"{name}.bag", smoke_dir / f"{name}.yaml", tmp_path, voxel_size_m=0.01, downsample=4)
     stamps, _ = result.aggregator.states["shelf_1_c2"].trajectory()
     gt_stamps, _ = tum.read_tum(smoke_dir / f"{name}.gt.tum")
     np.testing.assert_array_equal(stamps, gt_stamps[::4])
@@ -100,15 +98,21 @@ def test_downsampling_keeps_every_nth_image(smoke_dir, tmp_path):
 
 def test_several_compartments_each_get_their_own_model(smoke_dir, tmp_path):
     name = "ideal_left_2-boxes"
-    single = replay(smoke_dir / f"{name}.bag", load_compartments(smoke_dir / f"{name}.yaml"), "assisted",
-                    AssistedParams(voxel_size_m=0.01))
+    single = replay(
+        smoke_dir / f"{name}.bag",
+        load_compartments(smoke_dir / f"{name}.yaml"),
+        "assisted",
+        AssistedParams(voxel_size_m=0.01),
+    )
     # the shelf frame itself is a second, larger "compartment" one board lower
     both = [*load_compartments(smoke_dir / f"{name}.yaml"), Compartment("shelf_1", 2.0, 0.6, 2.0)]
     result = replay(smoke_dir / f"{name}.bag", both, "assisted", AssistedParams(voxel_size_m=0.01))
     summaries = write_outputs(result, tmp_path, ReplayOptions())
     assert set(summaries) == {"shelf_1_c2", "shelf_1"}
-    np.testing.assert_array_equal(result.aggregator.states["shelf_1_c2"].model.projection(),
-                                  single.aggregator.states["shelf_1_c2"].model.projection())
+    np.testing.assert_array_equal(
+        result.aggregator.states["shelf_1_c2"].model.projection(),
+        single.aggregator.states["shelf_1_c2"].model.projection(),
+    )
     for frame_id in summaries:
         for artefact in ("trajectory.tum", "projection.npy", "projection.png", "cloud.ply", "summary.json"):
             assert (tmp_path / frame_id / artefact).stat().st_size > 0
@@ -119,6 +123,7 @@ def test_several_compartments_each_get_their_own_model(smoke_dir, tmp_path):
 
 
 # --- a bag from another tool --------------------------------------------------------------------
+
 
 def _write_foreign_bag(path, scene, *, tf_gap_s=None):
     """Other frame names, 32FC1 with NaN holes, fx != fy, tf at 10 Hz, images at 15 Hz, written with
@@ -137,17 +142,24 @@ def _write_foreign_bag(path, scene, *, tf_gap_s=None):
 
     def header(t, frame, seq=0):
         sec, nsec = divmod(int(round((500.0 + t) * 1e9)), 10**9)
-        return T["std_msgs/msg/Header"](seq=seq, stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
-                                       frame_id=frame)
+        return T["std_msgs/msg/Header"](
+            seq=seq, stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id=frame
+        )
 
     def tf_msg(t, links):
         out = []
         for parent, child, M in links:
             tr, q = geometry.to_quat(M)
-            out.append(T["geometry_msgs/msg/TransformStamped"](
-                header=header(t, parent), child_frame_id=child, transform=T["geometry_msgs/msg/Transform"](
-                    translation=T["geometry_msgs/msg/Vector3"](x=tr[0], y=tr[1], z=tr[2]),
-                    rotation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))))
+            out.append(
+                T["geometry_msgs/msg/TransformStamped"](
+                    header=header(t, parent),
+                    child_frame_id=child,
+                    transform=T["geometry_msgs/msg/Transform"](
+                        translation=T["geometry_msgs/msg/Vector3"](x=tr[0], y=tr[1], z=tr[2]),
+                        rotation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
+                    ),
+                )
+            )
         return store.serialize_ros1(T["tf2_msgs/msg/TFMessage"](transforms=out), "tf2_msgs/msg/TFMessage")
 
     cam = geometry.PinholeCamera(width, height, fx, fy, cx, cy)
@@ -173,15 +185,28 @@ def _write_foreign_bag(path, scene, *, tf_gap_s=None):
             depth, _ = render_depth(cam, pose(t), lo, hi, 4.0)
             depth = depth.astype(np.float32)
             depth[rng.random(depth.shape) < 0.05] = np.nan
-            img = T["sensor_msgs/msg/Image"](header=header(t, "kinect_optical"), height=height, width=width,
-                                             encoding="32FC1", is_bigendian=0, step=width * 4,
-                                             data=depth.view(np.uint8).reshape(-1))
+            img = T["sensor_msgs/msg/Image"](
+                header=header(t, "kinect_optical"),
+                height=height,
+                width=width,
+                encoding="32FC1",
+                is_bigendian=0,
+                step=width * 4,
+                data=depth.view(np.uint8).reshape(-1),
+            )
             info = T["sensor_msgs/msg/CameraInfo"](
-                header=header(t, "kinect_optical"), height=height, width=width, distortion_model="plumb_bob",
-                D=np.zeros(5), K=np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1.0]), R=np.eye(3).reshape(-1),
-                P=np.array([fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0.0]), binning_x=0, binning_y=0,
-                roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
-                                                           do_rectify=False))
+                header=header(t, "kinect_optical"),
+                height=height,
+                width=width,
+                distortion_model="plumb_bob",
+                D=np.zeros(5),
+                K=np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1.0]),
+                R=np.eye(3).reshape(-1),
+                P=np.array([fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0.0]),
+                binning_x=0,
+                binning_y=0,
+                roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+            )
             w.write(c_img, ns(t), store.serialize_ros1(img, "sensor_msgs/msg/Image"))
             w.write(c_info, ns(t), store.serialize_ros1(info, "sensor_msgs/msg/CameraInfo"))
     return len(image_times)

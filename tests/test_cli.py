@@ -10,9 +10,10 @@ from pathlib import Path
 import numpy as np
 from rosbags.rosbag1 import Writer
 
-from conftest import run_cli
 from shelfscan.io import tum
 from shelfscan.io.bag import typestore_for
+
+from conftest import run_cli
 
 NAME = "ideal_left_2-boxes"
 
@@ -29,13 +30,31 @@ def _assert_one_line_error(proc, *fragments):
 def test_simulate_reconstruct_evaluate(tmp_path):
     run_cli("simulate", tmp_path / "data", "--dataset", "smoke", "--only", NAME, check_rc=0)
     data = tmp_path / "data"
-    proc = run_cli("reconstruct", data / f"{NAME}.bag", "--compartments", data / f"{NAME}.yaml",
-                   "--approach", "assisted", "--out", tmp_path / "run", "--voxel-size", "0.01", check_rc=0)
+    proc = run_cli(
+        "reconstruct",
+        data / f"{NAME}.bag",
+        "--compartments",
+        data / f"{NAME}.yaml",
+        "--approach",
+        "assisted",
+        "--out",
+        tmp_path / "run",
+        "--voxel-size",
+        "0.01",
+        check_rc=0,
+    )
     assert "shelf_1_c2" in proc.stdout
     D = np.load(tmp_path / "run" / "shelf_1_c2" / "projection.npy")
     assert D.dtype == np.float32 and D.shape == (141, 37)
-    proc = run_cli("evaluate", tmp_path / "run", "--recording", data / f"{NAME}.yaml",
-                   "--reference", tmp_path / "run" / "shelf_1_c2" / "projection.npy", check_rc=0)
+    proc = run_cli(
+        "evaluate",
+        tmp_path / "run",
+        "--recording",
+        data / f"{NAME}.yaml",
+        "--reference",
+        tmp_path / "run" / "shelf_1_c2" / "projection.npy",
+        check_rc=0,
+    )
     assert "ate_true_m" in proc.stdout
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())["shelf_1_c2"]
     assert metrics["mismatch_reference"] == 0.0  # against itself
@@ -49,15 +68,34 @@ def test_demo_prints_a_results_table(tmp_path):
 
 def test_true_ate_equals_evo_ape(smoke_dir, tmp_path):
     name = "realistic_left_2-boxes"
-    run_cli("reconstruct", smoke_dir / f"{name}.bag", "--compartments", smoke_dir / f"{name}.yaml",
-            "--out", tmp_path / "run", "--voxel-size", "0.01", check_rc=0)
+    run_cli(
+        "reconstruct",
+        smoke_dir / f"{name}.bag",
+        "--compartments",
+        smoke_dir / f"{name}.yaml",
+        "--out",
+        tmp_path / "run",
+        "--voxel-size",
+        "0.01",
+        check_rc=0,
+    )
     run_cli("evaluate", tmp_path / "run", "--recording", smoke_dir / f"{name}.yaml", check_rc=0)
     ours = json.loads((tmp_path / "run" / "metrics.json").read_text())["shelf_1_c2"]["ate_true_m"]
     evo_home = tmp_path / "home"
     evo_home.mkdir()
-    subprocess.run([str(Path(sys.executable).with_name("evo_ape")), "tum", str(smoke_dir / f"{name}.gt.tum"),
-                    str(tmp_path / "run" / "shelf_1_c2" / "trajectory.tum"), "--save_results",
-                    str(tmp_path / "ape.zip")], check=True, capture_output=True, env={**os.environ, "HOME": str(evo_home)})
+    subprocess.run(
+        [
+            str(Path(sys.executable).with_name("evo_ape")),
+            "tum",
+            str(smoke_dir / f"{name}.gt.tum"),
+            str(tmp_path / "run" / "shelf_1_c2" / "trajectory.tum"),
+            "--save_results",
+            str(tmp_path / "ape.zip"),
+        ],
+        check=True,
+        capture_output=True,
+        env={**os.environ, "HOME": str(evo_home)},
+    )
     with zipfile.ZipFile(tmp_path / "ape.zip") as z:
         evo_rmse = json.loads(z.read("stats.json"))["rmse"]
     assert ours > 1e-3  # realistic: a real error to compare, not two zeros
@@ -67,8 +105,18 @@ def test_true_ate_equals_evo_ape(smoke_dir, tmp_path):
 def test_reconstruct_tf_drift_option_raises_the_assisted_trajectory(smoke_dir, tmp_path):
     name = "realistic_left_2-boxes"
     for label, extra in (("plain", ()), ("drift", ("--tf-drift-z", "0.03"))):
-        run_cli("reconstruct", smoke_dir / f"{name}.bag", "--compartments", smoke_dir / f"{name}.yaml",
-                "--out", tmp_path / label, "--voxel-size", "0.01", *extra, check_rc=0)
+        run_cli(
+            "reconstruct",
+            smoke_dir / f"{name}.bag",
+            "--compartments",
+            smoke_dir / f"{name}.yaml",
+            "--out",
+            tmp_path / label,
+            "--voxel-size",
+            "0.01",
+            *extra,
+            check_rc=0,
+        )
     stamps, plain = tum.read_tum(tmp_path / "plain" / "shelf_1_c2" / "trajectory.tum")
     _, drifted = tum.read_tum(tmp_path / "drift" / "shelf_1_c2" / "trajectory.tum")
     rise = drifted[:, 2, 3] - plain[:, 2, 3]
@@ -78,6 +126,7 @@ def test_reconstruct_tf_drift_option_raises_the_assisted_trajectory(smoke_dir, t
 
 
 # --- bad input --------------------------------------------------------------------------------
+
 
 def _reconstruct(bag, compartments, out, *extra):
     return run_cli("reconstruct", bag, "--compartments", compartments, "--out", out, "--voxel-size", "0.01", *extra)
@@ -114,8 +163,9 @@ def test_corrupt_bag_keeps_what_was_computed(smoke_dir, tmp_path):
 
 
 def test_missing_topic_lists_the_topics(smoke_dir, tmp_path):
-    proc = _reconstruct(smoke_dir / f"{NAME}.bag", smoke_dir / f"{NAME}.yaml", tmp_path / "o",
-                        "--topic-image", "/camera/depth")
+    proc = _reconstruct(
+        smoke_dir / f"{NAME}.bag", smoke_dir / f"{NAME}.yaml", tmp_path / "o", "--topic-image", "/camera/depth"
+    )
     _assert_one_line_error(proc, "'/camera/depth'", "/image_rect (sensor_msgs/msg/Image)", "/tf_static")
 
 
@@ -126,8 +176,16 @@ def test_malformed_compartments_file_names_the_field(smoke_dir, tmp_path):
 
 
 def test_grid_over_the_memory_limit_is_refused_before_allocating(smoke_dir, tmp_path):
-    proc = run_cli("reconstruct", smoke_dir / f"{NAME}.bag", "--compartments", smoke_dir / f"{NAME}.yaml",
-                   "--out", tmp_path / "o", "--voxel-size", "0.0002")
+    proc = run_cli(
+        "reconstruct",
+        smoke_dir / f"{NAME}.bag",
+        "--compartments",
+        smoke_dir / f"{NAME}.yaml",
+        "--out",
+        tmp_path / "o",
+        "--voxel-size",
+        "0.0002",
+    )
     _assert_one_line_error(proc, "voxel_size_m=0.0002", "GiB", "limit")
     assert not (tmp_path / "o").exists()
 
@@ -136,25 +194,47 @@ def _tiny_bag(path, *, encoding="16UC1", info_size=(4, 3), image_size=(4, 3)):
     store = typestore_for(ros1=True)
     T = store.types
     hdr = lambda frame: T["std_msgs/msg/Header"](  # noqa: E731
-        seq=0, stamp=T["builtin_interfaces/msg/Time"](sec=10, nanosec=0), frame_id=frame)
+        seq=0, stamp=T["builtin_interfaces/msg/Time"](sec=10, nanosec=0), frame_id=frame
+    )
     w_img, h_img = image_size
     bpp = {"16UC1": 2, "rgb8": 3, "32FC1": 4}[encoding]
-    img = T["sensor_msgs/msg/Image"](header=hdr("cam"), height=h_img, width=w_img, encoding=encoding,
-                                     is_bigendian=0, step=w_img * bpp, data=np.full(w_img * h_img * bpp, 3, np.uint8))
+    img = T["sensor_msgs/msg/Image"](
+        header=hdr("cam"),
+        height=h_img,
+        width=w_img,
+        encoding=encoding,
+        is_bigendian=0,
+        step=w_img * bpp,
+        data=np.full(w_img * h_img * bpp, 3, np.uint8),
+    )
     w_info, h_info = info_size
     info = T["sensor_msgs/msg/CameraInfo"](
-        header=hdr("cam"), height=h_info, width=w_info, distortion_model="", D=np.zeros(0),
-        K=np.array([2.0, 0, 2, 0, 2, 1.5, 0, 0, 1]), R=np.eye(3).reshape(-1), P=np.zeros(12), binning_x=0,
-        binning_y=0, roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
-                                                                do_rectify=False))
+        header=hdr("cam"),
+        height=h_info,
+        width=w_info,
+        distortion_model="",
+        D=np.zeros(0),
+        K=np.array([2.0, 0, 2, 0, 2, 1.5, 0, 0, 1]),
+        R=np.eye(3).reshape(-1),
+        P=np.zeros(12),
+        binning_x=0,
+        binning_y=0,
+        roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+    )
     ts = T["geometry_msgs/msg/TransformStamped"](
-        header=hdr("c"), child_frame_id="cam", transform=T["geometry_msgs/msg/Transform"](
+        header=hdr("c"),
+        child_frame_id="cam",
+        transform=T["geometry_msgs/msg/Transform"](
             translation=T["geometry_msgs/msg/Vector3"](x=0, y=0, z=0),
-            rotation=T["geometry_msgs/msg/Quaternion"](x=0, y=0, z=0, w=1)))
+            rotation=T["geometry_msgs/msg/Quaternion"](x=0, y=0, z=0, w=1),
+        ),
+    )
     with Writer(path) as w:
-        for topic, msgtype, msg in (("/tf_static", "tf2_msgs/msg/TFMessage", T["tf2_msgs/msg/TFMessage"](transforms=[ts])),
-                                    ("/camera_info", "sensor_msgs/msg/CameraInfo", info),
-                                    ("/image_rect", "sensor_msgs/msg/Image", img)):
+        for topic, msgtype, msg in (
+            ("/tf_static", "tf2_msgs/msg/TFMessage", T["tf2_msgs/msg/TFMessage"](transforms=[ts])),
+            ("/camera_info", "sensor_msgs/msg/CameraInfo", info),
+            ("/image_rect", "sensor_msgs/msg/Image", img),
+        ):
             conn = w.add_connection(topic, msgtype, typestore=store)
             w.write(conn, 10 * 10**9, store.serialize_ros1(msg, msgtype))
     comp = path.with_suffix(".yaml")

@@ -5,12 +5,13 @@ import json
 import numpy as np
 import yaml
 
-from conftest import run_cli
-from shelfscan.config import FusedParams, KinfuParams
 from shelfscan.compartment import Compartment, load_compartments
+from shelfscan.config import FusedParams, KinfuParams
 from shelfscan.evaluation import metrics
 from shelfscan.replay import replay
 from shelfscan.sim.datasets import DATASETS, simulate_recording
+
+from conftest import run_cli
 
 
 def _travel_ratio(tmp_path, approach, params, arrangement="empty"):
@@ -42,9 +43,21 @@ def test_diagnostics_say_what_depth_constrained(tmp_path):
 
 def test_fused_needs_tf_for_every_frame(smoke_dir, tmp_path):
     name = "ideal_left_2-boxes"
-    proc = run_cli("reconstruct", smoke_dir / f"{name}.bag", "--compartments", smoke_dir / f"{name}.yaml",
-                   "--approach", "fused", "--voxel-size", "0.01", "--set", "huber_delta_m=0.005",
-                   "--out", tmp_path, check_rc=0)
+    proc = run_cli(
+        "reconstruct",
+        smoke_dir / f"{name}.bag",
+        "--compartments",
+        smoke_dir / f"{name}.yaml",
+        "--approach",
+        "fused",
+        "--voxel-size",
+        "0.01",
+        "--set",
+        "huber_delta_m=0.005",
+        "--out",
+        tmp_path,
+        check_rc=0,
+    )
     assert "shelf_1_c2" in proc.stdout
     summary = json.loads((tmp_path / "shelf_1_c2" / "summary.json").read_text())
     assert summary["approach"] == "fused" and summary["parameters"]["huber_delta_m"] == 0.005
@@ -66,7 +79,9 @@ def test_anchor_is_the_least_squares_fit_of_tracked_to_tf_poses():
     T_C_M_true = geometry.transform(Rotation.from_rotvec([0.002, -0.001, 0.003]).as_matrix(), [0.004, -0.003, 0.001])
     hints, tracked = [], []
     for n in range(60):  # a scan along x, tf off by a few mm of zero-mean noise per frame
-        T_M = geometry.transform(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), [-0.7 + 0.02 * n, 0.45, 0.15])
+        T_M = geometry.transform(
+            Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), [-0.7 + 0.02 * n, 0.45, 0.15]
+        )
         noise = geometry.transform(Rotation.from_rotvec(rng.normal(0, 0.0005, 3)).as_matrix(), rng.normal(0, 0.0025, 3))
         hints.append(noise @ T_C_M_true @ T_M)
         tracked.append(T_M)
@@ -94,8 +109,9 @@ def test_anchor_is_the_least_squares_fit_of_tracked_to_tf_poses():
     # re-anchoring off: the model frame stays where the first tf pose put it
     from shelfscan.recon.approaches.fused import FusedModel
 
-    off = FusedModel(Compartment("c", 0.4, 0.3, 0.2), FusedParams(voxel_size_m=0.02, reanchor=False,
-                                                                  structure_anchor=False))
+    off = FusedModel(
+        Compartment("c", 0.4, 0.3, 0.2), FusedParams(voxel_size_m=0.02, reanchor=False, structure_anchor=False)
+    )
     off.anchor.add(0, hints[0], tracked[0])
     off.anchor.add(33_000_000, hints[1], tracked[1])
     assert np.array_equal(off.T_C_M(), np.eye(4))
@@ -158,8 +174,10 @@ def test_structure_offset_puts_the_model_faces_on_the_compartment():
     # the points: along the travel axis the faces count alike, across it all votes do
     left = normals[:, 0] > 0.5
     right = np.concatenate([points[normals[:, 0] < -0.5] + [0.004, 0, 0]] * 3)
-    skewed = (np.concatenate([points[left], right]),
-              np.concatenate([normals[left], np.tile([-1.0, 0, 0], (len(right), 1))]))
+    skewed = (
+        np.concatenate([points[left], right]),
+        np.concatenate([normals[left], np.tile([-1.0, 0, 0], (len(right), 1))]),
+    )
     found, _ = structure_offset(*skewed, compartment, 0.015, 200, travel_axis=0)
     assert abs(found[0] - (-offset[0] - 0.002)) < 2e-4
     found, _ = structure_offset(*skewed, compartment, 0.015, 200, travel_axis=2)
@@ -176,9 +194,23 @@ def test_structure_anchor_moves_every_output_and_is_reported(tmp_path):
     runs = {}
     for on in (False, True):
         out = tmp_path / f"out-{on}"
-        assert run_cli("reconstruct", str(tmp_path / f"{y.stem}.bag"), "--compartments", str(y), "--approach",
-                       "fused", "--voxel-size", "0.01", "--set", f"structure_anchor={str(on).lower()}",
-                       "--out", str(out)).returncode == 0
+        assert (
+            run_cli(
+                "reconstruct",
+                str(tmp_path / f"{y.stem}.bag"),
+                "--compartments",
+                str(y),
+                "--approach",
+                "fused",
+                "--voxel-size",
+                "0.01",
+                "--set",
+                f"structure_anchor={str(on).lower()}",
+                "--out",
+                str(out),
+            ).returncode
+            == 0
+        )
         runs[on] = json.loads((out / "shelf_1_c2" / "summary.json").read_text())["model"]["anchor"]
     assert "structure_offset_m" not in runs[False]
     offset = np.array(runs[True]["structure_offset_m"])
@@ -231,8 +263,9 @@ def test_structure_anchor_weighs_each_axis_by_what_the_depth_constrained(tmp_pat
         # the reported offset is the weighted one: unweighted, it is the faces' offset alone
         state.model.params = dataclasses.replace(state.model.params, structure_weight_by_constraint=False)
         raw = state.model.summary()["anchor"]
-        np.testing.assert_allclose(info["structure_offset_m"],
-                                   np.array(raw["structure_offset_m"]) * info["structure_weight"], atol=1e-12)
+        np.testing.assert_allclose(
+            info["structure_offset_m"], np.array(raw["structure_offset_m"]) * info["structure_weight"], atol=1e-12
+        )
     # the smoke compartment is narrow: its pillars leave x to tf in a quarter of the frames
     assert shares["empty"][0] > 0.1 and shares["4-boxes"][0] < 0.05
     assert (shares["empty"][1:] < 0.05).all()

@@ -72,16 +72,19 @@ def test_ply_roundtrip(tmp_path):
     np.testing.assert_array_equal(back["hits"], np.arange(10))
 
 
-@pytest.mark.parametrize("text, match", [
-    ("shelves: []", "missing top-level key 'compartments'"),
-    ("compartments: []", "non-empty list"),
-    ("compartments:\n  - size: [1, 2, 3]", r"compartments\[0\]\.frame_id"),
-    ("compartments:\n  - frame_id: a\n    size: [1, 2]", r"compartments\[0\]\.size"),
-    ("compartments:\n  - frame_id: a\n    size: [1, -2, 3]", r"compartments\[0\]\.size\[1\]"),
-    ("compartments:\n  - frame_id: a\n    size: [1, x, 3]", r"compartments\[0\]\.size\[1\]"),
-    ("compartments:\n  - {frame_id: a, size: [1, 2, 3]}\n  - {frame_id: a, size: [1, 2, 3]}", "listed twice"),
-    ("compartments: [", "not valid YAML"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("shelves: []", "missing top-level key 'compartments'"),
+        ("compartments: []", "non-empty list"),
+        ("compartments:\n  - size: [1, 2, 3]", r"compartments\[0\]\.frame_id"),
+        ("compartments:\n  - frame_id: a\n    size: [1, 2]", r"compartments\[0\]\.size"),
+        ("compartments:\n  - frame_id: a\n    size: [1, -2, 3]", r"compartments\[0\]\.size\[1\]"),
+        ("compartments:\n  - frame_id: a\n    size: [1, x, 3]", r"compartments\[0\]\.size\[1\]"),
+        ("compartments:\n  - {frame_id: a, size: [1, 2, 3]}\n  - {frame_id: a, size: [1, 2, 3]}", "listed twice"),
+        ("compartments: [", "not valid YAML"),
+    ],
+)
 def test_compartments_file_errors_name_the_field(tmp_path, text, match):
     path = tmp_path / "c.yaml"
     path.write_text(text)
@@ -91,8 +94,10 @@ def test_compartments_file_errors_name_the_field(tmp_path, text, match):
 
 def test_compartments_file_fixed_format(tmp_path):
     path = tmp_path / "c.yaml"
-    path.write_text("compartments:\n  - frame_id: rack_a_c3   # comment\n    size: [1.0, 0.45, 0.30]\n"
-                    "  - frame_id: /rack_a_c4\n    size: [1, 1, 1]\n")
+    path.write_text(
+        "compartments:\n  - frame_id: rack_a_c3   # comment\n    size: [1.0, 0.45, 0.30]\n"
+        "  - frame_id: /rack_a_c4\n    size: [1, 1, 1]\n"
+    )
     a, b = load_compartments(path)
     assert (a.frame_id, a.width_m, a.depth_m, a.height_m) == ("rack_a_c3", 1.0, 0.45, 0.30)
     assert b.frame_id == "rack_a_c4"

@@ -3,13 +3,14 @@
 import numpy as np
 import pytest
 
-import naive
 from shelfscan import geometry
 from shelfscan.compartment import Compartment
 from shelfscan.geometry import PinholeCamera
 from shelfscan.recon.grid import VoxelGrid
 from shelfscan.recon.occupancy import integrate_points
 from shelfscan.recon.projection import project_first_hit
+
+import naive
 
 CAMERA = PinholeCamera(12, 9, 10.0, 11.0, 5.5, 4.0)
 GRID = VoxelGrid.for_compartment(Compartment("c", 0.4, 0.3, 0.2), 0.02)
@@ -60,11 +61,20 @@ def test_integrate_points_on_voxel_borders(seed):
 def test_integrate_invalid_only_and_empty_view():
     counts = np.zeros(GRID.shape, np.uint16)
     invalid = np.array([np.nan, 0, -1, np.inf], np.float32)[np.arange(CAMERA.width * CAMERA.height) % 4]
-    assert integrate_points(depth_m=invalid.reshape(CAMERA.height, CAMERA.width), camera=CAMERA, T_C_S=T_C_S, grid=GRID, counts=counts) == 0
+    assert (
+        integrate_points(
+            depth_m=invalid.reshape(CAMERA.height, CAMERA.width), camera=CAMERA, T_C_S=T_C_S, grid=GRID, counts=counts
+        )
+        == 0
+    )
     # a sensor 5 m away: every point falls outside the compartment
     depth = np.full((CAMERA.height, CAMERA.width), 0.6, np.float32)
     far = geometry.transform(None, (0, 5.0, 0)) @ T_C_S
-    assert integrate_points(depth_m=depth, camera=CAMERA, T_C_S=far, grid=GRID, counts=counts) == naive.integrate_points(depth, CAMERA, far, GRID, counts) == 0
+    assert (
+        integrate_points(depth_m=depth, camera=CAMERA, T_C_S=far, grid=GRID, counts=counts)
+        == naive.integrate_points(depth, CAMERA, far, GRID, counts)
+        == 0
+    )
     assert counts.sum() == 0
 
 
@@ -82,7 +92,9 @@ def test_integrate_rejects_wrong_inputs():
     with pytest.raises(ValueError, match="camera"):
         integrate_points(depth_m=np.zeros((8, 12), np.float32), camera=CAMERA, T_C_S=T_C_S, grid=GRID, counts=counts)
     with pytest.raises(TypeError, match="uint16"):
-        integrate_points(depth_m=np.zeros((9, 12), np.float32), camera=CAMERA, T_C_S=T_C_S, grid=GRID, counts=counts.astype(np.int32))
+        integrate_points(
+            depth_m=np.zeros((9, 12), np.float32), camera=CAMERA, T_C_S=T_C_S, grid=GRID, counts=counts.astype(np.int32)
+        )
 
 
 @pytest.mark.parametrize("min_hits", [1, 2, 5])
@@ -91,8 +103,9 @@ def test_projection_matches_naive(seed, min_hits):
     rng = np.random.default_rng(seed)
     counts = (rng.random(GRID.shape) < 0.05).astype(np.uint16) * rng.integers(1, 7, GRID.shape).astype(np.uint16)
     counts[3] = 0  # a whole slice of empty rows
-    np.testing.assert_array_equal(project_first_hit(counts=counts, min_hits=min_hits, grid=GRID),
-                                  naive.project_first_hit(counts, min_hits, 0.02))
+    np.testing.assert_array_equal(
+        project_first_hit(counts=counts, min_hits=min_hits, grid=GRID), naive.project_first_hit(counts, min_hits, 0.02)
+    )
 
 
 def test_projection_of_empty_grid_is_alg2_fallthrough():

@@ -10,22 +10,26 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_cli
 from shelfscan.aggregator import SceneAggregator
-from shelfscan.config import KinfuParams, ProjectionMethod
 from shelfscan.compartment import Compartment, load_compartments
+from shelfscan.config import KinfuParams, ProjectionMethod
 from shelfscan.evaluation import metrics
 from shelfscan.io.bag import BagRecording
 from shelfscan.io.images import DepthFrame
-from shelfscan.replay import replay
 from shelfscan.recon.approaches.kinfu import KinfuModel
+from shelfscan.replay import replay
 from shelfscan.sim.datasets import scene_from_yaml
 from shelfscan.sim.scene import analytic_projection, edge_mask
 from shelfscan.tf import TfBuffer
 
+from conftest import run_cli
+
 # shared/ sits beside the checkout (as in CI); SHELFSCAN_SHARED points elsewhere
-TUM = Path(os.environ.get("SHELFSCAN_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data" / \
-    "tum_fr1_xyz_head37"
+TUM = (
+    Path(os.environ.get("SHELFSCAN_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+    / "data"
+    / "tum_fr1_xyz_head37"
+)
 # Published KinectFusion-style depth-only trackers reach about 2 cm ATE on the whole fr1/xyz
 # sequence (Whelan et al., Kintinuous, 2012: 0.017 m); 37 frames of it should not do worse.
 # Standing still at the first pose scores 0.25 m, so the bound shows real tracking.
@@ -35,15 +39,36 @@ TUM_ATE_BOUND_M = 0.02
 @pytest.mark.skipif(not TUM.exists() and not os.environ.get("CI"), reason="shared TUM data not present")
 def test_tum_fr1_xyz_head37_tracks_every_frame(tmp_path):
     assert TUM.exists(), f"{TUM}: the shared TUM data must be beside the checkout in CI"
-    run_cli("reconstruct", TUM, "--approach", "kinfu", "--voxel-size", "0.01", "--volume-size", "3.0",
-            "--out", tmp_path, check_rc=0)
+    run_cli(
+        "reconstruct",
+        TUM,
+        "--approach",
+        "kinfu",
+        "--voxel-size",
+        "0.01",
+        "--volume-size",
+        "3.0",
+        "--out",
+        tmp_path,
+        check_rc=0,
+    )
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["frames"]["integrated"] == 37 and not summary["frames"]["skipped"]
     home = tmp_path / "home"
     home.mkdir()
-    subprocess.run([str(Path(sys.executable).with_name("evo_ape")), "tum", str(TUM / "groundtruth.txt"),
-                    str(tmp_path / "trajectory.tum"), "--save_results", str(tmp_path / "ape.zip")],
-                   check=True, capture_output=True, env={**os.environ, "HOME": str(home)})
+    subprocess.run(
+        [
+            str(Path(sys.executable).with_name("evo_ape")),
+            "tum",
+            str(TUM / "groundtruth.txt"),
+            str(tmp_path / "trajectory.tum"),
+            "--save_results",
+            str(tmp_path / "ape.zip"),
+        ],
+        check=True,
+        capture_output=True,
+        env={**os.environ, "HOME": str(home)},
+    )
     with zipfile.ZipFile(tmp_path / "ape.zip") as z:
         stats = json.loads(z.read("stats.json"))
     assert stats["rmse"] < TUM_ATE_BOUND_M
@@ -134,24 +159,71 @@ def test_volume_at_2mm_fits_300MB():
 
 def test_cli_kinfu_with_parameters(smoke_dir, tmp_path):
     name = "ideal_left_2-boxes"
-    run_cli("reconstruct", smoke_dir / f"{name}.bag", "--compartments", smoke_dir / f"{name}.yaml",
-            "--approach", "kinfu", "--voxel-size", "0.01", "--set", "icp_iterations=5,3,2",
-            "--set", "projection=points", "--out", tmp_path, check_rc=0)
+    run_cli(
+        "reconstruct",
+        smoke_dir / f"{name}.bag",
+        "--compartments",
+        smoke_dir / f"{name}.yaml",
+        "--approach",
+        "kinfu",
+        "--voxel-size",
+        "0.01",
+        "--set",
+        "icp_iterations=5,3,2",
+        "--set",
+        "projection=points",
+        "--out",
+        tmp_path,
+        check_rc=0,
+    )
     summary = json.loads((tmp_path / "shelf_1_c2" / "summary.json").read_text())
     assert summary["parameters"]["icp_iterations"] == [5, 3, 2]
     assert summary["parameters"]["projection"] == "points"
     assert summary["frames"]["integrated"] == 49
     frame = summary["per_frame"][5]
     assert len(frame["inliers"]) == 3 and frame["track_ms"] > 0 and len(frame["eigenvalues"]) == 6
-    proc = run_cli("reconstruct", smoke_dir / f"{name}.bag", "--compartments", smoke_dir / f"{name}.yaml",
-                   "--approach", "kinfu", "--set", "icp_iteration=5", "--out", tmp_path)
+    proc = run_cli(
+        "reconstruct",
+        smoke_dir / f"{name}.bag",
+        "--compartments",
+        smoke_dir / f"{name}.yaml",
+        "--approach",
+        "kinfu",
+        "--set",
+        "icp_iteration=5",
+        "--out",
+        tmp_path,
+    )
     assert proc.returncode == 2 and "icp_iteration: unknown field" in proc.stderr
     # YAML reads 3e-4 as a string: still a number; a word is refused in one line naming the field
-    run_cli("reconstruct", smoke_dir / f"{name}.bag", "--compartments", smoke_dir / f"{name}.yaml",
-            "--approach", "kinfu", "--voxel-size", "0.01", "--set", "icp_convergence=3e-4", "--out", tmp_path, check_rc=0)
+    run_cli(
+        "reconstruct",
+        smoke_dir / f"{name}.bag",
+        "--compartments",
+        smoke_dir / f"{name}.yaml",
+        "--approach",
+        "kinfu",
+        "--voxel-size",
+        "0.01",
+        "--set",
+        "icp_convergence=3e-4",
+        "--out",
+        tmp_path,
+        check_rc=0,
+    )
     assert json.loads((tmp_path / "shelf_1_c2" / "summary.json").read_text())["parameters"]["icp_convergence"] == 3e-4
-    proc = run_cli("reconstruct", smoke_dir / f"{name}.bag", "--compartments", smoke_dir / f"{name}.yaml",
-                   "--approach", "kinfu", "--set", "max_weight=lots", "--out", tmp_path)
+    proc = run_cli(
+        "reconstruct",
+        smoke_dir / f"{name}.bag",
+        "--compartments",
+        smoke_dir / f"{name}.yaml",
+        "--approach",
+        "kinfu",
+        "--set",
+        "max_weight=lots",
+        "--out",
+        tmp_path,
+    )
     assert proc.returncode == 2 and "max_weight: expected a number, got 'lots'" in proc.stderr
     assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 
@@ -166,8 +238,12 @@ def test_replay_from_a_recording_cache_equals_streaming_it(smoke_dir):
     name = "realistic_left_2-boxes"
     bag, compartments = smoke_dir / f"{name}.bag", load_compartments(smoke_dir / f"{name}.yaml")
     cache = RecordingCache()
-    runs = [("kinfu", KinfuParams(voxel_size_m=0.01), 1), ("kinfu", KinfuParams(voxel_size_m=0.02), 2),
-            ("fused", FusedParams(voxel_size_m=0.01), 1), ("assisted", AssistedParams(voxel_size_m=0.01), 3)]
+    runs = [
+        ("kinfu", KinfuParams(voxel_size_m=0.01), 1),
+        ("kinfu", KinfuParams(voxel_size_m=0.02), 2),
+        ("fused", FusedParams(voxel_size_m=0.01), 1),
+        ("assisted", AssistedParams(voxel_size_m=0.01), 3),
+    ]
     levels_made = None
     for approach, params, downsample in runs:
         options = ReplayOptions(downsample=downsample)
@@ -193,8 +269,9 @@ def test_same_path_holds_while_no_level_needs_more_than_the_other_cap():
     model = KinfuModel(Compartment("c", 0.4, 0.3, 0.2), KinfuParams(voxel_size_m=0.02, icp_iterations=(10, 6, 4)))
 
     def same(iterations, capped, caps):
-        return model.same_path({"iterations": iterations, "capped": capped},
-                               KinfuParams(voxel_size_m=0.02, icp_iterations=caps))
+        return model.same_path(
+            {"iterations": iterations, "capped": capped}, KinfuParams(voxel_size_m=0.02, icp_iterations=caps)
+        )
 
     stopped = [False, False, False]
     # iterations run coarse to fine, caps fine to coarse
@@ -266,8 +343,25 @@ def test_freed_heap_memory_is_kept_for_the_next_frame_also_under_dasks_trim_sett
         "trimmed = faults()\n"
         "assert memory.keep_freed_heap_memory()\n"
         "faults()\n"  # the first allocation after the change may still fault
-        "print(trimmed, faults())\n")
+        "print(trimmed, faults())\n"
+    )
     env = {**os.environ, "MALLOC_TRIM_THRESHOLD_": "65536"}
     out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
     trimmed, kept = map(int, out.stdout.split())
     assert trimmed > 100 * 200 and kept < trimmed / 20, (trimmed, kept)
+
+
+def test_tum_folder_refuses_an_approach_that_needs_tf_and_a_bad_downsample(tmp_path):
+    """--approach fused on a TUM folder used to run KinectFusion and label it fused; --downsample 0
+    used to become 1. Both are one-line errors now, before anything is read."""
+    folder = tmp_path / "tum"
+    folder.mkdir()
+    (folder / "depth.txt").write_text("1305031102.160407 depth/1305031102.160407.png\n")
+    for approach in ("fused", "assisted"):
+        proc = run_cli("reconstruct", folder, "--approach", approach, "--out", tmp_path / approach, check_rc=2)
+        assert proc.stderr.count("\n") == 1 and f"--approach {approach}" in proc.stderr
+        assert "kinfu" in proc.stderr and not (tmp_path / approach).exists()
+    proc = run_cli(
+        "reconstruct", folder, "--approach", "kinfu", "--downsample", "0", "--out", tmp_path / "d", check_rc=2
+    )
+    assert "downsample" in proc.stderr and proc.stderr.count("\n") == 1

@@ -3,8 +3,8 @@
 import numpy as np
 from rosbags.highlevel import AnyReader
 
-from shelfscan.config import AssistedParams
 from shelfscan.compartment import load_compartments
+from shelfscan.config import AssistedParams
 from shelfscan.io.bag import typestore_for
 from shelfscan.live import LiveAggregator
 from shelfscan.replay import replay
@@ -50,8 +50,13 @@ def test_bag_played_twice_resets_instead_of_corrupting(smoke_dir):
     compartments = load_compartments(smoke_dir / f"{NAME}.yaml")
     offline = replay(smoke_dir / f"{NAME}.bag", compartments, "assisted", PARAMS).aggregator.states["shelf_1_c2"]
     said = []
-    live = LiveAggregator(compartments, "assisted", PARAMS, on_problem=lambda r, m: said.append((r, m)),
-                          on_reset=lambda why: said.append(("reset", why)))
+    live = LiveAggregator(
+        compartments,
+        "assisted",
+        PARAMS,
+        on_problem=lambda r, m: said.append((r, m)),
+        on_reset=lambda why: said.append(("reset", why)),
+    )
     events = list(_events(smoke_dir / f"{NAME}.bag"))
     _feed(live, events)
     _feed(live, events)

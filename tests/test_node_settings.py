@@ -4,7 +4,7 @@ import pytest
 
 from shelfscan.config import UpdateRule
 from shelfscan.errors import ShelfscanError
-from shelfscan.ros.node import colour_image
+from shelfscan.io.outputs import colour_image
 from shelfscan.ros.settings import load_settings
 
 CONFIG = """
@@ -31,15 +31,18 @@ def test_ros_parameters_alone(tmp_path):
     assert s.approach == "assisted" and s.parameters.voxel_size_m == 0.004
 
 
-@pytest.mark.parametrize("text, match", [
-    ("approach: magic", "approach: unknown 'magic'"),
-    ("parameters: {voxel: 1}", r"parameters\.voxel: unknown field"),
-    ("parameters: {voxel_size_m: -1}", "voxel_size_m: must be a positive"),
-    ("topics: {images: /x}", r"topics\.images: unknown field"),
-    ("compartments: [{frame_id: a, size: [1, 2]}]", r"compartments\[0\]\.size"),
-    ("colour: red", "unknown key 'colour'"),
-    ("- 1", "expected a mapping"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("approach: magic", "approach: unknown 'magic'"),
+        ("parameters: {voxel: 1}", r"parameters\.voxel: unknown field"),
+        ("parameters: {voxel_size_m: -1}", "voxel_size_m: must be a positive"),
+        ("topics: {images: /x}", r"topics\.images: unknown field"),
+        ("compartments: [{frame_id: a, size: [1, 2]}]", r"compartments\[0\]\.size"),
+        ("colour: red", "unknown key 'colour'"),
+        ("- 1", "expected a mapping"),
+    ],
+)
 def test_bad_settings_name_the_field(tmp_path, text, match):
     path = tmp_path / "node.yaml"
     path.write_text(text)

@@ -2,7 +2,6 @@
 
 import numpy as np
 
-import naive
 from shelfscan import geometry
 from shelfscan.compartment import Compartment
 from shelfscan.config import KinfuParams
@@ -11,6 +10,8 @@ from shelfscan.recon.grid import VoxelGrid
 from shelfscan.recon.tsdf._sampling import groups_seen
 from shelfscan.recon.tsdf.volume import TsdfVolume
 from shelfscan.sim.sensor import render_depth
+
+import naive
 from test_tsdf import CAM, scene_volume
 
 # cells [-0.10, 0.10) in x and z, y from the front face 0.25 down to -0.25, 1 cm
@@ -18,14 +19,21 @@ PLANE_GRID = VoxelGrid(0.01, -10, 9, -25, 24, -10, 9)
 
 
 def _direct(volume, grid, block_mask=None, **kwargs):
-    return projection.direct_projection(tsdf=volume.tsdf, block_mask=volume.blocks_seen if block_mask is None
-                                        else block_mask, voxel_size_m=volume.voxel, truncation_m=volume.trunc,
-                                        T_V_C=volume.T_V_M, grid=grid, **kwargs)
+    return projection.direct_projection(
+        tsdf=volume.tsdf,
+        block_mask=volume.blocks_seen if block_mask is None else block_mask,
+        voxel_size_m=volume.voxel,
+        truncation_m=volume.trunc,
+        T_V_C=volume.T_V_M,
+        grid=grid,
+        **kwargs,
+    )
 
 
 def _wall_volume():
-    volume = TsdfVolume.for_params(geometry.transform(None, (-0.3, -0.3, -0.3)), (60, 60, 60),
-                                   KinfuParams(voxel_size_m=0.01))
+    volume = TsdfVolume.for_params(
+        geometry.transform(None, (-0.3, -0.3, -0.3)), (60, 60, 60), KinfuParams(voxel_size_m=0.01)
+    )
     # a wall at y = -0.123, seen from y = +0.5 looking along -y
     lo, hi = np.array([[-1.0, -1.0, -1.0]]), np.array([[1.0, -0.123, 1.0]])
     R = np.array([[-1.0, 0, 0], [0, 0, -1], [0, -1, 0]])
@@ -48,8 +56,21 @@ def test_surface_points_and_direct_projection_of_a_plane():
     np.testing.assert_allclose(D[seen], 0.37, atol=1e-9)
     assert observed[seen].all()  # a surface found is a cell observed
     # the march's own answer is the wall's y to a tenth of a voxel
-    y_hit, _ = projection._front_projection(volume.tsdf, volume.blocks_seen, volume.voxel, volume.trunc, volume.T_V_M,
-                                            -10, -10, 20, 20, 0.25, -0.25, 0.01, True)
+    y_hit, _ = projection._front_projection(
+        volume.tsdf,
+        volume.blocks_seen,
+        volume.voxel,
+        volume.trunc,
+        volume.T_V_M,
+        -10,
+        -10,
+        20,
+        20,
+        0.25,
+        -0.25,
+        0.01,
+        True,
+    )
     np.testing.assert_allclose(y_hit[seen], -0.123, atol=0.001)
     # jumping over unseen blocks changes nothing: the same as marching every sample (all blocks "seen")
     every, observed_every = _direct(volume, PLANE_GRID, block_mask=np.ones_like(volume.blocks_seen))
@@ -58,8 +79,9 @@ def test_surface_points_and_direct_projection_of_a_plane():
     assert volume.blocks_seen.mean() < 0.5  # there were unseen blocks to jump ...
     assert (groups_seen(volume.blocks_seen) == 0).any()  # ... and whole unseen groups
     # cells whose lines never meet a seen voxel are reported unobserved: all of an empty volume
-    empty = TsdfVolume.for_params(geometry.transform(None, (-0.3, -0.3, -0.3)), (60, 60, 60),
-                                  KinfuParams(voxel_size_m=0.01))
+    empty = TsdfVolume.for_params(
+        geometry.transform(None, (-0.3, -0.3, -0.3)), (60, 60, 60), KinfuParams(voxel_size_m=0.01)
+    )
     D_none, observed_none = _direct(empty, PLANE_GRID)
     assert (D_none == PLANE_GRID.fall_through_m).all() and not observed_none.any()
 
@@ -99,8 +121,9 @@ def test_every_projection_reports_the_grid_fall_through():
     counts = np.zeros(grid.shape, np.uint16)
     alg2 = projection.project_first_hit(counts=counts, min_hits=1, grid=grid)
     alg3 = projection.project_points(points_C=np.zeros((0, 3)), grid=grid)
-    empty = TsdfVolume.for_params(geometry.transform(None, (-0.3, -0.3, -0.3)), (60, 60, 60),
-                                  KinfuParams(voxel_size_m=0.02))
+    empty = TsdfVolume.for_params(
+        geometry.transform(None, (-0.3, -0.3, -0.3)), (60, 60, 60), KinfuParams(voxel_size_m=0.02)
+    )
     direct, _ = _direct(empty, grid)
     assert grid.fall_through_m == 0.02 * (grid.j_max - grid.j_min + 1)
     for D in (alg2, alg3, direct):

@@ -18,9 +18,11 @@ def report(smoke_dir, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("report")
     grid = out / "grid.yaml"
-    grid.write_text("tf_drift_z_m_per_s: [0.0, 0.02]\n"
-                    "approaches:\n  assisted: {voxel_size_m: [0.01]}\n"
-                    "  kinfu: {voxel_size_m: [0.01], icp_iterations: [[10, 6, 4]]}\n")
+    grid.write_text(
+        "tf_drift_z_m_per_s: [0.0, 0.02]\n"
+        "approaches:\n  assisted: {voxel_size_m: [0.01]}\n"
+        "  kinfu: {voxel_size_m: [0.01], icp_iterations: [[10, 6, 4]]}\n"
+    )
     run_sweep(smoke_dir, out / "r.sqlite", grid, workers=2, progress=False)
     run_cli("report", out / "r.sqlite", "--out", out / "page", check_rc=0)
     return out / "page" / "index.html"
@@ -31,26 +33,51 @@ def test_report_has_every_thesis_table_and_figure(report):
     for number in ("4.1", "4.2", "4.3", "4.4", "4.5", "4.6", "4.7", "4.8", "4.9"):
         assert f"Table {number}:" in page
     assert page.count("<table>") == 10  # Tables 4.1-4.9 and the drift table
-    for figure in ("fig4_1_mismatch.png", "fig4_4_ate_bands.png", "fig4_6_ate_histograms.png",
-                   "fig4_2_kinfu_best.png", "fig4_3_kinfu_worst.png", "fig4_7_drift_ate.png",
-                   "fig4_7_drift_mismatch.png", "fig4_7_assisted_drift.png", "fig4_7_kinfu_drift.png"):
+    for figure in (
+        "fig4_1_mismatch.png",
+        "fig4_4_ate_bands.png",
+        "fig4_6_ate_histograms.png",
+        "fig4_2_kinfu_best.png",
+        "fig4_3_kinfu_worst.png",
+        "fig4_7_drift_ate.png",
+        "fig4_7_drift_mismatch.png",
+        "fig4_7_assisted_drift.png",
+        "fig4_7_kinfu_drift.png",
+    ):
         assert figure in page and (report.parent / figure).stat().st_size > 1000
     assert "0.467" in page  # a published number of Table 4.1 (Empty, 2 mm, KinFu)
     assert "thesis 7.1 %" in page
     assert "Fig. 4.7: the thesis saw" in page and "20 mm/s" in page
     # the drift table comes from the runs: Assisted's error grows with the drift, KinectFusion's does not
-    ate = {name: [float(x) for x in re.findall(r"<td>([\d.]+) mm / ", row)]
-           for name, row in re.findall(r"<tr><th>(assisted|kinfu)</th>(.*?)</tr>", page)}
+    ate = {
+        name: [float(x) for x in re.findall(r"<td>([\d.]+) mm / ", row)]
+        for name, row in re.findall(r"<tr><th>(assisted|kinfu)</th>(.*?)</tr>", page)
+    }
     assert ate["assisted"][1] > ate["assisted"][0] + 3 and ate["kinfu"][1] == ate["kinfu"][0]
 
 
 @pytest.mark.skipif(CHROMIUM is None and not os.environ.get("CI"), reason="Debian chromium not installed")
 def test_report_renders_in_headless_chromium(report, tmp_path):
     assert CHROMIUM, "CI must have Debian's chromium (make test installs it)"
-    proc = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                           "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                           f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom", report.as_uri()],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            CHROMIUM,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            "--dump-dom",
+            report.as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     body = re.search(r"<body[^>]*>", proc.stdout)
     assert body, proc.stderr[-2000:]
     expected = int(re.search(r'data-images="(\d+)"', body.group(0)).group(1))

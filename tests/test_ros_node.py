@@ -13,13 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ROOT
 from shelfscan.aggregator import SceneAggregator
-from shelfscan.config import AssistedParams
 from shelfscan.compartment import load_compartments
+from shelfscan.config import AssistedParams
 from shelfscan.io.bag import BagRecording
 from shelfscan.replay import replay
 from shelfscan.tf import TfBuffer
+
+from conftest import ROOT
 
 NAME = "realistic_left_2-boxes"
 VOXEL = 0.01
@@ -53,11 +54,21 @@ def _stop(proc):
 def ros_env(tmp_path_factory):
     port = _free_port()
     home = tmp_path_factory.mktemp("ros_home")
-    env = {**os.environ, "ROS_MASTER_URI": f"http://127.0.0.1:{port}", "ROS_HOSTNAME": "127.0.0.1",
-           "ROS_HOME": str(home), "ROS_PACKAGE_PATH": str(ROOT / "ros"),
-           "PYTHONPATH": str(ROOT / "build" / "ros" / "python")}
-    master = subprocess.Popen(["roscore", "-p", str(port)], env=env, start_new_session=True,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    env = {
+        **os.environ,
+        "ROS_MASTER_URI": f"http://127.0.0.1:{port}",
+        "ROS_HOSTNAME": "127.0.0.1",
+        "ROS_HOME": str(home),
+        "ROS_PACKAGE_PATH": str(ROOT / "ros"),
+        "PYTHONPATH": str(ROOT / "build" / "ros" / "python"),
+    }
+    master = subprocess.Popen(
+        ["roscore", "-p", str(port)],
+        env=env,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.STDOUT,
+    )
     saved = {k: os.environ.get(k) for k in ("ROS_MASTER_URI", "ROS_HOSTNAME")}
     os.environ.update(ROS_MASTER_URI=env["ROS_MASTER_URI"], ROS_HOSTNAME="127.0.0.1")
     import rosgraph
@@ -78,25 +89,38 @@ def ros_env(tmp_path_factory):
 @pytest.fixture()
 def node(ros_env, tmp_path, smoke_dir):
     config = tmp_path / "node.yaml"
-    config.write_text(f"approach: assisted\nparameters: {{voxel_size_m: {VOXEL}}}\n"
-                      "compartments: [{frame_id: shelf_1_c2, size: [1.4, 0.5, 0.36]}]\n")
+    config.write_text(
+        f"approach: assisted\nparameters: {{voxel_size_m: {VOXEL}}}\n"
+        "compartments: [{frame_id: shelf_1_c2, size: [1.4, 0.5, 0.36]}]\n"
+    )
     exe = Path(sys.executable).with_name("shelfscan")
     log = open(tmp_path / "node.log", "w")
-    proc = subprocess.Popen([str(exe), "node", "--config", str(config)], env=ros_env, start_new_session=True,
-                            stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [str(exe), "node", "--config", str(config)],
+        env=ros_env,
+        start_new_session=True,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
         rospy.wait_for_service("/req_agg_scene_data", timeout=60)
-    except rospy.ROSException:
+    except rospy.ROSException as err:
         _stop(proc)
-        raise AssertionError((tmp_path / "node.log").read_text())
+        raise AssertionError((tmp_path / "node.log").read_text()) from err
     yield proc
     _stop(proc)
     log.close()
 
 
 def _play(ros_env, bag, *extra, wait=True):
-    proc = subprocess.Popen(["rosbag", "play", "-q", *extra, str(bag)], env=ros_env, start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        ["rosbag", "play", "-q", *extra, str(bag)],
+        env=ros_env,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     if wait:
         assert proc.wait(timeout=120) == 0, proc.stderr.read()
         time.sleep(1.0)  # the last messages are in flight and images wait for the tf past their stamp
@@ -109,13 +133,16 @@ def _call(frame_id="shelf_1_c2"):
 
 def _projection(reply) -> np.ndarray:
     assert reply.projection.encoding == "32FC1" and not reply.projection.is_bigendian
-    return np.frombuffer(reply.projection.data, np.float32).reshape(reply.projection.height,
-                                                                   reply.projection.width)
+    return np.frombuffer(reply.projection.data, np.float32).reshape(reply.projection.height, reply.projection.width)
 
 
 def _offline(smoke_dir):
-    return replay(smoke_dir / f"{NAME}.bag", load_compartments(smoke_dir / f"{NAME}.yaml"), "assisted",
-                  AssistedParams(voxel_size_m=VOXEL)).aggregator.states["shelf_1_c2"]
+    return replay(
+        smoke_dir / f"{NAME}.bag",
+        load_compartments(smoke_dir / f"{NAME}.yaml"),
+        "assisted",
+        AssistedParams(voxel_size_m=VOXEL),
+    ).aggregator.states["shelf_1_c2"]
 
 
 def _offline_prefixes(smoke_dir, counts: set[int]) -> dict[int, np.ndarray]:
@@ -124,8 +151,9 @@ def _offline_prefixes(smoke_dir, counts: set[int]) -> dict[int, np.ndarray]:
     out = {}
     with BagRecording(smoke_dir / f"{NAME}.bag") as bag:
         cameras = bag.read_tf_and_camera_info(tf)
-        agg = SceneAggregator(load_compartments(smoke_dir / f"{NAME}.yaml"), "assisted",
-                              AssistedParams(voxel_size_m=VOXEL), tf)
+        agg = SceneAggregator(
+            load_compartments(smoke_dir / f"{NAME}.yaml"), "assisted", AssistedParams(voxel_size_m=VOXEL), tf
+        )
         if 0 in counts:
             out[0] = agg.snapshot("shelf_1_c2").projection
         for frame in bag.frames(cameras):
@@ -145,8 +173,9 @@ def test_projection_after_playback_equals_offline_reconstruct(node, ros_env, smo
     # at the recorded rate nothing is dropped: every cell agrees (the floor is 99 %)
     assert np.mean(D == D_offline) == 1.0
     assert reply.voxel_size_m == pytest.approx(VOXEL)
-    assert (reply.compartment_size_m.x, reply.compartment_size_m.y, reply.compartment_size_m.z) == \
-        pytest.approx((1.4, 0.5, 0.36))
+    assert (reply.compartment_size_m.x, reply.compartment_size_m.y, reply.compartment_size_m.z) == pytest.approx(
+        (1.4, 0.5, 0.36)
+    )
     assert reply.last_image_stamp.to_nsec() == offline.stamps_ns[-1]
     assert not _call("no_such_compartment").success
 
@@ -202,8 +231,13 @@ def test_reset_and_manage_compartments(node, ros_env, smoke_dir):
 
 def test_rosservice_call_from_the_command_line(node, ros_env, smoke_dir):
     _play(ros_env, smoke_dir / f"{NAME}.bag", "--rate", "4")
-    proc = subprocess.run(["rosservice", "call", "/req_agg_scene_data", "compartment_frame_id: shelf_1_c2"],
-                          env=ros_env, capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        ["rosservice", "call", "/req_agg_scene_data", "compartment_frame_id: shelf_1_c2"],
+        env=ros_env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "success: True" in proc.stdout and 'encoding: "32FC1"' in proc.stdout
     assert "images_integrated: " in proc.stdout

@@ -5,13 +5,13 @@ import pytest
 import yaml
 from rosbags.highlevel import AnyReader
 
+from shelfscan import geometry
 from shelfscan.compartment import load_compartments
 from shelfscan.io import tum
 from shelfscan.io.bag import typestore_for
 from shelfscan.sim.datasets import DATASETS, recording_name, scene_from_yaml, simulate_recording
 from shelfscan.sim.scene import ARRANGEMENTS, SceneParams, analytic_projection, build_scene
 from shelfscan.sim.sensor import DepthNoiseParams, SensorParams, apply_depth_noise, render_depth
-from shelfscan import geometry
 
 SMOKE = DATASETS["smoke"]
 

@@ -19,8 +19,21 @@ from shelfscan.sweep.runner import run_sweep
 from shelfscan.sweep.store import Store
 
 ASSISTED_GRID = "downsample: [1, 2]\napproaches:\n  assisted: {voxel_size_m: [0.01, 0.02]}\n"
-SAME = ("key", "recording", "approach", "downsample", "status", "error", "params_json", "ate_thesis_m",
-        "ate_true_m", "mismatch_reference", "mismatch_analytic", "travel_estimated_m", "frames_integrated")
+SAME = (
+    "key",
+    "recording",
+    "approach",
+    "downsample",
+    "status",
+    "error",
+    "params_json",
+    "ate_thesis_m",
+    "ate_true_m",
+    "mismatch_reference",
+    "mismatch_analytic",
+    "travel_estimated_m",
+    "frames_integrated",
+)
 
 
 def test_thesis_grid_has_the_thesis_run_counts():
@@ -100,8 +113,8 @@ def test_drift_axis_expands_like_any_other_and_keeps_undrifted_keys():
 
 
 def test_tf_drift_raises_the_assisted_trajectory_by_rate_times_time(smoke_dir):
-    from shelfscan.config import AssistedParams, ReplayOptions
     from shelfscan.compartment import load_compartments
+    from shelfscan.config import AssistedParams, ReplayOptions
     from shelfscan.replay import replay
 
     name = recording_name("realistic", "left", "2-boxes")
@@ -109,8 +122,13 @@ def test_tf_drift_raises_the_assisted_trajectory_by_rate_times_time(smoke_dir):
     rate = 0.02
     trajectories = []
     for drift in (0.0, rate):
-        result = replay(smoke_dir / f"{name}.bag", compartments, "assisted", AssistedParams(voxel_size_m=0.01),
-                        ReplayOptions(tf_drift_z_m_per_s=drift))
+        result = replay(
+            smoke_dir / f"{name}.bag",
+            compartments,
+            "assisted",
+            AssistedParams(voxel_size_m=0.01),
+            ReplayOptions(tf_drift_z_m_per_s=drift),
+        )
         trajectories.append(next(iter(result.aggregator.states.values())).trajectory())
     (stamps, plain), (stamps_drifted, drifted) = trajectories
     assert (stamps == stamps_drifted).all() and len(stamps) > 10
@@ -185,8 +203,9 @@ def test_cli_sweep_exports_csv(smoke_dir, tmp_path):
 
     grid = tmp_path / "grid.yaml"
     grid.write_text("approaches:\n  assisted: {voxel_size_m: [0.02]}\n")
-    proc = run_cli("sweep", smoke_dir, "--db", tmp_path / "r.sqlite", "--grid", grid, "--export", tmp_path / "r.csv",
-                   check_rc=0)
+    proc = run_cli(
+        "sweep", smoke_dir, "--db", tmp_path / "r.sqlite", "--grid", grid, "--export", tmp_path / "r.csv", check_rc=0
+    )
     assert "4 run (0 failed)" in proc.stdout
     lines = (tmp_path / "r.csv").read_text().splitlines()
     assert len(lines) == 5 and "param_voxel_size_m" in lines[0]
@@ -230,8 +249,10 @@ def test_runs_sharing_frames_equal_runs_alone(smoke_dir, tmp_path):
     tracked = [f["iterations"][::-1] for f in summary["per_frame"] if "iterations" in f]  # fine first
     assert tracked and not any(any(f.get("capped", ())) for f in summary["per_frame"])
     every = tuple(max(column) for column in zip(*tracked))
-    fork_at = max((m for m in range(1, len(tracked))
-                   if any(a > max(b) for a, b in zip(tracked[m], zip(*tracked[:m])))), default=None)
+    fork_at = max(
+        (m for m in range(1, len(tracked)) if any(a > max(b) for a, b in zip(tracked[m], zip(*tracked[:m])))),
+        default=None,
+    )
     assert fork_at is not None, "no frame needs more iterations than every frame before it"
     until = tuple(max(column) for column in zip(*tracked[:fork_at]))
     group = queue_groups([spec(until), first, spec(every)])[0]

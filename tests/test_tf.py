@@ -42,8 +42,9 @@ def test_interpolation_is_linear_and_slerp():
     np.testing.assert_allclose(tf.lookup("a", "b", 3 * S), T1, atol=1e-12)  # exact sample, end of buffer
 
 
-@pytest.mark.parametrize("stamp, reason", [(0, "tf_before_buffer"), (5 * S, "tf_after_buffer"),
-                                           (int(2.5 * S), "tf_gap")])
+@pytest.mark.parametrize(
+    "stamp, reason", [(0, "tf_before_buffer"), (5 * S, "tf_after_buffer"), (int(2.5 * S), "tf_gap")]
+)
 def test_lookup_refuses_to_guess(stamp, reason):
     tf = TfBuffer(max_gap_ns=S // 2)
     for t in (1 * S, 1.2 * S, 2 * S, 2.2 * S, 3 * S):  # 0.8 s holes after 1.2 s and 2.2 s: wider than 0.5 s

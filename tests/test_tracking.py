@@ -7,11 +7,12 @@ import math
 import numpy as np
 import pytest
 
-import naive
 from shelfscan import geometry
 from shelfscan.config import KinfuParams
 from shelfscan.recon.tracking import preprocess
 from shelfscan.recon.tracking.icp import ModelView, icp_normal_equations, track
+
+import naive
 from test_tsdf import CAM, scene_volume
 
 
@@ -64,8 +65,9 @@ def test_bilateral_strips_equal_one_pass():
 @pytest.mark.parametrize("seed", range(3))
 def test_pyramid_matches_naive(seed):
     depth = _noisy_depth(np.random.default_rng(seed), shape=(31, 40))
-    np.testing.assert_allclose(preprocess.pyramid_down(depth_m=depth, max_diff_m=0.12), naive.pyramid_down(depth, 0.12),
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        preprocess.pyramid_down(depth_m=depth, max_diff_m=0.12), naive.pyramid_down(depth, 0.12), rtol=1e-6
+    )
     assert np.isnan(preprocess.pyramid_down(depth_m=np.zeros((4, 4), np.float32), max_diff_m=0.12)).all()
 
 
@@ -88,20 +90,40 @@ def test_icp_normal_equations_match_naive(seed, huber):
     vertices, normals = preprocess.vertex_normal_maps(depth_m=d1, camera=CAM)
     guess = T1 @ geometry.from_euler(rng.normal(0, 0.005, 3), roll=rng.normal(0, 0.01))
     T_R_M = geometry.inverse(T0)
-    fast = icp_normal_equations(vertices=vertices, normals=normals, T_M_S=guess, model_vertices=model_v,
-                                model_normals=model_n, T_R_M=T_R_M, model_camera=CAM, distance_threshold_m=0.1,
-                                cos_angle_threshold=math.cos(math.radians(30)), n_chunks=8, huber_delta_m=huber)
-    slow = naive.icp_reduce(vertices, normals, guess, model_v, model_n, T_R_M, CAM, 0.1,
-                            math.cos(math.radians(30)), huber)
+    fast = icp_normal_equations(
+        vertices=vertices,
+        normals=normals,
+        T_M_S=guess,
+        model_vertices=model_v,
+        model_normals=model_n,
+        T_R_M=T_R_M,
+        model_camera=CAM,
+        distance_threshold_m=0.1,
+        cos_angle_threshold=math.cos(math.radians(30)),
+        n_chunks=8,
+        huber_delta_m=huber,
+    )
+    slow = naive.icp_reduce(
+        vertices, normals, guess, model_v, model_n, T_R_M, CAM, 0.1, math.cos(math.radians(30)), huber
+    )
     assert fast[2] == slow[2] > 200
     np.testing.assert_allclose(fast[0], slow[0], rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(fast[1], slow[1], rtol=1e-6, atol=1e-9)
     assert fast[3] == pytest.approx(slow[3], rel=1e-6)
     # no model (empty view): no correspondences, a zero system
     empty = np.full_like(model_v, np.nan)
-    A, b, n, sse = icp_normal_equations(vertices=vertices, normals=normals, T_M_S=guess, model_vertices=empty,
-                                        model_normals=empty, T_R_M=T_R_M, model_camera=CAM, distance_threshold_m=0.1,
-                                        cos_angle_threshold=0.8, n_chunks=3)
+    A, b, n, sse = icp_normal_equations(
+        vertices=vertices,
+        normals=normals,
+        T_M_S=guess,
+        model_vertices=empty,
+        model_normals=empty,
+        T_R_M=T_R_M,
+        model_camera=CAM,
+        distance_threshold_m=0.1,
+        cos_angle_threshold=0.8,
+        n_chunks=3,
+    )
     assert n == 0 and not A.any() and not b.any()
 
 
@@ -119,7 +141,12 @@ def test_icp_stops_when_an_update_undoes_the_one_before():
 
     for stop_on_cycle, iterations, x_m in [(True, 2, 0.5e-3), (False, 10, 0.0)]:
         flipping.calls = 0
-        T, stats = track([(CAM, no_points, no_points)], model, np.eye(4), flipping,
-                         dataclasses.replace(params, icp_stop_on_cycle=stop_on_cycle))
+        T, stats = track(
+            [(CAM, no_points, no_points)],
+            model,
+            np.eye(4),
+            flipping,
+            dataclasses.replace(params, icp_stop_on_cycle=stop_on_cycle),
+        )
         assert stats["iterations"] == [iterations]
         np.testing.assert_allclose(T[:3, 3], [x_m, 0.0, 0.0], atol=1e-12)

@@ -6,7 +6,6 @@ import math
 import numpy as np
 import pytest
 
-import naive
 from shelfscan import geometry
 from shelfscan.config import KinfuParams
 from shelfscan.geometry import PinholeCamera
@@ -17,6 +16,8 @@ from shelfscan.recon.tsdf.volume import TsdfVolume
 from shelfscan.sim.scene import SceneParams, build_scene
 from shelfscan.sim.sensor import render_depth
 
+import naive
+
 CAM = PinholeCamera(40, 30, 38.0, 41.0, 19.3, 14.6)
 
 
@@ -24,8 +25,9 @@ def scene_volume(voxel=0.01, frames=1, seed=0, **params):
     """A small volume in front of a camera that looks at a box scene (compartment frame = model frame)."""
     scene = build_scene("2-stacks", SceneParams(), np.random.default_rng(seed))
     lo, hi, _ = scene.as_arrays()
-    volume = TsdfVolume.for_params(geometry.transform(None, (-0.4, -0.3, -0.25)), (80, 56, 48),
-                                   KinfuParams(voxel_size_m=voxel, **params))
+    volume = TsdfVolume.for_params(
+        geometry.transform(None, (-0.4, -0.3, -0.25)), (80, 56, 48), KinfuParams(voxel_size_m=voxel, **params)
+    )
     R = np.array([[-1.0, 0, 0], [0, 0, -1], [0, -1, 0]]) @ geometry.from_euler(roll=-0.3)[:3, :3]
     poses = [geometry.transform(R, (-0.1 + 0.02 * n, 0.7, 0.12)) for n in range(frames)]
     depths = [render_depth(CAM, T, lo, hi, 4.0)[0].astype(np.float32) for T in poses]
@@ -39,18 +41,38 @@ def test_integrate_blocks_matches_naive(behind_fraction):
     T_V_S = volume.T_V_M @ T
     behind = behind_fraction * volume.trunc
     marks = np.zeros_like(volume.blocks_seen)
-    assert tsdf_integrate.mark_band_blocks(depth_m=depth, camera=CAM, T_V_S=T_V_S, voxel_size_m=volume.voxel,
-                                           truncation_m=volume.trunc, truncation_behind_m=behind, stride=1,
-                                           block_mask=marks) > 0
+    assert (
+        tsdf_integrate.mark_band_blocks(
+            depth_m=depth,
+            camera=CAM,
+            T_V_S=T_V_S,
+            voxel_size_m=volume.voxel,
+            truncation_m=volume.trunc,
+            truncation_behind_m=behind,
+            stride=1,
+            block_mask=marks,
+        )
+        > 0
+    )
     blocks = np.argwhere(marks)
     a_t, a_w = volume.tsdf.copy(), np.zeros_like(volume.weight)
     b_t, b_w = volume.tsdf.copy(), np.zeros_like(volume.weight)
     for _ in range(3):  # repeated updates exercise the running mean and the weight cap
-        tsdf_integrate.integrate_blocks(depth_m=depth, camera=CAM, T_S_V=geometry.inverse(T_V_S),
-                                        voxel_size_m=volume.voxel, truncation_m=volume.trunc,
-                                        truncation_behind_m=behind, max_weight=2.0, blocks=blocks, tsdf=a_t, weight=a_w)
-        naive.integrate_blocks(depth, CAM, geometry.inverse(T_V_S), volume.voxel, volume.trunc, 2, blocks, b_t, b_w,
-                               trunc_behind=behind)
+        tsdf_integrate.integrate_blocks(
+            depth_m=depth,
+            camera=CAM,
+            T_S_V=geometry.inverse(T_V_S),
+            voxel_size_m=volume.voxel,
+            truncation_m=volume.trunc,
+            truncation_behind_m=behind,
+            max_weight=2.0,
+            blocks=blocks,
+            tsdf=a_t,
+            weight=a_w,
+        )
+        naive.integrate_blocks(
+            depth, CAM, geometry.inverse(T_V_S), volume.voxel, volume.trunc, 2, blocks, b_t, b_w, trunc_behind=behind
+        )
     np.testing.assert_array_equal(a_w, b_w)
     assert a_w.max() == 2 and np.count_nonzero(a_w) > 1000
     assert np.abs(a_t.astype(int) - b_t).max() <= 1  # rounding of the int16 mean
@@ -67,9 +89,16 @@ def test_band_marks_match_naive(stride, behind_fraction):
     T_V_S = volume.T_V_M @ T
     behind = behind_fraction * volume.trunc
     marks = np.zeros_like(volume.blocks_seen)
-    n = tsdf_integrate.mark_band_blocks(depth_m=depth, camera=CAM, T_V_S=T_V_S, voxel_size_m=volume.voxel,
-                                        truncation_m=volume.trunc, truncation_behind_m=behind, stride=stride,
-                                        block_mask=marks)
+    n = tsdf_integrate.mark_band_blocks(
+        depth_m=depth,
+        camera=CAM,
+        T_V_S=T_V_S,
+        voxel_size_m=volume.voxel,
+        truncation_m=volume.trunc,
+        truncation_behind_m=behind,
+        stride=stride,
+        block_mask=marks,
+    )
     expected = naive.mark_band_blocks(depth, CAM, T_V_S, volume.voxel, volume.trunc, behind, stride, marks.shape)
     np.testing.assert_array_equal(marks, expected)
     assert n == expected.sum() > 0
@@ -82,9 +111,19 @@ def test_band_marks_match_naive(stride, behind_fraction):
     # no return anywhere, or a view away from the volume: nothing marked
     for empty, pose in ((np.full_like(depth, np.nan), T_V_S), (depth, T_V_S @ geometry.from_euler(pitch=math.pi))):
         none = np.zeros_like(marks)
-        assert tsdf_integrate.mark_band_blocks(depth_m=empty, camera=CAM, T_V_S=pose, voxel_size_m=volume.voxel,
-                                               truncation_m=volume.trunc, truncation_behind_m=behind, stride=1,
-                                               block_mask=none) == 0
+        assert (
+            tsdf_integrate.mark_band_blocks(
+                depth_m=empty,
+                camera=CAM,
+                T_V_S=pose,
+                voxel_size_m=volume.voxel,
+                truncation_m=volume.trunc,
+                truncation_behind_m=behind,
+                stride=1,
+                block_mask=none,
+            )
+            == 0
+        )
         assert not none.any()
 
 
@@ -105,9 +144,16 @@ def test_carving_marks_match_naive():
     seen = (rng.random(volume.blocks_seen.shape) < 0.5).astype(np.uint8)
 
     def carve(depth_m, blocks_seen, stride, marks):
-        return tsdf_integrate.mark_seen_in_front(depth_m=depth_m, camera=CAM, T_V_S=T_V_S, voxel_size_m=volume.voxel,
-                                                 truncation_m=volume.trunc, stride=stride, blocks_seen=blocks_seen,
-                                                 block_mask=marks)
+        return tsdf_integrate.mark_seen_in_front(
+            depth_m=depth_m,
+            camera=CAM,
+            T_V_S=T_V_S,
+            voxel_size_m=volume.voxel,
+            truncation_m=volume.trunc,
+            stride=stride,
+            blocks_seen=blocks_seen,
+            block_mask=marks,
+        )
 
     for stride in (1, 3):
         marks = np.zeros_like(seen)
@@ -123,8 +169,7 @@ def test_carving_marks_match_naive():
 def test_kernel_wrappers_refuse_wrong_inputs():
     volume, (T,), (depth,) = scene_volume()
     marks = np.zeros_like(volume.blocks_seen)
-    common = dict(camera=CAM, T_V_S=T, voxel_size_m=0.01, truncation_m=0.07, truncation_behind_m=0.07,
-                  block_mask=marks)
+    common = dict(camera=CAM, T_V_S=T, voxel_size_m=0.01, truncation_m=0.07, truncation_behind_m=0.07, block_mask=marks)
     with pytest.raises(TypeError, match="depth_m must be a 2-D float32"):
         tsdf_integrate.mark_band_blocks(depth_m=depth.astype(np.float64), stride=1, **common)
     with pytest.raises(ValueError, match="stride"):
@@ -132,14 +177,31 @@ def test_kernel_wrappers_refuse_wrong_inputs():
     with pytest.raises(ValueError, match="T_V_S must be 4x4"):
         tsdf_integrate.mark_band_blocks(depth_m=depth, stride=1, **{**common, "T_V_S": np.eye(3)})
     with pytest.raises(TypeError, match="weight must be a 3-D uint8"):
-        tsdf_integrate.integrate_blocks(depth_m=depth, camera=CAM, T_S_V=T, voxel_size_m=0.01, truncation_m=0.07,
-                                        truncation_behind_m=0.07, max_weight=64, blocks=np.zeros((0, 3), np.int64),
-                                        tsdf=volume.tsdf, weight=volume.weight.astype(np.int16))
+        tsdf_integrate.integrate_blocks(
+            depth_m=depth,
+            camera=CAM,
+            T_S_V=T,
+            voxel_size_m=0.01,
+            truncation_m=0.07,
+            truncation_behind_m=0.07,
+            max_weight=64,
+            blocks=np.zeros((0, 3), np.int64),
+            tsdf=volume.tsdf,
+            weight=volume.weight.astype(np.int16),
+        )
     with pytest.raises(ValueError, match="step_factor"):
         from shelfscan.recon.tsdf.raycast import raycast
 
-        raycast(T_V_S=T, camera=CAM, tsdf=volume.tsdf, block_mask=marks, voxel_size_m=0.01, truncation_m=0.07,
-                step_factor=0.0, max_range_m=2.0)
+        raycast(
+            T_V_S=T,
+            camera=CAM,
+            tsdf=volume.tsdf,
+            block_mask=marks,
+            voxel_size_m=0.01,
+            truncation_m=0.07,
+            step_factor=0.0,
+            max_range_m=2.0,
+        )
 
 
 @pytest.mark.parametrize("carving", [False, True])
@@ -181,7 +243,7 @@ def test_raycast_matches_naive_and_input_depth():
     # where the voxels along a ray are seen only in patches (their centres project off the image, or
     # interpolation runs out of the volume) and the twin's 0.1-voxel steps find valid samples the
     # kernel's truncation-sized steps do not.
-    hit_V = (CAM.backproject(slow) @ (volume.T_V_M @ T)[:3, :3].T + (volume.T_V_M @ T)[:3, 3])
+    hit_V = CAM.backproject(slow) @ (volume.T_V_M @ T)[:3, :3].T + (volume.T_V_M @ T)[:3, 3]
     size = np.array(volume.tsdf.shape) * volume.voxel
     inner = np.all((hit_V > 2 * volume.voxel) & (hit_V < size - 2 * volume.voxel), axis=-1)
     inner[:2], inner[-2:], inner[:, :2], inner[:, -2:] = False, False, False, False
@@ -241,4 +303,8 @@ def test_surface_points_match_naive():
     empty = np.full((16, 16, 16), UNSEEN, np.int16)
     assert len(tsdf_surface.surface_points(tsdf=empty, voxel_size_m=0.01)[0]) == 0
     free = np.full((16, 16, 16), int(TSDF_SCALE), np.int16)
-    assert len(tsdf_surface.surface_points(tsdf=free, voxel_size_m=0.01)[0]) == 0 == len(naive.surface_points(free, 0.01)[0])
+    assert (
+        len(tsdf_surface.surface_points(tsdf=free, voxel_size_m=0.01)[0])
+        == 0
+        == len(naive.surface_points(free, 0.01)[0])
+    )

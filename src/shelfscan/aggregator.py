@@ -66,8 +66,15 @@ class SceneAggregator:
     """models: frame_id -> model, for a region that is not a compartment (a TUM folder's volume);
     by default one model of the approach per compartment."""
 
-    def __init__(self, compartments: list[Compartment], approach: str, params, poses: PoseSource,
-                 *, models: dict[str, Model] | None = None) -> None:
+    def __init__(
+        self,
+        compartments: list[Compartment],
+        approach: str,
+        params,
+        poses: PoseSource,
+        *,
+        models: dict[str, Model] | None = None,
+    ) -> None:
         entry = find_approach(approach)
         if type(params) is not entry.params_type:
             raise ConfigError(f"approach '{approach}' takes {entry.params_type.__name__}, got {type(params).__name__}")
@@ -87,8 +94,9 @@ class SceneAggregator:
         with self.lock:
             if compartment.frame_id in self.states:
                 raise ConfigError(f"compartment '{compartment.frame_id}' is already active")
-            self.states[compartment.frame_id] = CompartmentState(compartment,
-                                                                 self._model_type(compartment, self.params))
+            self.states[compartment.frame_id] = CompartmentState(
+                compartment, self._model_type(compartment, self.params)
+            )
 
     def remove_compartment(self, frame_id: str) -> None:
         with self.lock:
@@ -119,8 +127,11 @@ class SceneAggregator:
                 start = time.perf_counter()
                 try:
                     # a tracking model after its first frame does without tf: nothing to look up
-                    T_C_S = self.poses.lookup(frame_id, frame.frame_id, frame.stamp_ns) \
-                        if state.model.requires_pose_hint else None
+                    T_C_S = (
+                        self.poses.lookup(frame_id, frame.frame_id, frame.stamp_ns)
+                        if state.model.requires_pose_hint
+                        else None
+                    )
                     tracked = state.model.track(frame, T_C_S)
                     tracked.track_s = time.perf_counter() - start
                     results[frame_id] = tracked
@@ -155,10 +166,17 @@ class SceneAggregator:
         twin.frames_seen -= frame_in_progress
         twin.states = {
             frame_id: dataclasses.replace(
-                state, model=state.model.fork(params), stamps_ns=list(state.stamps_ns), poses=list(state.poses),
-                skipped=Counter(state.skipped), skip_examples=dict(state.skip_examples),
-                integrate_s=list(state.integrate_s), diagnostics=list(state.diagnostics))
-            for frame_id, state in self.states.items()}
+                state,
+                model=state.model.fork(params),
+                stamps_ns=list(state.stamps_ns),
+                poses=list(state.poses),
+                skipped=Counter(state.skipped),
+                skip_examples=dict(state.skip_examples),
+                integrate_s=list(state.integrate_s),
+                diagnostics=list(state.diagnostics),
+            )
+            for frame_id, state in self.states.items()
+        }
         return twin
 
     def skip_frame(self, reason: SkipReason, message: str) -> None:
@@ -177,5 +195,9 @@ class SceneAggregator:
             state = self.states.get(frame_id)
             if state is None:
                 raise ConfigError(f"compartment '{frame_id}' is not active (active: {', '.join(self.states)})")
-            return Snapshot(frame_id, state.model.projection(), state.frames_integrated,
-                            state.stamps_ns[-1] if state.stamps_ns else None)
+            return Snapshot(
+                frame_id,
+                state.model.projection(),
+                state.frames_integrated,
+                state.stamps_ns[-1] if state.stamps_ns else None,
+            )

@@ -20,8 +20,14 @@ EXIT_INPUT = 2
 def cmd_simulate(args) -> int:
     from shelfscan.sim.datasets import simulate_dataset
 
-    paths = simulate_dataset(args.out_dir, args.dataset, seed=args.seed, fmt=args.format, only=args.only,
-                             progress=lambda name: print(f"wrote {name}", file=sys.stderr))
+    paths = simulate_dataset(
+        args.out_dir,
+        args.dataset,
+        seed=args.seed,
+        fmt=args.format,
+        only=args.only,
+        progress=lambda name: print(f"wrote {name}", file=sys.stderr),
+    )
     print(f"{len(paths)} recordings in {args.out_dir}")
     return 0
 
@@ -78,16 +84,28 @@ def cmd_reconstruct(args) -> int:
         if args.compartments is None:
             raise ConfigError("--compartments: required for a bag (only a TUM RGB-D folder does without)")
         compartments = load_compartments(args.compartments)
-    run = run_recording(args.bag, approach=args.approach, params=params, compartments=compartments, options=options,
-                        out_dir=args.out, tum_options=TumOptions(volume_size_m=args.volume_size,
-                                                                 intrinsics=_intrinsics(args.intrinsics)))
+    run = run_recording(
+        args.bag,
+        approach=args.approach,
+        params=params,
+        compartments=compartments,
+        options=options,
+        out_dir=args.out,
+        tum_options=TumOptions(volume_size_m=args.volume_size, intrinsics=_intrinsics(args.intrinsics)),
+    )
     rows = []
     for frame_id, s in run.summaries.items():
         frames = s["frames"]
-        rows.append({"compartment": frame_id, "integrated": frames["integrated"], "read": frames["read"],
-                     "skipped": sum(frames["skipped"].values()),
-                     "why": ", ".join(f"{k}={v}" for k, v in frames["skipped"].items()) or "-",
-                     "ms/frame": s["timings_ms"]["integrate"].get("median", float("nan"))})
+        rows.append(
+            {
+                "compartment": frame_id,
+                "integrated": frames["integrated"],
+                "read": frames["read"],
+                "skipped": sum(frames["skipped"].values()),
+                "why": ", ".join(f"{k}={v}" for k, v in frames["skipped"].items()) or "-",
+                "ms/frame": s["timings_ms"]["integrate"].get("median", float("nan")),
+            }
+        )
     print_table(rows, ["compartment", "integrated", "read", "skipped", "why", "ms/frame"])
     print(f"outputs in {args.out}")
     if run.error is not None:
@@ -100,8 +118,16 @@ def cmd_evaluate(args) -> int:
 
     results = evaluate_run(args.run_dir, args.recording, args.reference)
     rows = [{"compartment": k, **v} for k, v in results.items()]
-    columns = ["compartment", "frames_integrated", "ate_thesis_m", "ate_true_m", "mismatch_analytic",
-               "within_voxel_analytic_interior", "travel_estimated_m", "travel_true_m"]
+    columns = [
+        "compartment",
+        "frames_integrated",
+        "ate_thesis_m",
+        "ate_true_m",
+        "mismatch_analytic",
+        "within_voxel_analytic_interior",
+        "travel_estimated_m",
+        "travel_true_m",
+    ]
     if args.reference:
         columns.append("mismatch_reference")
     print_table(rows, columns)
@@ -114,10 +140,13 @@ def cmd_sweep(args) -> int:
 
     if args.scheduler and args.dask_local:
         raise ConfigError("--scheduler and --dask-local: give one of them")
-    result = run_sweep(args.dataset_dir, args.db, args.grid, workers=args.workers, scheduler=args.scheduler,
-                       dask_local=args.dask_local)
-    print(f"{result.planned} runs planned, {result.skipped_done} already in {args.db}, {result.ran} run "
-          f"({result.failed} failed) in {result.wall_s:.1f} s")
+    result = run_sweep(
+        args.dataset_dir, args.db, args.grid, workers=args.workers, scheduler=args.scheduler, dask_local=args.dask_local
+    )
+    print(
+        f"{result.planned} runs planned, {result.skipped_done} already in {args.db}, {result.ran} run "
+        f"({result.failed} failed) in {result.wall_s:.1f} s"
+    )
     if args.export:
         print(f"{Store(args.db).export_csv(args.export)} rows written to {args.export}")
     return 0
@@ -162,13 +191,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--voxel-size", type=float, help=f"metres (default {AssistedParams().voxel_size_m})")
     p.add_argument("--downsample", type=int, help="keep every N-th image (default 1)")
-    p.add_argument("--tf-drift-z", type=float, metavar="M_PER_S",
-                   help="experiments (thesis Fig. 4.7): raise every tf pose by this rate x time since the first image")
+    p.add_argument(
+        "--tf-drift-z",
+        type=float,
+        metavar="M_PER_S",
+        help="experiments (thesis Fig. 4.7): raise every tf pose by this rate x time since the first image",
+    )
     p.add_argument("--update", choices=[u.value for u in UpdateRule], help="assisted: Alg. 1 update (default binary)")
-    p.add_argument("--min-hits", type=int, help=f"assisted: points per voxel for --update hits (default {AssistedParams().min_hits})")
+    p.add_argument(
+        "--min-hits",
+        type=int,
+        help=f"assisted: points per voxel for --update hits (default {AssistedParams().min_hits})",
+    )
     p.add_argument("--params", type=Path, help="YAML mapping of the approach's parameters")
-    p.add_argument("--set", action="append", metavar="NAME=VALUE",
-                   help="one parameter of the approach, e.g. --set icp_iterations=20,12,8 (repeatable)")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="NAME=VALUE",
+        help="one parameter of the approach, e.g. --set icp_iterations=20,12,8 (repeatable)",
+    )
     p.add_argument("--volume-size", type=float, default=3.0, help="TUM folders: edge of the cubic volume, m")
     p.add_argument("--intrinsics", help="TUM folders: fx,fy,cx,cy (default: the benchmark's 525,525,319.5,239.5)")
     for f in dataclasses.fields(Topics):

@@ -7,7 +7,6 @@ import enum
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import yaml
@@ -15,14 +14,14 @@ import yaml
 from shelfscan.errors import ConfigError
 
 
-class UpdateRule(str, enum.Enum):
+class UpdateRule(enum.StrEnum):
     """Alg. 1's update function f."""
 
     BINARY = "binary"  # the thesis's f = 1: one point marks a voxel occupied
     HITS = "hits"  # probabilistic option: occupied once `min_hits` points fell into it
 
 
-class ProjectionMethod(str, enum.Enum):
+class ProjectionMethod(enum.StrEnum):
     """How a TSDF model becomes eq. 2.13's array."""
 
     DIRECT = "direct"  # orthographic march through the TSDF from the front side
@@ -75,23 +74,22 @@ class TsdfParams:
     volume_margin_m: float = 0.10  # around the compartment, so boards, back panel and pillars are modelled
     # Also update the seen blocks a ray crosses in front of its surface, as a dense volume (OpenCV's)
     # updates every voxel in view; without it a spurious surface (flying pixels) in a block no later
-    # surface band reaches stays for good (measured, 4 mm: mismatch Fused 1.99 -> 1.77 %, KinectFusion
-    # 3.08 -> 2.65 % on 5 and 3 thesis recordings, ATE unchanged; ~2 ms a frame)
+    # surface band reaches stays for good; lower mismatch, same ATE (bench/results/design-measurements.md)
     free_space_carving: bool = True
     # The model is raycast at every model_stride-th pixel for tracking (1 = every pixel, as KinFu on a
     # GPU); 4 costs a sixteenth and ICP associates each frame pixel with its 4x4 block's ray: on
-    # planar shelf surfaces the point-to-plane residual is the same (measured: same ATE as 1 and 2).
+    # planar shelf surfaces the point-to-plane residual is the same (bench/results/design-measurements.md).
     model_stride: int = 4
     projection: ProjectionMethod = ProjectionMethod.DIRECT
-    # tracking failure: too few correspondences, a (near) singular system, an implausible jump
     # a level's iterations stop early once an update moves less than this (m and rad): 0.3 mm and
-    # 0.017 deg are far below voxel and sensor noise, and the update is applied before stopping
-    # (measured, realistic 4-boxes: ATE 2.84 mm at 1e-6, 1e-4 and 3e-4; 14.2 -> 7.4 -> 6.0 iterations)
+    # 0.017 deg are far below voxel and sensor noise, and the update is applied before stopping;
+    # the same ATE as smaller thresholds in half the iterations (bench/results/design-measurements.md)
     icp_convergence: float = 3e-4
     # ... and once an update undoes the one before to within icp_convergence, taking half of it: the
     # projective association then flips between two sets and the pose between two states, one update
     # apart, until the iterations run out (seen on ideal scans at the finest level: +-7e-4 ten times)
     icp_stop_on_cycle: bool = True
+    # tracking failure: too few correspondences, a (near) singular system, an implausible jump
     min_inlier_fraction: float = 0.05  # of the finest level's pixels with a normal
     min_eigenvalue_ratio: float = 1e-12
     max_jump_m: float = 0.10
@@ -106,7 +104,9 @@ class TsdfParams:
         object.__setattr__(self, "projection", ProjectionMethod(self.projection))
         iterations = tuple(int(n) for n in self.icp_iterations)
         if not iterations or min(iterations) < 0:
-            raise ConfigError(f"icp_iterations: expected counts per level (fine -> coarse), got {self.icp_iterations!r}")
+            raise ConfigError(
+                f"icp_iterations: expected counts per level (fine -> coarse), got {self.icp_iterations!r}"
+            )
         object.__setattr__(self, "icp_iterations", iterations)
         if self.bilateral_kernel_size < 1 or self.bilateral_kernel_size % 2 == 0:
             raise ConfigError(f"bilateral_kernel_size: must be odd and >= 1, got {self.bilateral_kernel_size}")
@@ -149,14 +149,14 @@ class FusedParams(TsdfParams):
     # prior's: there the prior's value is taken instead of the ICP solution.
     degeneracy_factor: float = 0.1
     # ... and a translation axis is degenerate where less than this share of the model's surface in
-    # view faces along it (normal within ~32 deg; measured: 0.0-0.3 % between the pillars of an empty
-    # compartment, 4-20 % with a pillar's or a box's side in view)
+    # view faces along it (normal within ~32 deg): well above an empty compartment's share between the
+    # pillars, well below a view with a pillar's or a box's side in it (bench/results/design-measurements.md)
     facing_min_fraction: float = 0.01
     # Optional motion model of this robot: the sensor moves in the shelf's vertical plane, so between
     # two frames it neither turns nor moves across the shelf but for the tower sway (1 sigma rates);
-    # fused with the tf increment's prior. Off by default: on the ablation's 4 realistic scans it left
-    # the true ATE at 1.59 mm and raised the mismatch 0.50 -> 0.54 % (the depth already pins turns
-    # and the distance to the shelf; the model only adds sway-sized doubt to tf's increment).
+    # fused with the tf increment's prior. Off by default: it left the true ATE as it was and raised
+    # the mismatch a little (bench/results/design-measurements.md): the depth already pins turns and
+    # the distance to the shelf; the model only adds sway-sized doubt to tf's increment.
     plane_motion_prior: bool = False
     plane_sigma_deg_per_s: float = 2.0
     plane_sigma_m_per_s: float = 0.01
@@ -172,8 +172,7 @@ class FusedParams(TsdfParams):
     reanchor_max_trend_m: float = 0.01
     # Half the band behind the surface: a box's corner lies behind the box in oblique views, and a
     # full-depth negative band there outvotes the views that see past it, so the projection grew
-    # every box by 1-3 cells (measured on 6 realistic scans at 4 mm: mismatch 1.86 -> 1.27 %, true
-    # ATE 1.56 -> 1.70 mm; 0.35: 1.20 % / 1.78 mm, 0.7: 1.53 % / 1.63 mm)
+    # every box by 1-3 cells; half trades a little ATE for a third less mismatch (bench/results/design-measurements.md)
     truncation_behind_fraction: float = 0.5
     # The compartment's own faces as the absolute reference: after re-anchoring, the model is moved
     # so that its pillar faces, back panel, floor and ceiling lie where the compartment says they are
@@ -267,5 +266,3 @@ def params_to_dict(params: Any) -> dict[str, Any]:
             value = value.value
         out[f.name] = value
     return out
-
-

@@ -17,7 +17,7 @@ def load_yaml(path: Path | str) -> Any:
     except OSError as err:
         raise InputError(f"{path}: cannot read ({err.strerror or err})") from err
     try:
-        # libyaml's loader when present: a recording's YAML parses 10x faster (sweeps read thousands)
+        # libyaml's loader when present: sweeps read thousands of recording descriptions
         return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)

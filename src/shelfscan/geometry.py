@@ -1,4 +1,16 @@
-"""Rigid transforms as 4x4 float64 matrices, quaternions in ROS/TUM order (x, y, z, w), pinhole camera."""
+"""Rigid transforms as 4x4 float64 matrices, quaternions in ROS/TUM order (x, y, z, w), pinhole camera.
+
+The frame-letter rule, for the whole code base: T_A_B maps points from frame B into frame A
+(p_A = T_A_B p_B), so T_A_B @ T_B_C = T_A_C and inverse(T_A_B) = T_B_A. The letters:
+
+    C  a compartment (origin at its centre, z up, y towards the robot)
+    S  the depth sensor (its optical frame: z along the view, x right, y down)
+    W  the tf tree's world (map), where tf puts compartments and sensor
+    V  a TSDF volume (voxel (i, j, k) spans [i v, (i + 1) v) x ... )
+    M  a model frame: where a tracking model's poses live (KinectFusion: C itself; Fused: placed
+       in C by its anchor, T_C_M; a TUM folder's volume: the ground truth's world)
+    R  the sensor at the reference pose a tracking model was raycast from (the last frame's)
+"""
 
 from __future__ import annotations
 

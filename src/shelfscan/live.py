@@ -31,8 +31,15 @@ class LiveParams:
 
 
 class LiveAggregator:
-    def __init__(self, compartments: list[Compartment], approach: str, params,
-                 live: LiveParams = LiveParams(), on_problem=None, on_reset=None) -> None:
+    def __init__(
+        self,
+        compartments: list[Compartment],
+        approach: str,
+        params,
+        live: LiveParams = LiveParams(),
+        on_problem=None,
+        on_reset=None,
+    ) -> None:
         self.live = live
         self.tf = TfBuffer(cache_ns=int(live.tf_cache_s * S))
         self.cameras = CameraInfoTrack(max_entries=live.camera_info_kept)
@@ -57,8 +64,7 @@ class LiveAggregator:
         if not static and msg.transforms:
             stamp = max(stamp_ns(t.header) for t in msg.transforms)
             self._time(stamp)
-            self.newest_tf_stamp_ns = stamp if self.newest_tf_stamp_ns is None else max(self.newest_tf_stamp_ns,
-                                                                                         stamp)
+            self.newest_tf_stamp_ns = stamp if self.newest_tf_stamp_ns is None else max(self.newest_tf_stamp_ns, stamp)
         add_tf_message(self.tf, msg, static=static)
 
     def on_camera_info(self, msg) -> None:

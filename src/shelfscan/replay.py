@@ -20,6 +20,7 @@ from shelfscan.errors import FATAL_IF_FIRST, ConfigError, FrameError, FrameSkipp
 from shelfscan.io.bag import BagRecording
 from shelfscan.io.messages import CameraInfoTrack
 from shelfscan.io.tum_rgbd import TumSequence
+from shelfscan.recon.approaches import APPROACHES
 from shelfscan.recon.approaches import approach as find_approach
 from shelfscan.recon.approaches.kinfu import KinfuModel
 from shelfscan.recon.tsdf.volume import TsdfVolume
@@ -126,8 +127,9 @@ class _PrefixSharing:
     def _fork(self, index: int, frame_in_progress: bool) -> None:
         params = self.pending.pop(index)
         shared_s = time.perf_counter() - self.start
-        self.checkpoints[index] = Checkpoint(self.aggregator.fork(params, frame_in_progress=frame_in_progress),
-                                             *self._context, self.position, shared_s)
+        self.checkpoints[index] = Checkpoint(
+            self.aggregator.fork(params, frame_in_progress=frame_in_progress), *self._context, self.position, shared_s
+        )
 
     def process(self, frame) -> None:
         """The frame through the aggregator, forking first the runs that would track it otherwise."""
@@ -154,9 +156,15 @@ def can_share(compartments: list[Compartment], approach: str, params, other) -> 
     return {name for name in mine if mine[name] != theirs[name]} <= set(bounded)
 
 
-def replay(path: Path | str, compartments: list[Compartment], approach: str, params,
-           options: ReplayOptions = ReplayOptions(), cache: RecordingCache | None = None,
-           share_with: tuple = ()) -> ReplayResult:
+def replay(
+    path: Path | str,
+    compartments: list[Compartment],
+    approach: str,
+    params,
+    options: ReplayOptions = ReplayOptions(),
+    cache: RecordingCache | None = None,
+    share_with: tuple = (),
+) -> ReplayResult:
     """Replay a recording through a SceneAggregator. cache: keep the recording in memory for the
     next replay of it (same result; the sweep's workers pass one).
 
@@ -171,16 +179,31 @@ def replay(path: Path | str, compartments: list[Compartment], approach: str, par
         cache = cache or RecordingCache()
     if cache is not None:
         recording = cache.get(path, options.topics)
-        result = _replay(recording, _frames(recording, options.downsample), path, compartments, approach, params,
-                         options, share_with=share_with, start=start)
+        result = _replay(
+            recording,
+            _frames(recording, options.downsample),
+            path,
+            compartments,
+            approach,
+            params,
+            options,
+            share_with=share_with,
+            start=start,
+        )
     else:
         with BagRecording(path, options.topics) as bag:
             tf = TfBuffer()
             cameras = bag.read_tf_and_camera_info(tf)
             # the images are read as they are integrated
-            result = _replay(_ReadRecording(tf, cameras, bag.image_count, [], None, bag.damage),
-                             bag.frames(cameras, downsample=options.downsample), path, compartments, approach,
-                             params, options)
+            result = _replay(
+                _ReadRecording(tf, cameras, bag.image_count, [], None, bag.damage),
+                bag.frames(cameras, downsample=options.downsample),
+                path,
+                compartments,
+                approach,
+                params,
+                options,
+            )
     result.read_s = time.perf_counter() - start
     return result
 
@@ -189,16 +212,35 @@ def resume(checkpoint: Checkpoint) -> ReplayResult:
     """Finish the run a Checkpoint stands for: the result its replay on its own would have given."""
     start = time.perf_counter()
     recording, options = checkpoint.recording, checkpoint.options
-    result = _replay(recording, _frames(recording, options.downsample, checkpoint.position), checkpoint.path,
-                     None, None, None, options, aggregator=checkpoint.aggregator)
+    result = _replay(
+        recording,
+        _frames(recording, options.downsample, checkpoint.position),
+        checkpoint.path,
+        None,
+        None,
+        None,
+        options,
+        aggregator=checkpoint.aggregator,
+    )
     result.read_s = checkpoint.shared_s + time.perf_counter() - start
     result.shared = {"frames": checkpoint.position, "seconds": checkpoint.shared_s}
     return result
 
 
-def _replay(recording: _ReadRecording, frames, path: Path, compartments, approach: str, params,
-            options: ReplayOptions, *, aggregator: SceneAggregator | None = None, share_with: tuple = (),
-            start: float = 0.0, images: str | None = "topic") -> ReplayResult:
+def _replay(
+    recording: _ReadRecording,
+    frames,
+    path: Path,
+    compartments,
+    approach: str,
+    params,
+    options: ReplayOptions,
+    *,
+    aggregator: SceneAggregator | None = None,
+    share_with: tuple = (),
+    start: float = 0.0,
+    images: str | None = "topic",
+) -> ReplayResult:
     """images: how a fatal frame error names where the images come from ("topic": the bag's image
     topic; None: the error names its file itself)."""
     if aggregator is None:
@@ -230,14 +272,24 @@ def _replay(recording: _ReadRecording, frames, path: Path, compartments, approac
     return result
 
 
-def replay_tum(folder: Path | str, approach: str, params, *, volume_size_m: float, intrinsics=None,
-               options: ReplayOptions = ReplayOptions()) -> ReplayResult:
+def replay_tum(
+    folder: Path | str,
+    approach: str,
+    params,
+    *,
+    volume_size_m: float,
+    intrinsics=None,
+    options: ReplayOptions = ReplayOptions(),
+) -> ReplayResult:
     """KinectFusion on a TUM RGB-D folder through a SceneAggregator: one model (TUM_REGION), a cube
     of `volume_size_m` in front of the first camera, starting from the first ground-truth pose
     (identity without ground truth); poses in the ground truth's frame."""
-    if approach != "kinfu":
-        raise ConfigError(f"--approach {approach}: a TUM RGB-D folder has no tf or odometry for it; "
-                          "use --approach kinfu")
+    if not find_approach(approach).first_pose_only:
+        usable = ", ".join(name for name, entry in APPROACHES.items() if entry.first_pose_only)
+        raise ConfigError(
+            f"--approach {approach}: needs tf for every image, and a TUM RGB-D folder has none "
+            f"(use --approach {usable})"
+        )
     start = time.perf_counter()
     sequence = TumSequence.open(folder, intrinsics)
     first = sequence.ground_truth_at(sequence.entries[0][0])
@@ -246,11 +298,24 @@ def replay_tum(folder: Path | str, approach: str, params, *, volume_size_m: floa
     T_W_V = T_W_S0 @ geometry.transform(None, (-volume_size_m / 2, -volume_size_m / 2, 0.0))
     model = KinfuModel(None, params, volume=TsdfVolume.for_params(T_W_V, (n, n, n), params))
     aggregator = SceneAggregator([], approach, params, _FirstPose(T_W_S0), models={TUM_REGION: model})
-    source = {"format": "tum_rgbd", "intrinsics": list(sequence.intrinsics), "volume_size_m": volume_size_m,
-              "start": "first ground-truth pose" if first is not None else "identity"}
+    source = {
+        "format": "tum_rgbd",
+        "intrinsics": list(sequence.intrinsics),
+        "volume_size_m": volume_size_m,
+        "start": "first ground-truth pose" if first is not None else "identity",
+    }
     recording = _ReadRecording(None, None, len(sequence.entries), [], None, None)
-    result = _replay(recording, sequence.frames(options.downsample), Path(folder), None, None, None, options,
-                     aggregator=aggregator, images=None)
+    result = _replay(
+        recording,
+        sequence.frames(options.downsample),
+        Path(folder),
+        None,
+        None,
+        None,
+        options,
+        aggregator=aggregator,
+        images=None,
+    )
     result.source = source
     result.read_s = time.perf_counter() - start
     return result

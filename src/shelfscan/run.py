@@ -24,7 +24,7 @@ class OutputOptions:
     """What a run writes besides trajectory.tum, projection.npy and summary.json."""
 
     annotated_png: bool = True  # projection.png with axes, title and colour bar (else the bare image)
-    cloud: bool = True  # cloud.ply (extracting a 2 mm model's surface is a share of a sweep run's time)
+    cloud: bool = True  # cloud.ply (sweeps write none: extracting a fine model's surface is costly, nothing scores it)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -47,12 +47,22 @@ class RunResult:
         return self.replay.error
 
 
-def run_recording(recording: Path | str | None, *, approach: str, params, compartments: list[Compartment] | None = None,
-                  options: ReplayOptions = ReplayOptions(), out_dir: Path | str | None = None,
-                  truth: Path | str | Truth | None = None, reference: np.ndarray | None = None,
-                  output: OutputOptions = OutputOptions(), tum_options: TumOptions = TumOptions(),
-                  cache: RecordingCache | None = None, share_with: tuple = (),
-                  checkpoint: Checkpoint | None = None) -> RunResult:
+def run_recording(
+    recording: Path | str | None,
+    *,
+    approach: str,
+    params,
+    compartments: list[Compartment] | None = None,
+    options: ReplayOptions = ReplayOptions(),
+    out_dir: Path | str | None = None,
+    truth: Path | str | Truth | None = None,
+    reference: np.ndarray | None = None,
+    output: OutputOptions = OutputOptions(),
+    tum_options: TumOptions = TumOptions(),
+    cache: RecordingCache | None = None,
+    share_with: tuple = (),
+    checkpoint: Checkpoint | None = None,
+) -> RunResult:
     """Replay a bag (with its compartments) or a TUM RGB-D folder, write the outputs to out_dir
     (None: nothing written) and score each compartment against truth (a simulated recording's
     NAME.yaml; None: no scores). cache, share_with: as replay's; checkpoint: finish that run
@@ -63,8 +73,14 @@ def run_recording(recording: Path | str | None, *, approach: str, params, compar
     if checkpoint is not None:
         result = resume(checkpoint)
     elif is_tum_folder(Path(recording)):
-        result = replay_tum(recording, approach, params, volume_size_m=tum_options.volume_size_m,
-                            intrinsics=tum_options.intrinsics, options=options)
+        result = replay_tum(
+            recording,
+            approach,
+            params,
+            volume_size_m=tum_options.volume_size_m,
+            intrinsics=tum_options.intrinsics,
+            options=options,
+        )
     else:
         if not compartments:
             raise ConfigError("--compartments: required for a bag (only a TUM RGB-D folder does without)")
@@ -84,16 +100,18 @@ def run_recording(recording: Path | str | None, *, approach: str, params, compar
     return run
 
 
-def write_outputs(result: ReplayResult, out_dir: Path | str | None, options: ReplayOptions,
-                  output: OutputOptions = OutputOptions()) -> dict[str, dict]:
+def write_outputs(
+    result: ReplayResult, out_dir: Path | str | None, options: ReplayOptions, output: OutputOptions = OutputOptions()
+) -> dict[str, dict]:
     """Per compartment: trajectory.tum, projection.npy/.png, cloud.ply and summary.json in
     out_dir/FRAME_ID (a TUM folder's one volume: in out_dir; None: nothing written). Returns the
     summaries."""
     return _outputs(result, out_dir, options, output)[0]
 
 
-def _outputs(result: ReplayResult, out_dir: Path | str | None, options: ReplayOptions, output: OutputOptions
-             ) -> tuple[dict[str, dict], dict[str, np.ndarray | None]]:
+def _outputs(
+    result: ReplayResult, out_dir: Path | str | None, options: ReplayOptions, output: OutputOptions
+) -> tuple[dict[str, dict], dict[str, np.ndarray | None]]:
     """write_outputs, also returning the projections (None for a volume that is not a compartment)."""
     summaries, projections = {}, {}
     for frame_id, state in result.aggregator.states.items():
@@ -114,10 +132,13 @@ def _write(folder: Path, state, stamps, poses, D, summary: dict, result: ReplayR
     tum.write_tum(folder / "trajectory.tum", stamps, poses)
     if D is not None:
         np.save(folder / "projection.npy", D)
-        outputs.save_projection_png(folder / "projection.png", D, state.compartment,
-                                    title=f"{result.recording.name} · {state.compartment.frame_id} · "
-                                          f"{result.aggregator.approach}",
-                                    annotated=output.annotated_png)
+        outputs.save_projection_png(
+            folder / "projection.png",
+            D,
+            state.compartment,
+            title=f"{result.recording.name} · {state.compartment.frame_id} · {result.aggregator.approach}",
+            annotated=output.annotated_png,
+        )
     if output.cloud:
         points, normals, scalars = state.model.cloud()
         outputs.write_ply(folder / "cloud.ply", points, normals=normals, scalars=scalars)
@@ -128,8 +149,13 @@ def _stats_ms(seconds: list[float]) -> dict:
     if not seconds:
         return {"count": 0}
     ms = np.asarray(seconds) * 1e3
-    return {"count": len(ms), "median": float(np.median(ms)), "mean": float(ms.mean()), "max": float(ms.max()),
-            "total": float(ms.sum())}
+    return {
+        "count": len(ms),
+        "median": float(np.median(ms)),
+        "mean": float(ms.mean()),
+        "max": float(ms.max()),
+        "total": float(ms.sum()),
+    }
 
 
 def _summary(result: ReplayResult, state, D: np.ndarray | None, projection_s: float, options: ReplayOptions) -> dict:
@@ -152,8 +178,11 @@ def _summary(result: ReplayResult, state, D: np.ndarray | None, projection_s: fl
             "skip_examples": state.skip_examples,
         },
         "grid": None if grid is None else {"shape": list(grid.shape), "projection_shape": list(D.shape)},
-        "timings_ms": {"integrate": _stats_ms(state.integrate_s), "projection": projection_s * 1e3,
-                       "replay_total": result.read_s * 1e3},
+        "timings_ms": {
+            "integrate": _stats_ms(state.integrate_s),
+            "projection": projection_s * 1e3,
+            "replay_total": result.read_s * 1e3,
+        },
         "error": str(result.error) if result.error else None,
         "model": state.model.summary(),
         "shared_prefix": result.shared,

@@ -33,8 +33,9 @@ class Truth:
         recording_yaml = Path(recording_yaml)
         meta = load_yaml(recording_yaml)
         if not isinstance(meta, dict) or "scene" not in meta or "localisation_estimates" not in meta:
-            raise InputError(f"{recording_yaml}: not a shelfscan recording description "
-                             "(no 'scene'/'localisation_estimates')")
+            raise InputError(
+                f"{recording_yaml}: not a shelfscan recording description (no 'scene'/'localisation_estimates')"
+            )
         gt_stamps, gt_poses = tum.read_tum(recording_yaml.parent / meta["ground_truth"])
         return cls(recording_yaml, scene_from_yaml(meta), gt_stamps, gt_poses, meta["localisation_estimates"])
 
@@ -43,8 +44,15 @@ class Truth:
         return self.scene.params.frame_id
 
 
-def score(truth: Truth, D: np.ndarray, stamps_ns: np.ndarray, poses: np.ndarray, voxel_size_m: float,
-          reference: np.ndarray | None = None, where: str = "projection") -> dict:
+def score(
+    truth: Truth,
+    D: np.ndarray,
+    stamps_ns: np.ndarray,
+    poses: np.ndarray,
+    voxel_size_m: float,
+    reference: np.ndarray | None = None,
+    where: str = "projection",
+) -> dict:
     """The thesis's scores (§3.4) and ours of one compartment's projection and trajectory."""
     D_true = analytic_projection(truth.scene, voxel_size_m)
     if D_true.shape != D.shape:
@@ -53,13 +61,21 @@ def score(truth: Truth, D: np.ndarray, stamps_ns: np.ndarray, poses: np.ndarray,
     entry = {
         "frames_integrated": int(len(stamps_ns)),
         "voxel_size_m": voxel_size_m,
-        "ate_thesis_m": metrics.ate_thesis(stamps_ns, poses, tum.parse_stamp(est["start"]["stamp"]),
-                                           est["start"]["position"], tum.parse_stamp(est["end"]["stamp"]),
-                                           est["end"]["position"]) if len(stamps_ns) else float("nan"),
+        "ate_thesis_m": metrics.ate_thesis(
+            stamps_ns,
+            poses,
+            tum.parse_stamp(est["start"]["stamp"]),
+            est["start"]["position"],
+            tum.parse_stamp(est["end"]["stamp"]),
+            est["end"]["position"],
+        )
+        if len(stamps_ns)
+        else float("nan"),
         "ate_true_m": metrics.ate_true(stamps_ns, poses, truth.gt_stamps_ns, truth.gt_poses),
         "mismatch_analytic": metrics.mismatch_ratio(D, D_true),
-        "within_voxel_analytic_interior": metrics.within_ratio(D, D_true, voxel_size_m,
-                                                               exclude=edge_mask(truth.scene, voxel_size_m)),
+        "within_voxel_analytic_interior": metrics.within_ratio(
+            D, D_true, voxel_size_m, exclude=edge_mask(truth.scene, voxel_size_m)
+        ),
         "travel_estimated_m": metrics.travel_length(poses),
         "travel_true_m": metrics.true_travel(stamps_ns, truth.gt_stamps_ns, truth.gt_poses),
     }
@@ -114,8 +130,15 @@ def evaluate_run(run_dir: Path | str, recording_yaml: Path | str, reference: Pat
         compartment = summary.get("compartment") or {}
         if compartment.get("frame_id") != truth.frame_id:
             continue
-        entry = score(truth, D, stamps, poses, float(summary["parameters"]["voxel_size_m"]), ref_D,
-                      where=str(folder / "projection.npy"))
+        entry = score(
+            truth,
+            D,
+            stamps,
+            poses,
+            float(summary["parameters"]["voxel_size_m"]),
+            ref_D,
+            where=str(folder / "projection.npy"),
+        )
         results[truth.frame_id] = entry
         outputs.write_json(folder / "metrics.json", entry)
     if not results:

@@ -21,8 +21,7 @@ def ate_true(est_stamps_ns, est_poses, ref_stamps_ns, ref_poses) -> float:
     return rmse(est_poses[i, :3, 3] - ref_poses[j, :3, 3])
 
 
-def ate_thesis(est_stamps_ns, est_poses, start_stamp_ns: int, start_position, end_stamp_ns: int,
-               end_position) -> float:
+def ate_thesis(est_stamps_ns, est_poses, start_stamp_ns: int, start_position, end_stamp_ns: int, end_position) -> float:
     """Thesis §3.4: ground truth is the straight line between the localisation's start and end
     estimates, linear in time; RMSE of the position differences, no alignment."""
     stamps = np.asarray(est_stamps_ns, np.int64)
@@ -48,8 +47,9 @@ def true_travel(est_stamps_ns, ref_stamps_ns, ref_poses) -> float:
     return float(np.linalg.norm(ref_poses[j[-1], :3, 3] - ref_poses[j[0], :3, 3]))
 
 
-def mismatch_ratio(D: np.ndarray, D_ref: np.ndarray, *, threshold_m: float = MISMATCH_THRESHOLD_M,
-                   exclude: np.ndarray | None = None) -> float:
+def mismatch_ratio(
+    D: np.ndarray, D_ref: np.ndarray, *, threshold_m: float = MISMATCH_THRESHOLD_M, exclude: np.ndarray | None = None
+) -> float:
     """Share of cells whose values differ by more than threshold (thesis §3.4)."""
     if D.shape != D_ref.shape:
         raise ValueError(f"projection shapes differ: {D.shape} vs {D_ref.shape}")

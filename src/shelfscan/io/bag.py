@@ -37,7 +37,7 @@ class BagRecording:
         self._reader: AnyReader | None = None
         self.damage: InputError | None = None  # set when the first pass met a damaged part
 
-    def __enter__(self) -> "BagRecording":
+    def __enter__(self) -> BagRecording:
         if not self.path.exists():
             raise InputError(f"{self.path}: no such bag file or folder")
         try:
@@ -80,7 +80,9 @@ class BagRecording:
             except StopIteration:
                 return
             except Exception as err:  # damaged chunk/record: keep what was read, report where it broke
-                raise InputError(f"{self.path}: corrupt or truncated after {count} messages ({_describe(err)})") from err
+                raise InputError(
+                    f"{self.path}: corrupt or truncated after {count} messages ({_describe(err)})"
+                ) from err
             count += 1
             yield connection, msg
 

@@ -40,11 +40,15 @@ def decode_depth(*, encoding: str, height: int, width: int, step: int, is_bigend
     if height <= 0 or width <= 0:
         raise FrameError(f"image has no pixels ({width}x{height})", reason=SkipReason.BROKEN_IMAGE)
     if step < width * bytes_per_px:
-        raise FrameError(f"image step {step} is shorter than width*{bytes_per_px} = {width * bytes_per_px}",
-                         reason=SkipReason.BROKEN_IMAGE)
+        raise FrameError(
+            f"image step {step} is shorter than width*{bytes_per_px} = {width * bytes_per_px}",
+            reason=SkipReason.BROKEN_IMAGE,
+        )
     raw = np.frombuffer(memoryview(data), dtype=np.uint8)
     if raw.size < step * height:
-        raise FrameError(f"image data has {raw.size} bytes, step*height needs {step * height}", reason=SkipReason.BROKEN_IMAGE)
+        raise FrameError(
+            f"image data has {raw.size} bytes, step*height needs {step * height}", reason=SkipReason.BROKEN_IMAGE
+        )
     rows = raw[: step * height].reshape(height, step)[:, : width * bytes_per_px]
     dtype = np.dtype(kind).newbyteorder(">" if is_bigendian else "<")
     values = np.ascontiguousarray(rows).view(dtype).reshape(height, width)
@@ -78,6 +82,8 @@ def camera_from_info(*, width: int, height: int, K, P) -> PinholeCamera:
     elif K.size == 9 and K[0] > 0 and K[4] > 0:
         fx, fy, cx, cy = K[0], K[4], K[2], K[5]
     else:
-        raise FrameError("camera_info has neither a valid P nor K matrix (focal lengths must be > 0)",
-                         reason=SkipReason.BAD_CAMERA_INFO)
+        raise FrameError(
+            "camera_info has neither a valid P nor K matrix (focal lengths must be > 0)",
+            reason=SkipReason.BAD_CAMERA_INFO,
+        )
     return PinholeCamera(int(width), int(height), float(fx), float(fy), float(cx), float(cy))

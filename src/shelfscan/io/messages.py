@@ -21,8 +21,14 @@ def stamp_ns(header) -> int:
 def add_tf_message(buffer: TfBuffer, msg, *, static: bool) -> int:
     for ts in msg.transforms:
         t, r = ts.transform.translation, ts.transform.rotation
-        buffer.set_transform_quat(ts.header.frame_id, ts.child_frame_id, stamp_ns(ts.header), (t.x, t.y, t.z),
-                                  (r.x, r.y, r.z, r.w), static=static)
+        buffer.set_transform_quat(
+            ts.header.frame_id,
+            ts.child_frame_id,
+            stamp_ns(ts.header),
+            (t.x, t.y, t.z),
+            (r.x, r.y, r.z, r.w),
+            static=static,
+        )
     return len(msg.transforms)
 
 
@@ -33,8 +39,14 @@ def frame_from_messages(image, camera: PinholeCamera) -> DepthFrame:
             f"image is {image.width}x{image.height} but its camera_info says {camera.width}x{camera.height}",
             reason=SkipReason.SIZE_MISMATCH,
         )
-    depth = decode_depth(encoding=image.encoding, height=image.height, width=image.width, step=image.step,
-                         is_bigendian=bool(image.is_bigendian), data=image.data)
+    depth = decode_depth(
+        encoding=image.encoding,
+        height=image.height,
+        width=image.width,
+        step=image.step,
+        is_bigendian=bool(image.is_bigendian),
+        data=image.data,
+    )
     return DepthFrame(depth, camera, stamp_ns(image.header), image.header.frame_id.lstrip("/"))
 
 
@@ -77,5 +89,7 @@ class CameraInfoTrack:
             self._stamps = np.array(sorted(self._by_stamp), dtype=np.int64)
         i = int(np.searchsorted(self._stamps, stamp, side="right")) - 1
         if i < 0:
-            raise FrameError(f"no camera_info at or before image stamp {stamp / 1e9:.3f} s", reason=SkipReason.NO_CAMERA_INFO)
+            raise FrameError(
+                f"no camera_info at or before image stamp {stamp / 1e9:.3f} s", reason=SkipReason.NO_CAMERA_INFO
+            )
         return self._by_stamp[int(self._stamps[i])]

@@ -17,31 +17,38 @@ def front_view(D: np.ndarray) -> np.ndarray:
     return D.T[::-1, ::-1]
 
 
+COLOURMAP = "viridis_r"  # nearer = brighter, for every picture of a projection
 PLAIN_PNG_PIXELS_PER_CELL = 2  # a plain picture shows each projection cell as 2x2 pixels
 
 
-def save_projection_png(path: Path | str, D: np.ndarray, compartment: Compartment, *, title: str = "",
-                        annotated: bool = True) -> None:
+def save_projection_png(
+    path: Path | str, D: np.ndarray, compartment: Compartment, *, title: str = "", annotated: bool = True
+) -> None:
     """The projection as the robot sees it, nearer = brighter (viridis_r over the compartment depth).
 
     annotated: axes, title and colour bar (a matplotlib figure, ~0.3 s); otherwise the bare image,
     written in milliseconds, for sweeps that keep thousands of them."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     if not annotated:
         import matplotlib.image
 
         scale = PLAIN_PNG_PIXELS_PER_CELL
         view = np.repeat(np.repeat(front_view(D), scale, axis=0), scale, axis=1)
-        matplotlib.image.imsave(path, view, cmap="viridis_r", vmin=0.0, vmax=compartment.depth_m)
+        matplotlib.image.imsave(path, view, cmap=COLOURMAP, vmin=0.0, vmax=compartment.depth_m)
         return
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: no process-wide backend or figure list
 
     x_end, y_end, z_end = compartment.half_extents_m
-    fig, ax = plt.subplots(figsize=(8, 8 * compartment.height_m / compartment.width_m + 1.2), dpi=100)
-    image = ax.imshow(front_view(D), cmap="viridis_r", vmin=0.0, vmax=compartment.depth_m,
-                      extent=(x_end, -x_end, -z_end, z_end), interpolation="nearest", aspect="equal")
+    fig = Figure(figsize=(8, 8 * compartment.height_m / compartment.width_m + 1.2), dpi=100)
+    ax = fig.subplots()
+    image = ax.imshow(
+        front_view(D),
+        cmap=COLOURMAP,
+        vmin=0.0,
+        vmax=compartment.depth_m,
+        extent=(x_end, -x_end, -z_end, z_end),
+        interpolation="nearest",
+        aspect="equal",
+    )
     ax.set_xlabel("x in the compartment frame [m] (robot's left → right)")
     ax.set_ylabel("z [m]")
     ax.set_title(title or f"{compartment.frame_id}: distance from the front side, as the robot sees it")
@@ -49,11 +56,23 @@ def save_projection_png(path: Path | str, D: np.ndarray, compartment: Compartmen
     bar.set_label("distance from the front side to the first surface [m]")
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
 
 
-def write_ply(path: Path | str, points: np.ndarray, *, normals: np.ndarray | None = None,
-              scalars: dict[str, np.ndarray] | None = None) -> None:
+def colour_image(D: np.ndarray, depth_m: float) -> np.ndarray:
+    """rgb8 picture of a projection as the robot sees the shelf, in the PNGs' colours (the node's image topic)."""
+    from matplotlib import colormaps
+
+    values = np.clip(front_view(D) / depth_m, 0.0, 1.0)
+    return (colormaps[COLOURMAP](values)[..., :3] * 255).astype(np.uint8)
+
+
+def write_ply(
+    path: Path | str,
+    points: np.ndarray,
+    *,
+    normals: np.ndarray | None = None,
+    scalars: dict[str, np.ndarray] | None = None,
+) -> None:
     """Binary little-endian PLY with float32 x y z [nx ny nz] [named scalars]."""
     points = np.asarray(points, np.float32).reshape(-1, 3)
     fields = [("x", "f4"), ("y", "f4"), ("z", "f4")]

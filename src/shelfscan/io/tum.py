@@ -61,8 +61,9 @@ def read_tum(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
 ASSOCIATION_MAX_DIFF_NS = 10_000_000  # 10 ms, evo's default for matching stamps
 
 
-def associate(est_stamps_ns: np.ndarray, ref_stamps_ns: np.ndarray,
-              max_diff_ns: int = ASSOCIATION_MAX_DIFF_NS) -> tuple[np.ndarray, np.ndarray]:
+def associate(
+    est_stamps_ns: np.ndarray, ref_stamps_ns: np.ndarray, max_diff_ns: int = ASSOCIATION_MAX_DIFF_NS
+) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs (est, ref) of the nearest reference stamp within max_diff (each est at most once)."""
     ref = np.asarray(ref_stamps_ns, np.int64)
     est = np.asarray(est_stamps_ns, np.int64)

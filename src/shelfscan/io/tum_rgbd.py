@@ -11,8 +11,8 @@ import numpy as np
 from shelfscan.errors import FrameError, InputError, SkipReason
 from shelfscan.geometry import PinholeCamera
 from shelfscan.io import tum
-from shelfscan.io.tum import associate
 from shelfscan.io.images import DepthFrame
+from shelfscan.io.tum import associate
 
 DEPTH_SCALE = 5000.0  # PNG units per metre
 # The benchmark's default depth intrinsics (its README); --intrinsics gives calibrated ones.
@@ -34,7 +34,7 @@ class TumSequence:
     gt_poses: np.ndarray | None
 
     @classmethod
-    def open(cls, folder: Path | str, intrinsics=None) -> "TumSequence":
+    def open(cls, folder: Path | str, intrinsics=None) -> TumSequence:
         folder = Path(folder)
         listing = folder / "depth.txt"
         entries = []
@@ -82,10 +82,12 @@ class TumSequence:
                 yield FrameError(f"{path}: cannot read the depth PNG ({err})", reason=SkipReason.BROKEN_IMAGE)
                 continue
             if raw.ndim != 2 or raw.dtype not in (np.uint16, np.int32, np.uint8):
-                yield FrameError(f"{path}: expected a 16-bit single-channel PNG, got {raw.dtype} {raw.shape}",
-                                 reason=SkipReason.UNSUPPORTED_ENCODING)
+                yield FrameError(
+                    f"{path}: expected a 16-bit single-channel PNG, got {raw.dtype} {raw.shape}",
+                    reason=SkipReason.UNSUPPORTED_ENCODING,
+                )
                 continue
-            depth = (raw.astype(np.float32) / np.float32(DEPTH_SCALE))
+            depth = raw.astype(np.float32) / np.float32(DEPTH_SCALE)
             depth[depth <= 0] = np.nan
             h, w = depth.shape
             yield DepthFrame(depth, PinholeCamera(w, h, fx, fy, cx, cy), stamp, OPTICAL_FRAME)

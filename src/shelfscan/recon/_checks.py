@@ -10,11 +10,14 @@ from shelfscan.geometry import PinholeCamera
 
 def depth_image(depth_m: np.ndarray, camera: PinholeCamera | None = None, name: str = "depth_m") -> np.ndarray:
     if not isinstance(depth_m, np.ndarray) or depth_m.dtype != np.float32 or depth_m.ndim != 2:
-        raise TypeError(f"{name} must be a 2-D float32 array, got {getattr(depth_m, 'dtype', type(depth_m))} "
-                        f"{getattr(depth_m, 'shape', '')}")
+        raise TypeError(
+            f"{name} must be a 2-D float32 array, got {getattr(depth_m, 'dtype', type(depth_m))} "
+            f"{getattr(depth_m, 'shape', '')}"
+        )
     if camera is not None and depth_m.shape != (camera.height, camera.width):
-        raise ValueError(f"{name} is {depth_m.shape[1]}x{depth_m.shape[0]} but the camera is "
-                         f"{camera.width}x{camera.height}")
+        raise ValueError(
+            f"{name} is {depth_m.shape[1]}x{depth_m.shape[0]} but the camera is {camera.width}x{camera.height}"
+        )
     return depth_m
 
 
@@ -27,8 +30,10 @@ def transform(T: np.ndarray, name: str) -> np.ndarray:
 
 def array(a: np.ndarray, name: str, dtype, ndim: int, shape: tuple | None = None) -> np.ndarray:
     if not isinstance(a, np.ndarray) or a.dtype != np.dtype(dtype) or a.ndim != ndim:
-        raise TypeError(f"{name} must be a {ndim}-D {np.dtype(dtype)} array, got "
-                        f"{getattr(a, 'dtype', type(a))} {getattr(a, 'shape', '')}")
+        raise TypeError(
+            f"{name} must be a {ndim}-D {np.dtype(dtype)} array, got "
+            f"{getattr(a, 'dtype', type(a))} {getattr(a, 'shape', '')}"
+        )
     if shape is not None and a.shape != tuple(shape):
         raise ValueError(f"{name} must have shape {tuple(shape)}, got {a.shape}")
     return a

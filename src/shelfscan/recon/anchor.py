@@ -85,7 +85,7 @@ class TfAnchor:
         sum_r = sums["hint"] - R @ sums["tracked"]
         sum_tr = sums["t_hint"] - R @ sums["t_tracked"]
         sum_t, sum_tt = self._t
-        spread = n * sum_tt - sum_t ** 2
+        spread = n * sum_tt - sum_t**2
         slope = (n * sum_tr - sum_t * sum_r) / spread if spread > 0 else np.zeros(3)
         mean_r, mean_t = sum_r / n, sum_t / n
         drifting = np.abs(slope * self._last_s) > max_trend_m
@@ -99,9 +99,15 @@ def compartment_faces(compartment: Compartment) -> list[tuple[int, float, int]]:
     return [(0, -w, +1), (0, w, -1), (1, -d, +1), (2, -h, +1), (2, h, -1)]  # the front (+y) is open
 
 
-def structure_offset(points_C: np.ndarray, normals_C: np.ndarray, compartment: Compartment, window_m: float,
-                     min_points: int, min_cos: float = 0.9, travel_axis: int | None = None
-                     ) -> tuple[np.ndarray, list[int]]:
+def structure_offset(
+    points_C: np.ndarray,
+    normals_C: np.ndarray,
+    compartment: Compartment,
+    window_m: float,
+    min_points: int,
+    min_cos: float = 0.9,
+    travel_axis: int | None = None,
+) -> tuple[np.ndarray, list[int]]:
     """Translation that puts the model's compartment faces onto the compartment's, per axis: the
     votes (face coordinate - point coordinate) of the surface points within window_m of a face of
     that axis whose normal is within acos(min_cos) of the face's. Along the travel axis the faces at

@@ -29,11 +29,18 @@ class VoxelGrid:
     k_max: int
 
     @classmethod
-    def for_compartment(cls, compartment: Compartment, voxel_size_m: float) -> "VoxelGrid":
+    def for_compartment(cls, compartment: Compartment, voxel_size_m: float) -> VoxelGrid:
         x_end, y_end, z_end = compartment.half_extents_m
         v = voxel_size_m
-        return cls(v, cell_index(-x_end, v), cell_index(x_end, v), cell_index(-y_end, v), cell_index(y_end, v),
-                   cell_index(-z_end, v), cell_index(z_end, v))
+        return cls(
+            v,
+            cell_index(-x_end, v),
+            cell_index(x_end, v),
+            cell_index(-y_end, v),
+            cell_index(y_end, v),
+            cell_index(-z_end, v),
+            cell_index(z_end, v),
+        )
 
     @property
     def shape(self) -> tuple[int, int, int]:

@@ -1,11 +1,12 @@
 """Large arrays kept for reuse within a process (a sweep's worker allocates a TSDF volume per run and
 per fork, run after run, of a few sizes).
 
-Memory fresh from the OS costs a page fault per page on first write: measured in a sweep worker,
-copying the 2 mm volume (157 + 78 MB) into new memory took 0.62-0.72 s, into memory already mapped
-0.04 s. Off by default (max_free_bytes 0: plain np.empty), so a long-lived process (the live node)
-does not hold the memory of volumes it dropped; the sweep's workers switch it on. They also let
-glibc keep smaller freed arrays for reuse (keep_freed_heap_memory), up to 256 MiB before it trims.
+Memory fresh from the OS costs a page fault per page on first write, which made copying a 2 mm
+volume into new memory an order of magnitude slower than into memory already mapped
+(bench/results/design-measurements.md). Off by default (max_free_bytes 0: plain np.empty), so a
+long-lived process (the live node) does not hold the memory of volumes it dropped; the sweep's
+workers switch it on (sweep.worker). They also let glibc keep smaller freed arrays for reuse
+(keep_freed_heap_memory), up to 256 MiB before it trims.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ class ArrayPool:
         return sum(self._arrays[n].nbytes for n in range(len(self._arrays)) if self._is_free(n))
 
 
-VOLUMES = ArrayPool()  # TsdfVolume's TSDF and weight arrays
+VOLUMES = ArrayPool()  # TsdfVolume's TSDF and weight arrays; sweep.worker sets how much it keeps
 
 
 # glibc's mallopt parameters (malloc.h)
@@ -72,12 +73,12 @@ def keep_freed_heap_memory() -> bool:
     """Let glibc keep freed memory below 32 MiB for the next allocation instead of returning it to
     the system at once. Dask's workers start with MALLOC_TRIM_THRESHOLD_=65536, which also pins
     the mmap threshold at 128 KiB: every per-frame array above that (ICP's reduction buffers, the
-    raycast's maps) was then mapped fresh and paid its page faults on every call (measured: a 5 mm
-    KinectFusion run 3.6 s on its own, 4.5 s in a Dask worker or with that variable set). Returns
+    raycast's maps) was then mapped fresh and paid its page faults on every call. Returns
     whether glibc took the setting (False elsewhere: nothing changes)."""
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        return bool(libc.mallopt(_M_MMAP_THRESHOLD, HEAP_MMAP_THRESHOLD_BYTES)) and \
-            bool(libc.mallopt(_M_TRIM_THRESHOLD, HEAP_TRIM_THRESHOLD_BYTES))
+        return bool(libc.mallopt(_M_MMAP_THRESHOLD, HEAP_MMAP_THRESHOLD_BYTES)) and bool(
+            libc.mallopt(_M_TRIM_THRESHOLD, HEAP_TRIM_THRESHOLD_BYTES)
+        )
     except (OSError, AttributeError):
         return False

@@ -47,8 +47,9 @@ def _integrate_points(depth, x_over_z, y_over_z, T, voxel, i_min, j_min, k_min, 
     return inside
 
 
-def integrate_points(*, depth_m: np.ndarray, camera: PinholeCamera, T_C_S: np.ndarray, grid: VoxelGrid,
-                     counts: np.ndarray) -> int:
+def integrate_points(
+    *, depth_m: np.ndarray, camera: PinholeCamera, T_C_S: np.ndarray, grid: VoxelGrid, counts: np.ndarray
+) -> int:
     """Add one depth image's points to the hit counts; returns how many points fell inside the grid."""
     if depth_m.dtype != np.float32 or depth_m.ndim != 2:
         raise TypeError(f"depth_m must be a 2-D float32 array, got {depth_m.dtype} {depth_m.shape}")
@@ -60,5 +61,6 @@ def integrate_points(*, depth_m: np.ndarray, camera: PinholeCamera, T_C_S: np.nd
     if T.shape != (4, 4):
         raise ValueError(f"T_C_S must be 4x4, got {T.shape}")
     x_over_z, y_over_z = camera.rays()
-    return _integrate_points(depth_m, x_over_z, y_over_z, T, grid.voxel_size_m, grid.i_min, grid.j_min, grid.k_min,
-                             counts)
+    return _integrate_points(
+        depth_m, x_over_z, y_over_z, T, grid.voxel_size_m, grid.i_min, grid.j_min, grid.k_min, counts
+    )

@@ -16,8 +16,8 @@ from shelfscan.recon import _checks
 from shelfscan.recon.grid import VoxelGrid
 from shelfscan.recon.tsdf._sampling import BLOCK, GROUP, TSDF_SCALE, cell_exit, groups_seen, trilinear
 
-
 # --- Alg. 2: occupancy counts ---------------------------------------------------------------------
+
 
 @njit(**NJIT_OPTIONS)
 def _project_first_hit(counts, min_hits, voxel, fall_through_m):
@@ -52,6 +52,7 @@ def project_first_hit(*, counts: np.ndarray, min_hits: int, grid: VoxelGrid) -> 
 
 # --- Alg. 3: surface points -----------------------------------------------------------------------
 
+
 def project_points(*, points_C: np.ndarray, grid: VoxelGrid) -> np.ndarray:
     """Thesis Alg. 3: start from the fall-through, keep each cell's smallest j_max v - p_y over the
     points (compartment frame) inside the grid."""
@@ -70,6 +71,7 @@ def project_points(*, points_C: np.ndarray, grid: VoxelGrid) -> np.ndarray:
 
 # --- the direct projection of a TSDF ------------------------------------------------------------
 
+
 @njit(**NJIT_OPTIONS)
 def _seen_below(block_mask):
     """Per block, the j of the nearest seen block below it in its column (same i and k), -1 if none."""
@@ -86,8 +88,22 @@ def _seen_below(block_mask):
 
 
 @njit(**NJIT_OPTIONS)
-def _march_front(tsdf, block_mask, group_mask, seen_below, voxel, near, T_V_C, x, z, y_front_m, step, n_steps,
-                 cell_m, axis_aligned=False):
+def _march_front(
+    tsdf,
+    block_mask,
+    group_mask,
+    seen_below,
+    voxel,
+    near,
+    T_V_C,
+    x,
+    z,
+    y_front_m,
+    step,
+    n_steps,
+    cell_m,
+    axis_aligned=False,
+):
     """(y of the first surface on the line (x, z) marched from y_front along -y, or NaN; whether the
     march met a surface or free space — a seen voxel in front of any surface — before it stopped).
 
@@ -119,8 +135,9 @@ def _march_front(tsdf, block_mask, group_mask, seen_below, voxel, near, T_V_C, x
             if 0 <= bi < block_mask.shape[0] and 0 <= bj < block_mask.shape[1] and 0 <= bk < block_mask.shape[2]:
                 if block_mask[bi, bj, bk] != 0:
                     # a step short of where the march leaves this seen block: certainly still inside
-                    s_in_seen = s + int(math.floor(cell_exit(px, py, pz, -dx, -dy, -dz, bi, bj, bk, block_m)
-                                                   / step)) - 1
+                    s_in_seen = (
+                        s + int(math.floor(cell_exit(px, py, pz, -dx, -dy, -dz, bi, bj, bk, block_m) / step)) - 1
+                    )
                 else:
                     # metres along the march (direction -d) until the point leaves this block or group
                     gi, gj, gk = bi // GROUP, bj // GROUP, bk // GROUP
@@ -169,8 +186,9 @@ def _last_clear_sample(tsdf, voxel, near, T_V_C, x, z, y_front_m, step, n_steps,
     i, k = int(math.floor(px / voxel - 0.5)), int(math.floor(pz / voxel - 0.5))
     j_now = int(math.floor(py / voxel - 0.5))
     j = j_now + 1  # the corners' voxel rows, downwards from the sample's upper one
-    while j >= 0 and min(min(tsdf[i, j, k], tsdf[i + 1, j, k]),
-                         min(tsdf[i, j, k + 1], tsdf[i + 1, j, k + 1])) > threshold:
+    while (
+        j >= 0 and min(min(tsdf[i, j, k], tsdf[i + 1, j, k]), min(tsdf[i, j, k + 1], tsdf[i + 1, j, k + 1])) > threshold
+    ):
         j -= 1
     j_clear = j + 1  # a sample is clear when its lower corner row is j_clear or above (its upper one is then too)
     if j_clear > j_now:
@@ -188,8 +206,9 @@ def _last_clear_sample(tsdf, voxel, near, T_V_C, x, z, y_front_m, step, n_steps,
 
 
 @njit(**NJIT_PARALLEL_OPTIONS)
-def _front_projection(tsdf, block_mask, voxel, trunc, T_V_C, i_min, k_min, n_x, n_z, y_front_m, y_back_m, cell_m,
-                     skip_clear=True):
+def _front_projection(
+    tsdf, block_mask, voxel, trunc, T_V_C, i_min, k_min, n_x, n_z, y_front_m, y_back_m, cell_m, skip_clear=True
+):
     """Orthographic projection of the TSDF from the compartment's front side (the direct method).
 
     Each projection cell (i', j') is the column x in [(i' + i_min) c, (i' + i_min + 1) c), z likewise,
@@ -222,8 +241,22 @@ def _front_projection(tsdf, block_mask, voxel, trunc, T_V_C, i_min, k_min, n_x, 
             for o in range(offsets.shape[0]):
                 x = (ii + i_min + 0.5 + offsets[o, 0]) * cell_m
                 z = (kk + k_min + 0.5 + offsets[o, 1]) * cell_m
-                y, seen = _march_front(tsdf, block_mask, group_mask, seen_below, voxel, near, T_V_C, x, z,
-                                       y_front_m, step, n_steps, cell_m, axis_aligned)
+                y, seen = _march_front(
+                    tsdf,
+                    block_mask,
+                    group_mask,
+                    seen_below,
+                    voxel,
+                    near,
+                    T_V_C,
+                    x,
+                    z,
+                    y_front_m,
+                    step,
+                    n_steps,
+                    cell_m,
+                    axis_aligned,
+                )
                 observed[ii, kk] = observed[ii, kk] or seen
                 if not math.isnan(y) and (math.isnan(best) or y > best):
                     best = y
@@ -231,8 +264,16 @@ def _front_projection(tsdf, block_mask, voxel, trunc, T_V_C, i_min, k_min, n_x, 
     return y_hit, observed
 
 
-def direct_projection(*, tsdf: np.ndarray, block_mask: np.ndarray, voxel_size_m: float, truncation_m: float,
-                      T_V_C: np.ndarray, grid: VoxelGrid, skip_clear: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def direct_projection(
+    *,
+    tsdf: np.ndarray,
+    block_mask: np.ndarray,
+    voxel_size_m: float,
+    truncation_m: float,
+    T_V_C: np.ndarray,
+    grid: VoxelGrid,
+    skip_clear: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
     """(D, observed): eq. 2.13 of a TSDF volume (T_V_C: volume <- compartment) by the direct
     orthographic march (_front_projection), D as float64 with the fall-through where no line met a
     surface; observed: whether the scan met a surface or free space in the cell."""
@@ -240,10 +281,21 @@ def direct_projection(*, tsdf: np.ndarray, block_mask: np.ndarray, voxel_size_m:
     _checks.array(block_mask, "block_mask", np.uint8, 3)
     v = grid.voxel_size_m
     n_x, n_z = grid.projection_shape
-    y_hit, observed = _front_projection(tsdf, block_mask, _checks.positive(voxel_size_m, "voxel_size_m"),
-                                        _checks.positive(truncation_m, "truncation_m"), _checks.transform(T_V_C, "T_V_C"),
-                                        grid.i_min, grid.k_min, n_x, n_z, (grid.j_max + 1) * v, grid.j_min * v, v,
-                                        bool(skip_clear))
+    y_hit, observed = _front_projection(
+        tsdf,
+        block_mask,
+        _checks.positive(voxel_size_m, "voxel_size_m"),
+        _checks.positive(truncation_m, "truncation_m"),
+        _checks.transform(T_V_C, "T_V_C"),
+        grid.i_min,
+        grid.k_min,
+        n_x,
+        n_z,
+        (grid.j_max + 1) * v,
+        grid.j_min * v,
+        v,
+        bool(skip_clear),
+    )
     # the cell holding the surface, as Alg. 2 reports it: v * (j_max - j)
     j = np.floor(y_hit / v + 1e-9)
     return np.where(np.isnan(y_hit), grid.fall_through_m, v * (grid.j_max - j)), observed

@@ -17,13 +17,15 @@ from pathlib import Path
 import numpy as np
 
 from shelfscan.errors import InputError
-from shelfscan.report.thesis_tables import ARRANGEMENT_ROWS, AXIS_VALUES, TABLES
+from shelfscan.recon.approaches import APPROACHES
+from shelfscan.sweep.runner import REFERENCE_APPROACH
 from shelfscan.sweep.store import Store
+from shelfscan.sweep.thesis_tables import ARRANGEMENT_ROWS, AXIS_VALUES, FIGURES, TABLES
 
 THESIS_APPROACH = {"AA": "assisted", "KinFu": "kinfu"}
-ATE_BANDS_M = (0.05, 0.10)  # Fig. 4.4: usable < 5 cm, 5-10 cm, unusable > 10 cm
-THESIS_KINFU_BANDS = (0.071, 0.262, 0.667)  # §4: 127, 469 and 1196 of 1792 images
-THESIS_MISMATCH_MEAN, THESIS_MISMATCH_STD = 0.2245, 0.077  # Fig. 4.1
+ATE_BANDS_M = tuple(FIGURES["ate_bands_m"])
+THESIS_KINFU_BANDS = tuple(FIGURES["kinfu_ate_band_shares"])
+THESIS_MISMATCH_MEAN, THESIS_MISMATCH_STD = FIGURES["kinfu_mismatch_mean"], FIGURES["kinfu_mismatch_std"]
 
 
 def _axis_value(row: dict, axis: str):
@@ -72,15 +74,20 @@ class Report:
         drifted = {_group(r) for r in ok if r["tf_drift_z_m_per_s"] != 0.0}
         self.drift_rows = [r for r in ok if _group(r) in drifted]
         present = {r["approach"] for r in self.rows}
-        self.approaches = [a for a in ("assisted", "kinfu") if a in present] + sorted(present - {"assisted", "kinfu"})
+        self.approaches = [a for a in APPROACHES if a in present] + sorted(present - set(APPROACHES))
         self.images: list[str] = []
 
     # --- tables ---------------------------------------------------------------------------
     def _ours(self, approach, data, arrangement, axis, value, metric):
         field = "ate_thesis_m" if metric == "ate" else "mismatch_reference"
-        picked = [r[field] for r in self.rows if r["approach"] == approach and r["mode"] == data
-                  and (arrangement is None or r["arrangement"] == arrangement)
-                  and (_axis_value(r, axis) in (value, None))]  # an approach without the axis: all its runs
+        picked = [
+            r[field]
+            for r in self.rows
+            if r["approach"] == approach
+            and r["mode"] == data
+            and (arrangement is None or r["arrangement"] == arrangement)
+            and (_axis_value(r, axis) in (value, None))
+        ]  # an approach without the axis: all its runs
         return _mean(picked)
 
     def table_html(self, number: str) -> str:
@@ -88,61 +95,84 @@ class Report:
         axis, metric, data = t["axis"], t["metric"], t["data"]
         values = AXIS_VALUES[axis]
         thesis_cols = t["columns"][: len(t["columns"]) // len(values)]
-        label = {"voxel": lambda v: f"{v * 1000:g} mm", "iterations": lambda v: "-".join(map(str, v)),
-                 "downsample": lambda v: f"1 in {v}"}[axis]
-        approaches = self.approaches if metric == "ate" else [a for a in self.approaches if a != "assisted"]
+        label = {
+            "voxel": lambda v: f"{v * 1000:g} mm",
+            "iterations": lambda v: "-".join(map(str, v)),
+            "downsample": lambda v: f"1 in {v}",
+        }[axis]
+        # the mismatch is against the reference approach's ideal projection: it has no column of its own
+        approaches = self.approaches if metric == "ate" else [a for a in self.approaches if a != REFERENCE_APPROACH]
         head1 = "".join(f'<th colspan="{len(thesis_cols) + len(approaches)}">{label(v)}</th>' for v in values)
         sub = "".join(f"<th>thesis {c}</th>" for c in thesis_cols) + "".join(f"<th>ours {a}</th>" for a in approaches)
         body = []
         for thesis_row, arrangement in [*ARRANGEMENT_ROWS.items(), ("Average", None)]:
             cells = []
             for n, value in enumerate(values):
-                published = t["rows"][thesis_row][n * len(thesis_cols):(n + 1) * len(thesis_cols)]
+                published = t["rows"][thesis_row][n * len(thesis_cols) : (n + 1) * len(thesis_cols)]
                 cells += [f"<td class='thesis'>{_fmt(v, metric)}</td>" for v in published]
                 for approach in approaches:
                     if arrangement is None:
-                        ours = _mean([self._ours(approach, data, a, axis, value, metric) for a in ARRANGEMENT_ROWS.values()])
+                        ours = _mean(
+                            [self._ours(approach, data, a, axis, value, metric) for a in ARRANGEMENT_ROWS.values()]
+                        )
                     else:
                         ours = self._ours(approach, data, arrangement, axis, value, metric)
                     cells.append(f"<td>{_fmt(ours, metric)}</td>")
             body.append(f"<tr><th>{thesis_row}</th>{''.join(cells)}</tr>")
-        what = "ATE (thesis definition), m" if metric == "ate" else "pixel mismatch against the ideal Assisted projection"
-        return (f"<h3>Table {number}: {html.escape(t['caption'])}</h3>"
-                f"<p class='note'>{what}; our {data} recordings.</p>"
-                f"<table><tr><th rowspan='2'></th>{head1}</tr><tr>{sub}</tr>{''.join(body)}</table>")
+        what = (
+            "ATE (thesis definition), m" if metric == "ate" else "pixel mismatch against the ideal Assisted projection"
+        )
+        return (
+            f"<h3>Table {number}: {html.escape(t['caption'])}</h3>"
+            f"<p class='note'>{what}; our {data} recordings.</p>"
+            f"<table><tr><th rowspan='2'></th>{head1}</tr><tr>{sub}</tr>{''.join(body)}</table>"
+        )
 
     # --- figures --------------------------------------------------------------------------
     def _figure(self, name: str, draw) -> str:
-        import matplotlib
+        from matplotlib.figure import Figure  # no pyplot: no process-wide backend or figure list
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(7, 3.6), dpi=100)
+        fig = Figure(figsize=(7, 3.6), dpi=100)
+        ax = fig.subplots()
         draw(ax)
         fig.tight_layout()
         fig.savefig(self.out / name)
-        plt.close(fig)
         self.images.append(name)
         return f"<img src='{name}' alt='{name}'>"
 
     def fig_mismatch(self) -> str:
         def draw(ax):
             for approach in self.approaches:
-                if approach == "assisted":
+                if approach == REFERENCE_APPROACH:
                     continue
-                values = [r["mismatch_reference"] for r in self.rows if r["approach"] == approach
-                          and r["mode"] == "ideal" and r["mismatch_reference"] is not None]
+                values = [
+                    r["mismatch_reference"]
+                    for r in self.rows
+                    if r["approach"] == approach and r["mode"] == "ideal" and r["mismatch_reference"] is not None
+                ]
                 if values:
-                    ax.hist(np.array(values) * 100, bins=20, alpha=0.6, label=f"{approach} (mean {100 * np.mean(values):.1f}%)")
-            ax.axvline(THESIS_MISMATCH_MEAN * 100, color="k", ls="--", label="thesis KinFu mean 22.45%")
+                    ax.hist(
+                        np.array(values) * 100,
+                        bins=20,
+                        alpha=0.6,
+                        label=f"{approach} (mean {100 * np.mean(values):.1f}%)",
+                    )
+            ax.axvline(
+                THESIS_MISMATCH_MEAN * 100,
+                color="k",
+                ls="--",
+                label=f"thesis KinFu mean {100 * THESIS_MISMATCH_MEAN:.2f}%",
+            )
             ax.set_xlabel("pixel mismatch ratio against the ideal Assisted projection [%]")
             ax.set_ylabel("runs")
             ax.legend(fontsize=8)
+
         return self._figure("fig4_1_mismatch.png", draw)
 
     def _bands(self, approach):
-        ate = np.array([r["ate_thesis_m"] for r in self.rows if r["approach"] == approach and r["ate_thesis_m"] is not None])
+        ate = np.array(
+            [r["ate_thesis_m"] for r in self.rows if r["approach"] == approach and r["ate_thesis_m"] is not None]
+        )
         if not len(ate):
             return None
         lo, hi = ATE_BANDS_M
@@ -158,11 +188,14 @@ class Report:
                     shares.append(bands)
             shares = np.array(shares) * 100
             left = np.zeros(len(labels))
-            for n, (name, colour) in enumerate(zip(("ATE < 5 cm", "5-10 cm", "> 10 cm"), ("#4caf50", "#ffb300", "#e53935"))):
+            for n, (name, colour) in enumerate(
+                zip(("ATE < 5 cm", "5-10 cm", "> 10 cm"), ("#4caf50", "#ffb300", "#e53935"))
+            ):
                 ax.barh(labels, shares[:, n], left=left, color=colour, label=name)
                 left += shares[:, n]
             ax.set_xlabel("share of runs [%]")
             ax.legend(fontsize=8, loc="lower right")
+
         return self._figure("fig4_4_ate_bands.png", draw)
 
     def fig_ate_histograms(self) -> str:
@@ -176,6 +209,7 @@ class Report:
             ax.set_xlabel("ATE (thesis definition) [m]")
             ax.set_ylabel("runs")
             ax.legend(fontsize=8)
+
         return self._figure("fig4_6_ate_histograms.png", draw)
 
     def best_and_worst(self) -> str:
@@ -193,9 +227,11 @@ class Report:
                 name = f"fig4_{'2' if which == 'best' else '3'}_{approach}_{which}.png"
                 shutil.copyfile(pictures[0], self.out / name)
                 self.images.append(name)
-                parts.append(f"<figure><img src='{name}' alt='{name}'><figcaption>{approach}, {which}: "
-                             f"{html.escape(row['recording'])}, {html.escape(row['params_json'][:80])}…, "
-                             f"mismatch {100 * row['mismatch_reference']:.1f}%</figcaption></figure>")
+                parts.append(
+                    f"<figure><img src='{name}' alt='{name}'><figcaption>{approach}, {which}: "
+                    f"{html.escape(row['recording'])}, {html.escape(row['params_json'][:80])}…, "
+                    f"mismatch {100 * row['mismatch_reference']:.1f}%</figcaption></figure>"
+                )
         return "".join(parts) or "<p>No projections with a reference in this store.</p>"
 
     def _drift_curve(self, approach: str, field: str):
@@ -210,14 +246,17 @@ class Report:
     def fig_drift(self) -> str:
         """Fig. 4.7: error against the rate of an artificial upward drift injected into tf."""
         if not self.drift_rows:
-            return ("<p>This store has no runs with an artificial tf drift; run "
-                    "<code>shelfscan sweep DATASET --grid drift</code> (or add a <code>tf_drift_z_m_per_s</code> "
-                    "axis to a grid) to draw Fig. 4.7.</p>")
+            return (
+                "<p>This store has no runs with an artificial tf drift; run "
+                "<code>shelfscan sweep DATASET --grid drift</code> (or add a <code>tf_drift_z_m_per_s</code> "
+                "axis to a grid) to draw Fig. 4.7.</p>"
+            )
         approaches = [a for a in self.approaches if any(r["approach"] == a for r in self.drift_rows)]
         parts = []
-        for field, label, name in (("ate_true_m", "true ATE [mm]", "fig4_7_drift_ate.png"),
-                                   ("mismatch_analytic", "pixel mismatch against the analytic projection [%]",
-                                    "fig4_7_drift_mismatch.png")):
+        for field, label, name in (
+            ("ate_true_m", "true ATE [mm]", "fig4_7_drift_ate.png"),
+            ("mismatch_analytic", "pixel mismatch against the analytic projection [%]", "fig4_7_drift_mismatch.png"),
+        ):
             scale = 1e3 if field == "ate_true_m" else 100.0
 
             def draw(ax, field=field, label=label, scale=scale):
@@ -227,6 +266,7 @@ class Report:
                 ax.set_xlabel("tf drift in z [mm/s]")
                 ax.set_ylabel(label)
                 ax.legend(fontsize=8)
+
             parts.append(self._figure(name, draw))
         rates = sorted({r["tf_drift_z_m_per_s"] for r in self.drift_rows})
         head = "".join(f"<th>{1e3 * x:g} mm/s</th>" for x in rates)
@@ -237,18 +277,24 @@ class Report:
             cells = "".join(f"<td>{1e3 * a:.1f} mm / {100 * m:.1f}%</td>" for a, m in zip(ate, mismatch))
             body.append(f"<tr><th>{approach}</th>{cells}</tr>")
         recordings = sorted({r["recording"] for r in self.drift_rows})
-        parts.append(f"<p class='note'>Mean over {html.escape(', '.join(recordings))}: true ATE / mismatch against "
-                     f"the analytic projection.</p><table><tr><th></th>{head}</tr>{''.join(body)}</table>")
+        parts.append(
+            f"<p class='note'>Mean over {html.escape(', '.join(recordings))}: true ATE / mismatch against "
+            f"the analytic projection.</p><table><tr><th></th>{head}</tr>{''.join(body)}</table>"
+        )
         worst = max(rates)
         for approach in approaches:
-            row = next((r for r in self.drift_rows if r["approach"] == approach and r["tf_drift_z_m_per_s"] == worst), None)
+            row = next(
+                (r for r in self.drift_rows if r["approach"] == approach and r["tf_drift_z_m_per_s"] == worst), None
+            )
             pictures = sorted((self.store.artefacts / row["key"]).glob("*/projection.png")) if row else []
             if pictures:
                 name = f"fig4_7_{approach}_drift.png"
                 shutil.copyfile(pictures[0], self.out / name)
                 self.images.append(name)
-                parts.append(f"<figure><img src='{name}' alt='{name}'><figcaption>{approach} at {1e3 * worst:g} mm/s "
-                             f"drift: {html.escape(row['recording'])}</figcaption></figure>")
+                parts.append(
+                    f"<figure><img src='{name}' alt='{name}'><figcaption>{approach} at {1e3 * worst:g} mm/s "
+                    f"drift: {html.escape(row['recording'])}</figcaption></figure>"
+                )
         return "".join(parts)
 
     def _drift_sentence(self) -> str:
@@ -259,9 +305,12 @@ class Report:
             rates, ate = self._drift_curve(approach, "ate_true_m")
             if len(rates) > 1:
                 words.append(f"{approach} {1e3 * ate[0]:.1f} → {1e3 * ate[-1]:.1f} mm")
-        return (f"Fig. 4.7: the thesis saw the Assisted error grow without bound with tf drift while KinectFusion "
-                f"stayed unaffected; here, true ATE from no drift to {1e3 * max(r['tf_drift_z_m_per_s'] for r in self.drift_rows):g} "
-                f"mm/s: {', '.join(words)}.")
+        return (
+            f"Fig. 4.7: the thesis saw the Assisted error grow without bound with tf drift while KinectFusion "
+            f"stayed unaffected; here, true ATE from no drift to "
+            f"{1e3 * max(r['tf_drift_z_m_per_s'] for r in self.drift_rows):g} "
+            f"mm/s: {', '.join(words)}."
+        )
 
     # --- summary ----------------------------------------------------------------------------
     def summary(self) -> str:
@@ -273,24 +322,40 @@ class Report:
         if "assisted" in by and "kinfu" in by:
             ratio = np.median(by["kinfu"]) / max(np.median(by["assisted"]), 1e-9)
             agree = "agrees" if ratio >= 10 else "disagrees"
-            points.append(f"The thesis found the Assisted ATE below KinectFusion's by one to two orders of magnitude; "
-                          f"here the median KinectFusion ATE is {ratio:.1f}× the Assisted one — this {agree}.")
+            points.append(
+                f"The thesis found the Assisted ATE below KinectFusion's by one to two orders of magnitude; "
+                f"here the median KinectFusion ATE is {ratio:.1f}× the Assisted one — this {agree}."
+            )
         if "kinfu" in by:
             bands = self._bands("kinfu")
             points.append(f"Usable KinectFusion runs (ATE < 5 cm): thesis 7.1 %, here {100 * bands[0]:.1f} %.")
-        mismatch = [r["mismatch_reference"] for r in self.rows if r["approach"] == "kinfu" and r["mode"] == "ideal"
-                    and r["mismatch_reference"] is not None]
+        mismatch = [
+            r["mismatch_reference"]
+            for r in self.rows
+            if r["approach"] == "kinfu" and r["mode"] == "ideal" and r["mismatch_reference"] is not None
+        ]
         if mismatch:
-            points.append(f"KinectFusion mismatch against the ideal Assisted projection: thesis 22.45 % ± 7.7 %, "
-                          f"here {100 * np.mean(mismatch):.1f} % ± {100 * np.std(mismatch):.1f} %.")
+            points.append(
+                f"KinectFusion mismatch against the ideal Assisted projection: thesis "
+                f"{100 * THESIS_MISMATCH_MEAN:.2f} % ± {100 * THESIS_MISMATCH_STD:.1f} %, "
+                f"here {100 * np.mean(mismatch):.1f} % ± {100 * np.std(mismatch):.1f} %."
+            )
+
+        def realistic(name):
+            return [
+                r["ate_true_m"]
+                for r in self.rows
+                if r["approach"] == name and r["mode"] == "realistic" and r["ate_true_m"] is not None
+            ]
+
         for approach in self.approaches:
             if approach in ("assisted", "kinfu") or "assisted" not in by:
                 continue
-            realistic = lambda a: [r["ate_true_m"] for r in self.rows if r["approach"] == a and r["mode"] == "realistic"  # noqa: E731
-                                   and r["ate_true_m"] is not None]
             if realistic(approach) and realistic("assisted"):
-                points.append(f"{approach}: mean true ATE on realistic recordings {1e3 * np.mean(realistic(approach)):.2f} mm "
-                              f"against Assisted's {1e3 * np.mean(realistic('assisted')):.2f} mm.")
+                points.append(
+                    f"{approach}: mean true ATE on realistic recordings {1e3 * np.mean(realistic(approach)):.2f} mm "
+                    f"against Assisted's {1e3 * np.mean(realistic('assisted')):.2f} mm."
+                )
         points.append(self._drift_sentence())
         return "<ul>" + "".join(f"<li>{html.escape(p)}</li>" for p in points) + "</ul>"
 
@@ -299,19 +364,28 @@ class Report:
         sections += [self.table_html(n) for n in ("4.1", "4.2", "4.3", "4.4", "4.5", "4.6")]
         sections += ["<h2>Pixel mismatch (Tables 4.7–4.9, Fig. 4.1)</h2>"]
         sections += [self.table_html(n) for n in ("4.7", "4.8", "4.9")]
-        sections += [self.fig_mismatch(), "<h2>Best and worst projections (Fig. 4.2, 4.3)</h2>", self.best_and_worst(),
-                     "<h2>Quality classes (Fig. 4.4) and ATE histograms (Fig. 4.6)</h2>", self.fig_bands(),
-                     self.fig_ate_histograms(), "<h2>Artificial tf drift (Fig. 4.7)</h2>", self.fig_drift()]
+        sections += [
+            self.fig_mismatch(),
+            "<h2>Best and worst projections (Fig. 4.2, 4.3)</h2>",
+            self.best_and_worst(),
+            "<h2>Quality classes (Fig. 4.4) and ATE histograms (Fig. 4.6)</h2>",
+            self.fig_bands(),
+            self.fig_ate_histograms(),
+            "<h2>Artificial tf drift (Fig. 4.7)</h2>",
+            self.fig_drift(),
+        ]
         counts = ", ".join(f"{sum(r['approach'] == a for r in self.rows)} {a}" for a in self.approaches)
         page = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>shelfscan report</title>
-<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto}} table{{border-collapse:collapse;font-size:12px;margin-bottom:1em}}
-td,th{{border:1px solid #ccc;padding:2px 5px;text-align:right}} td.thesis{{color:#777}} .note{{color:#555;font-size:12px}}
+<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto}}
+table{{border-collapse:collapse;font-size:12px;margin-bottom:1em}}
+td,th{{border:1px solid #ccc;padding:2px 5px;text-align:right}} td.thesis{{color:#777}}
+.note{{color:#555;font-size:12px}}
 img{{max-width:100%}} figure{{display:inline-block;width:48%;margin:0}}</style></head>
 <body data-images="{len(self.images)}"><h1>shelfscan results beside the thesis's chapter 4</h1>
 <p>{len(self.rows)} successful runs ({counts}) from <code>{html.escape(str(self.store.path))}</code>.
 Grey columns are the thesis's published numbers; ours beside them.</p>
-{''.join(sections)}
+{"".join(sections)}
 <script>window.addEventListener('load', () => {{
   const imgs = [...document.images];
   document.body.dataset.imagesLoaded = imgs.filter(i => i.complete && i.naturalWidth > 0).length;

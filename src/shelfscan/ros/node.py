@@ -15,22 +15,14 @@ from collections import Counter
 
 import numpy as np
 
-from shelfscan.config import params_to_dict
 from shelfscan.compartment import Compartment
+from shelfscan.config import params_to_dict
 from shelfscan.errors import ShelfscanError, SkipReason
-from shelfscan.io.outputs import front_view
+from shelfscan.io.outputs import colour_image
 from shelfscan.live import LiveAggregator
 from shelfscan.ros.settings import NodeSettings, load_settings
 
 NODE_NAME = "scene_aggregator"
-
-
-def colour_image(D: np.ndarray, depth_m: float) -> np.ndarray:
-    """rgb8 picture of a projection as the robot sees the shelf (near = yellow, far = dark)."""
-    from matplotlib import colormaps
-
-    values = np.clip(front_view(D) / depth_m, 0.0, 1.0)
-    return (colormaps["viridis_r"](values)[..., :3] * 255).astype(np.uint8)
 
 
 class SceneAggregatorNode:
@@ -43,9 +35,14 @@ class SceneAggregatorNode:
 
         self.rospy = rospy
         self.settings = settings
-        self.live = LiveAggregator(list(settings.compartments), settings.approach, settings.parameters,
-                                   settings.live, on_problem=self._report_problem,
-                                   on_reset=self._report_reset)
+        self.live = LiveAggregator(
+            list(settings.compartments),
+            settings.approach,
+            settings.parameters,
+            settings.live,
+            on_problem=self._report_problem,
+            on_reset=self._report_reset,
+        )
         self.events: queue.Queue = queue.Queue(maxsize=settings.queue_size)
         self.received: Counter = Counter()
         self.dropped = 0
@@ -66,9 +63,14 @@ class SceneAggregatorNode:
         self.worker.start()
         if settings.publish_rate_hz > 0:
             rospy.Timer(rospy.Duration(1.0 / settings.publish_rate_hz), self._publish_status)
-        rospy.loginfo("%s: %s approach, %d compartment(s): %s; parameters %s", NODE_NAME, settings.approach,
-                      len(settings.compartments), ", ".join(c.frame_id for c in settings.compartments),
-                      params_to_dict(settings.parameters))
+        rospy.loginfo(
+            "%s: %s approach, %d compartment(s): %s; parameters %s",
+            NODE_NAME,
+            settings.approach,
+            len(settings.compartments),
+            ", ".join(c.frame_id for c in settings.compartments),
+            params_to_dict(settings.parameters),
+        )
 
     # --- input -------------------------------------------------------------------------------
     def _enqueue(self, msg, kind: str) -> None:
@@ -79,8 +81,9 @@ class SceneAggregatorNode:
                 self.events.put_nowait(event)
             except queue.Full:
                 self.dropped += 1
-                self._report_problem(SkipReason.QUEUE_FULL, f"integration queue full ({self.settings.queue_size}): "
-                                     "image dropped")
+                self._report_problem(
+                    SkipReason.QUEUE_FULL, f"integration queue full ({self.settings.queue_size}): image dropped"
+                )
         else:
             self.events.put(event)  # tf and camera_info are small and must not be lost
 
@@ -135,7 +138,10 @@ class SceneAggregatorNode:
         response.voxel_size_m = float(self.live.aggregator.params.voxel_size_m)
         c = state_compartment
         response.compartment_size_m.x, response.compartment_size_m.y, response.compartment_size_m.z = (
-            c.width_m, c.depth_m, c.height_m)
+            c.width_m,
+            c.depth_m,
+            c.height_m,
+        )
         response.images_integrated = snapshot.frames_integrated
         response.resets = self.live.resets
         response.success, response.message = True, ""
@@ -161,7 +167,9 @@ class SceneAggregatorNode:
         try:
             if request.action == ManageCompartmentsRequest.ADD:
                 if len(request.size) != 3 or min(request.size) <= 0:
-                    raise ShelfscanError(f"size: expected [width, depth, height] > 0 in metres, got {list(request.size)}")
+                    raise ShelfscanError(
+                        f"size: expected [width, depth, height] > 0 in metres, got {list(request.size)}"
+                    )
                 agg.add_compartment(Compartment(request.frame_id.lstrip("/"), *map(float, request.size)))
             elif request.action == ManageCompartmentsRequest.REMOVE:
                 agg.remove_compartment(request.frame_id.lstrip("/"))
@@ -178,8 +186,14 @@ class SceneAggregatorNode:
             name = "~projection/" + frame_id.replace("/", "_")
             pub = self._image_pubs[frame_id] = self.rospy.Publisher(name, self._Image, queue_size=1, latch=True)
         rgb = colour_image(D, self._compartment(frame_id).depth_m)
-        msg = self._Image(height=rgb.shape[0], width=rgb.shape[1], encoding="rgb8", is_bigendian=0,
-                          step=rgb.shape[1] * 3, data=rgb.tobytes())
+        msg = self._Image(
+            height=rgb.shape[0],
+            width=rgb.shape[1],
+            encoding="rgb8",
+            is_bigendian=0,
+            step=rgb.shape[1] * 3,
+            data=rgb.tobytes(),
+        )
         msg.header.frame_id = frame_id
         msg.header.stamp = self.rospy.Time.now()
         pub.publish(msg)
@@ -192,17 +206,27 @@ class SceneAggregatorNode:
         array = DiagnosticArray()
         array.header.stamp = self.rospy.Time.now()
         common = [KeyValue("received_" + k, str(v)) for k, v in sorted(self.received.items())]
-        common += [KeyValue("dropped_queue_full", str(self.dropped)), KeyValue("resets", str(self.live.resets)),
-                   KeyValue("last_reset", self.live.last_reset), KeyValue("waiting", str(len(self.live.pending)))]
+        common += [
+            KeyValue("dropped_queue_full", str(self.dropped)),
+            KeyValue("resets", str(self.live.resets)),
+            KeyValue("last_reset", self.live.last_reset),
+            KeyValue("waiting", str(len(self.live.pending))),
+        ]
         common += [KeyValue("problem_" + k, str(v)) for k, v in sorted(self.live.problems.items())]
         for frame_id, state in list(agg.states.items()):
             skipped = sum(state.skipped.values())
             level = DiagnosticStatus.WARN if (skipped or self.dropped) else DiagnosticStatus.OK
             values = [KeyValue("images_integrated", str(state.frames_integrated))]
             values += [KeyValue("skipped_" + k, str(v)) for k, v in sorted(state.skipped.items())]
-            array.status.append(DiagnosticStatus(level=level, name=f"{NODE_NAME}: {frame_id}",
-                                                 message=f"{state.frames_integrated} integrated, {skipped} skipped",
-                                                 hardware_id=frame_id, values=values + common))
+            array.status.append(
+                DiagnosticStatus(
+                    level=level,
+                    name=f"{NODE_NAME}: {frame_id}",
+                    message=f"{state.frames_integrated} integrated, {skipped} skipped",
+                    hardware_id=frame_id,
+                    values=values + common,
+                )
+            )
             if self._published_counts.get(frame_id) != state.frames_integrated:
                 self._publish_picture(frame_id, agg.snapshot(frame_id).projection, state.frames_integrated)
         self.diagnostics_pub.publish(array)

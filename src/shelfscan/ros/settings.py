@@ -1,12 +1,12 @@
 """The node's settings: a YAML config file, overridden by the node's private ROS parameters.
 
-    approach: assisted
-    parameters: {voxel_size_m: 0.004, update: hits, min_hits: 3}   # the approach's parameter record
-    compartments: [{frame_id: shelf_1_c2, size: [1.4, 0.5, 0.36]}]  # the --compartments format
-    topics: {image: /image_rect, camera_info: /camera_info, tf: /tf, tf_static: /tf_static}
-    live: {wait_for_tf_s: 0.5, time_jump_s: 1.0}
-    queue_size: 1000          # images waiting for the integration thread; beyond it they are dropped
-    publish_rate_hz: 1.0      # colour-mapped projection images and diagnostics
+approach: assisted
+parameters: {voxel_size_m: 0.004, update: hits, min_hits: 3}   # the approach's parameter record
+compartments: [{frame_id: shelf_1_c2, size: [1.4, 0.5, 0.36]}]  # the --compartments format
+topics: {image: /image_rect, camera_info: /camera_info, tf: /tf, tf_static: /tf_static}
+live: {wait_for_tf_s: 0.5, time_jump_s: 1.0}
+queue_size: 1000          # images waiting for the integration thread; beyond it they are dropped
+publish_rate_hz: 1.0      # colour-mapped projection images and diagnostics
 """
 
 from __future__ import annotations
@@ -15,12 +15,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from shelfscan.config import Topics, make_params
 from shelfscan.compartment import Compartment, parse_compartments
-from shelfscan.files import load_yaml
+from shelfscan.config import Topics, make_params
 from shelfscan.errors import ConfigError
-from shelfscan.recon.approaches import approach as find_approach
+from shelfscan.files import load_yaml
 from shelfscan.live import LiveParams
+from shelfscan.recon.approaches import approach as find_approach
 
 KEYS = {"approach", "parameters", "compartments", "topics", "live", "queue_size", "publish_rate_hz"}
 

@@ -41,13 +41,19 @@ def recording_name(mode: str, direction: str, arrangement: str) -> str:
 
 DATASETS = {
     "thesis": DatasetSpec(
-        "thesis", SensorParams(),
-        tuple((m, d, a) for m in MODES for d in DIRECTIONS for a in ARRANGEMENTS)),
+        "thesis", SensorParams(), tuple((m, d, a) for m in MODES for d in DIRECTIONS for a in ARRANGEMENTS)
+    ),
     # 160x120 at 10 Hz: 48 small frames a recording, made in about a second.
     "smoke": DatasetSpec(
-        "smoke", SensorParams(width=160, height=120, fx=131.25, fy=131.25, rate_hz=10.0),
-        (("ideal", "left", "2-boxes"), ("realistic", "left", "2-boxes"), ("ideal", "right", "4-stacks"),
-         ("realistic", "right", "empty"))),
+        "smoke",
+        SensorParams(width=160, height=120, fx=131.25, fy=131.25, rate_hz=10.0),
+        (
+            ("ideal", "left", "2-boxes"),
+            ("realistic", "left", "2-boxes"),
+            ("ideal", "right", "4-stacks"),
+            ("realistic", "right", "empty"),
+        ),
+    ),
 }
 
 
@@ -59,12 +65,24 @@ def _seed(seed: int, *keys: str) -> np.random.Generator:
 
 def _pose_yaml(stamp_ns: int, T: np.ndarray) -> dict:
     t, q = geometry.to_quat(T)
-    return {"stamp": tum.format_stamp(stamp_ns), "position": [float(v) for v in t],
-            "orientation_xyzw": [float(v) for v in q]}
+    return {
+        "stamp": tum.format_stamp(stamp_ns),
+        "position": [float(v) for v in t],
+        "orientation_xyzw": [float(v) for v in q],
+    }
 
 
-def simulate_recording(out_dir: Path, spec: DatasetSpec, mode: str, direction: str, arrangement: str, *,
-                       seed: int = 0, fmt: str = "ros1", topics: Topics = Topics()) -> Path:
+def simulate_recording(
+    out_dir: Path,
+    spec: DatasetSpec,
+    mode: str,
+    direction: str,
+    arrangement: str,
+    *,
+    seed: int = 0,
+    fmt: str = "ros1",
+    topics: Topics = Topics(),
+) -> Path:
     """Write NAME.bag (or NAME/ for ROS 2), NAME.gt.tum and NAME.yaml; returns the YAML path."""
     name = recording_name(mode, direction, arrangement)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -77,8 +95,15 @@ def simulate_recording(out_dir: Path, spec: DatasetSpec, mode: str, direction: s
     sp, rp = spec.scene, spec.robot
     pillar_centre = sp.width_m / 2 + sp.pillar_width_m / 2
     sign = 1.0 if direction == "left" else -1.0
-    run = RobotRun(rp, errors, x_start_m=-sign * pillar_centre, x_end_m=sign * pillar_centre,
-                   front_y_m=sp.depth_m / 2, t0_s=RECORD_EPOCH_S, rng=rng)
+    run = RobotRun(
+        rp,
+        errors,
+        x_start_m=-sign * pillar_centre,
+        x_end_m=sign * pillar_centre,
+        front_y_m=sp.depth_m / 2,
+        t0_s=RECORD_EPOCH_S,
+        rng=rng,
+    )
     camera = spec.sensor.camera
     n_images = int(math.floor(run.duration_s * spec.sensor.rate_hz + 1e-9)) + 1
     capture_s = run.t0_s + np.arange(n_images) / spec.sensor.rate_hz
@@ -95,13 +120,17 @@ def simulate_recording(out_dir: Path, spec: DatasetSpec, mode: str, direction: s
     with RecordingWriter(partial, fmt, topics) as writer:
         t_begin = run.t0_s - rp.lead_in_s
         t_stop = capture_s[-1] + rp.lead_out_s
-        writer.write_tf(tf_ns(t_begin), [
-            (rp.frame_map, rp.frame_shelf, run.T_map_shelf),
-            (rp.frame_shelf, sp.frame_id, run.T_shelf_comp),
-            (rp.frame_base, rp.frame_tower, run.T_base_tower),
-            (rp.frame_lift, rp.frame_camera, run.T_lift_camera),
-            (rp.frame_camera, rp.frame_optical, T_CAMERA_OPTICAL),
-        ], static=True)
+        writer.write_tf(
+            tf_ns(t_begin),
+            [
+                (rp.frame_map, rp.frame_shelf, run.T_map_shelf),
+                (rp.frame_shelf, sp.frame_id, run.T_shelf_comp),
+                (rp.frame_base, rp.frame_tower, run.T_base_tower),
+                (rp.frame_lift, rp.frame_camera, run.T_lift_camera),
+                (rp.frame_camera, rp.frame_optical, T_CAMERA_OPTICAL),
+            ],
+            static=True,
+        )
         # dynamic tf: odometry and lift at tf_rate_hz, localisation at its own rate plus both sides of
         # every correction so the jump stays a jump under interpolation
         events = []
@@ -115,17 +144,50 @@ def simulate_recording(out_dir: Path, spec: DatasetSpec, mode: str, direction: s
         image_index = 0
         for t, kind in sorted(events):
             while image_index < n_images and capture_s[image_index] <= t:
-                truth.append(_write_image(writer, run, scene, spec.sensor, camera, noise, rng, lo, hi, rp,
-                                          capture_s[image_index], int(stamps_ns[image_index])))
+                truth.append(
+                    _write_image(
+                        writer,
+                        run,
+                        scene,
+                        spec.sensor,
+                        camera,
+                        noise,
+                        rng,
+                        lo,
+                        hi,
+                        rp,
+                        capture_s[image_index],
+                        int(stamps_ns[image_index]),
+                    )
+                )
                 image_index += 1
             if kind == "odom":
-                writer.write_tf(tf_ns(t), [(rp.frame_odom, rp.frame_base, run.T_odom_base(t)),
-                                           (rp.frame_tower, rp.frame_lift, run.T_tower_lift())])
+                writer.write_tf(
+                    tf_ns(t),
+                    [
+                        (rp.frame_odom, rp.frame_base, run.T_odom_base(t)),
+                        (rp.frame_tower, rp.frame_lift, run.T_tower_lift()),
+                    ],
+                )
             else:
                 writer.write_tf(tf_ns(t), [(rp.frame_map, rp.frame_odom, run.T_map_odom(t))])
         while image_index < n_images:
-            truth.append(_write_image(writer, run, scene, spec.sensor, camera, noise, rng, lo, hi, rp,
-                                      capture_s[image_index], int(stamps_ns[image_index])))
+            truth.append(
+                _write_image(
+                    writer,
+                    run,
+                    scene,
+                    spec.sensor,
+                    camera,
+                    noise,
+                    rng,
+                    lo,
+                    hi,
+                    rp,
+                    capture_s[image_index],
+                    int(stamps_ns[image_index]),
+                )
+            )
             image_index += 1
     _remove(path)
     os.replace(partial, path)
@@ -147,8 +209,10 @@ def simulate_recording(out_dir: Path, spec: DatasetSpec, mode: str, direction: s
         "frames": {"map": rp.frame_map, "optical": rp.frame_optical, "compartment": sp.frame_id},
         "images": n_images,
         "true_travel_m": float(np.linalg.norm(true_poses[-1, :3, 3] - true_poses[0, :3, 3])),
-        "localisation_estimates": {"start": _pose_yaml(stamps_ns[0], start_est),
-                                   "end": _pose_yaml(stamps_ns[-1], end_est)},
+        "localisation_estimates": {
+            "start": _pose_yaml(stamps_ns[0], start_est),
+            "end": _pose_yaml(stamps_ns[-1], end_est),
+        },
         "scene": {**params_to_dict(sp), "cuboids": [c.to_yaml() for c in scene.cuboids]},
         "sensor": params_to_dict(spec.sensor),
         "robot": params_to_dict(rp),
@@ -173,14 +237,16 @@ def _write_image(writer, run, scene, sensor, camera, noise, rng, lo, hi, rp, t_c
     depth, cos_incidence = render_depth(camera, T_C_S, lo, hi, sensor.max_range_m)
     if noise is not None:
         depth = apply_depth_noise(depth, cos_incidence, noise, rng)
-    writer.write_depth(stamp_ns, rp.frame_optical, depth.astype(np.float32), encoding=sensor.encoding,
-                       record_ns=stamp_ns + 10_000_000)  # the driver publishes ~10 ms after capture
+    writer.write_depth(
+        stamp_ns, rp.frame_optical, depth.astype(np.float32), encoding=sensor.encoding, record_ns=stamp_ns + 10_000_000
+    )  # the driver publishes ~10 ms after capture
     writer.write_camera_info(stamp_ns, rp.frame_optical, camera, record_ns=stamp_ns + 10_000_000)
     return T_C_S
 
 
-def simulate_dataset(out_dir: Path | str, dataset: str, *, seed: int = 0, fmt: str = "ros1",
-                     only: list[str] | None = None, progress=None) -> list[Path]:
+def simulate_dataset(
+    out_dir: Path | str, dataset: str, *, seed: int = 0, fmt: str = "ros1", only: list[str] | None = None, progress=None
+) -> list[Path]:
     spec = DATASETS[dataset]
     out_dir = Path(out_dir)
     written = []

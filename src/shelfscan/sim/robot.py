@@ -60,17 +60,32 @@ class RobotErrorParams:
     stamp_jitter_sigma_s: float = 0.001
 
     @classmethod
-    def ideal(cls) -> "RobotErrorParams":
-        return cls(odom_scale_sigma=0.0, odom_yaw_bias_sigma_dps=0.0, correction_sigma_m=0.0,
-                   correction_yaw_sigma_deg=0.0, sway_amp_rad_at_top=0.0, sway_floor_rad_at_top=0.0,
-                   stamp_jitter_sigma_s=0.0)
+    def ideal(cls) -> RobotErrorParams:
+        return cls(
+            odom_scale_sigma=0.0,
+            odom_yaw_bias_sigma_dps=0.0,
+            correction_sigma_m=0.0,
+            correction_yaw_sigma_deg=0.0,
+            sway_amp_rad_at_top=0.0,
+            sway_floor_rad_at_top=0.0,
+            stamp_jitter_sigma_s=0.0,
+        )
 
 
 class RobotRun:
     """One scan: constant-velocity travel along the shelf from one pillar's centre to the other's."""
 
-    def __init__(self, robot: RobotParams, errors: RobotErrorParams, *, x_start_m: float, x_end_m: float,
-                 front_y_m: float, t0_s: float, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        robot: RobotParams,
+        errors: RobotErrorParams,
+        *,
+        x_start_m: float,
+        x_end_m: float,
+        front_y_m: float,
+        t0_s: float,
+        rng: np.random.Generator,
+    ) -> None:
         self.robot, self.errors = robot, errors
         self.x_start_m, self.x_end_m = x_start_m, x_end_m
         self.direction = 1.0 if x_end_m > x_start_m else -1.0
@@ -82,13 +97,15 @@ class RobotRun:
         self.T_shelf_comp = geometry.transform(None, (0.0, 0.0, r.compartment_height_above_floor_m))
         self.T_map_comp = self.T_map_shelf @ self.T_shelf_comp
         self.T_base_tower = geometry.transform(None, r.base_to_tower_m)
-        self.T_lift_camera = geometry.from_euler(r.lift_to_camera_m, pitch=math.radians(r.camera_pitch_deg),
-                                                 yaw=math.pi / 2)
+        self.T_lift_camera = geometry.from_euler(
+            r.lift_to_camera_m, pitch=math.radians(r.camera_pitch_deg), yaw=math.pi / 2
+        )
         # Base placement from the wanted optical centre: the base faces along the shelf (yaw 180 deg in
         # the compartment frame), so its +y points into the shelf where tower and gripper reach.
         self.base_y_m = front_y_m + r.standoff_m + r.base_to_tower_m[1] + r.lift_to_camera_m[1]
-        self.lift_m = (r.compartment_height_above_floor_m + r.camera_height_m
-                       - r.base_to_tower_m[2] - r.lift_to_camera_m[2])
+        self.lift_m = (
+            r.compartment_height_above_floor_m + r.camera_height_m - r.base_to_tower_m[2] - r.lift_to_camera_m[2]
+        )
         # odometry errors for this run
         self.odom_scale = 1.0 + rng.normal(0.0, errors.odom_scale_sigma)
         self.odom_yaw_bias = math.radians(rng.normal(0.0, errors.odom_yaw_bias_sigma_dps))
@@ -101,9 +118,13 @@ class RobotRun:
             t += rng.uniform(lo, hi)
         self.correction_times = np.array([t_first] + times)
         n = len(self.correction_times)
-        self.correction_noise = np.column_stack([
-            rng.normal(0, errors.correction_sigma_m, n), rng.normal(0, errors.correction_sigma_m, n),
-            np.radians(rng.normal(0, errors.correction_yaw_sigma_deg, n))])
+        self.correction_noise = np.column_stack(
+            [
+                rng.normal(0, errors.correction_sigma_m, n),
+                rng.normal(0, errors.correction_sigma_m, n),
+                np.radians(rng.normal(0, errors.correction_yaw_sigma_deg, n)),
+            ]
+        )
         self.correction_noise[0] = 0.0
         self.odom_start_s = t_first
         self.sway_phase = rng.uniform(0, 2 * math.pi, 2)
@@ -113,8 +134,9 @@ class RobotRun:
         return self.x_start_m + self.direction * self.robot.speed_mps * (t - self.t0_s)
 
     def T_comp_base_true(self, t: float) -> np.ndarray:
-        return geometry.from_euler((self.x_at(t), self.base_y_m, -self.robot.compartment_height_above_floor_m),
-                                   yaw=math.pi)
+        return geometry.from_euler(
+            (self.x_at(t), self.base_y_m, -self.robot.compartment_height_above_floor_m), yaw=math.pi
+        )
 
     def T_map_base_true(self, t: float) -> np.ndarray:
         return self.T_map_comp @ self.T_comp_base_true(t)
@@ -128,8 +150,10 @@ class RobotRun:
         scale = self.lift_m / self.robot.lift_max_m
         since = t - (self.t0_s - self.robot.lead_in_s)
         w = 2 * math.pi * e.sway_freq_hz
-        along = scale * (e.sway_amp_rad_at_top * math.exp(-max(since, 0.0) / e.sway_decay_s) * math.sin(w * since)
-                         + e.sway_floor_rad_at_top * math.sin(0.7 * w * t + self.sway_phase[0]))
+        along = scale * (
+            e.sway_amp_rad_at_top * math.exp(-max(since, 0.0) / e.sway_decay_s) * math.sin(w * since)
+            + e.sway_floor_rad_at_top * math.sin(0.7 * w * t + self.sway_phase[0])
+        )
         across = scale * 0.5 * e.sway_floor_rad_at_top * math.sin(1.3 * w * t + self.sway_phase[1])
         # driving is along base x: acceleration tilts the tower about base y
         return geometry.from_euler(roll=across, pitch=along)

@@ -121,7 +121,7 @@ def analytic_projection(scene: Scene, voxel_size_m: float) -> np.ndarray:
         j_front = min(cell_index(c.hi[1], v), grid.j_max)
         if i0 > i1 or k0 > k1 or j_front < grid.j_min or cell_index(c.lo[1], v) > grid.j_max:
             continue
-        view = best_j[i0 - grid.i_min: i1 - grid.i_min + 1, k0 - grid.k_min: k1 - grid.k_min + 1]
+        view = best_j[i0 - grid.i_min : i1 - grid.i_min + 1, k0 - grid.k_min : k1 - grid.k_min + 1]
         np.maximum(view, j_front, out=view)
     D = v * (grid.j_max - best_j)
     D[best_j < grid.j_min] = grid.fall_through_m  # no solid in the row
@@ -136,8 +136,8 @@ def edge_mask(scene: Scene, voxel_size_m: float, margin_cells: int = 1) -> np.nd
     n_x, n_z = grid.projection_shape
     mask = np.zeros((n_x, n_z), bool)
     m = margin_cells
-    mask[:m + 1, :] = mask[-m - 1:, :] = True
-    mask[:, :m + 1] = mask[:, -m - 1:] = True
+    mask[: m + 1, :] = mask[-m - 1 :, :] = True
+    mask[:, : m + 1] = mask[:, -m - 1 :] = True
     for c in scene.cuboids:
         if cell_index(c.lo[1], v) > grid.j_max or cell_index(c.hi[1], v) < grid.j_min:
             continue
@@ -146,7 +146,7 @@ def edge_mask(scene: Scene, voxel_size_m: float, margin_cells: int = 1) -> np.nd
         ks = slice(max(k0 - m, 0), max(min(k1 + m + 1, n_z), 0))
         is_ = slice(max(i0 - m, 0), max(min(i1 + m + 1, n_x), 0))
         for edge in (i0, i1):
-            mask[max(edge - m, 0): max(min(edge + m + 1, n_x), 0), ks] = True
+            mask[max(edge - m, 0) : max(min(edge + m + 1, n_x), 0), ks] = True
         for edge in (k0, k1):
-            mask[is_, max(edge - m, 0): max(min(edge + m + 1, n_z), 0)] = True
+            mask[is_, max(edge - m, 0) : max(min(edge + m + 1, n_z), 0)] = True
     return mask

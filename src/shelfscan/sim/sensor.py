@@ -102,19 +102,30 @@ def _render(R, origin, x_over_z, y_over_z, lo, hi, max_range, depth, cos_inciden
                 cos_incidence[v, u] = abs(dirs[best_axis]) / norm
 
 
-def render_depth(camera: PinholeCamera, T_W_S: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                 max_range_m: float) -> tuple[np.ndarray, np.ndarray]:
+def render_depth(
+    camera: PinholeCamera, T_W_S: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_range_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Exact depth (float64, NaN = nothing within range) and |cos| of the incidence angle per pixel."""
     x_over_z, y_over_z = camera.rays()
     depth = np.empty((camera.height, camera.width), np.float64)
     cos_incidence = np.empty_like(depth)
-    _render(np.ascontiguousarray(T_W_S[:3, :3]), np.ascontiguousarray(T_W_S[:3, 3]), x_over_z, y_over_z,
-            lo, hi, float(max_range_m), depth, cos_incidence)
+    _render(
+        np.ascontiguousarray(T_W_S[:3, :3]),
+        np.ascontiguousarray(T_W_S[:3, 3]),
+        x_over_z,
+        y_over_z,
+        lo,
+        hi,
+        float(max_range_m),
+        depth,
+        cos_incidence,
+    )
     return depth, cos_incidence
 
 
-def apply_depth_noise(depth: np.ndarray, cos_incidence: np.ndarray, noise: DepthNoiseParams,
-                      rng: np.random.Generator) -> np.ndarray:
+def apply_depth_noise(
+    depth: np.ndarray, cos_incidence: np.ndarray, noise: DepthNoiseParams, rng: np.random.Generator
+) -> np.ndarray:
     """The realistic sensor: mixed edge returns, grazing-angle dropouts, axial noise, quantisation."""
     out = depth.copy()
     valid = np.isfinite(out)

@@ -25,33 +25,56 @@ from typing import Any
 
 from shelfscan import code_version
 from shelfscan.config import ReplayOptions, make_params, params_to_dict
-from shelfscan.files import load_yaml
 from shelfscan.errors import ConfigError
+from shelfscan.files import load_yaml
 from shelfscan.recon.approaches import approach
+from shelfscan.sweep.thesis_tables import AXIS_VALUES
 
-VOXELS = [0.002, 0.003, 0.004, 0.005]
+VOXELS = AXIS_VALUES["voxel"]
 GRIDS: dict[str, dict] = {
-    # 448 Assisted + 1792 KinectFusion runs on the 28 recordings (thesis §3.3)
-    "thesis": {"downsample": [1, 2, 4, 8], "recordings": "all", "approaches": {
-        "assisted": {"voxel_size_m": VOXELS},
-        "kinfu": {"voxel_size_m": VOXELS, "icp_iterations": [[5, 3, 2], [10, 6, 4], [15, 9, 6], [20, 12, 8]],
-                  "raycast_step_factor": [0.25]},
-    }},
+    # 448 Assisted + 1792 KinectFusion runs on the 28 recordings (thesis §3.3), on the axes of its tables
+    "thesis": {
+        "downsample": AXIS_VALUES["downsample"],
+        "recordings": "all",
+        "approaches": {
+            "assisted": {"voxel_size_m": VOXELS},
+            "kinfu": {
+                "voxel_size_m": VOXELS,
+                "icp_iterations": AXIS_VALUES["iterations"],
+                "raycast_step_factor": [0.25],
+            },
+        },
+    },
     # Fig. 4.7: the same recordings with a constant upward drift injected into tf (0 to ~19 cm over a
     # 4.8 s scan at 0.3 m/s), on an empty, a sparse and a full realistic recording, every approach at 4 mm
-    "drift": {"downsample": [1], "tf_drift_z_m_per_s": [0.0, 0.005, 0.01, 0.02, 0.04],
-              "recordings": ["realistic_left_empty", "realistic_left_2-boxes", "realistic_right_4-stacks"],
-              "approaches": {"assisted": {"voxel_size_m": [0.004]}, "kinfu": {"voxel_size_m": [0.004]},
-                             "fused": {"voxel_size_m": [0.004]}}},
+    "drift": {
+        "downsample": [1],
+        "tf_drift_z_m_per_s": [0.0, 0.005, 0.01, 0.02, 0.04],
+        "recordings": ["realistic_left_empty", "realistic_left_2-boxes", "realistic_right_4-stacks"],
+        "approaches": {
+            "assisted": {"voxel_size_m": [0.004]},
+            "kinfu": {"voxel_size_m": [0.004]},
+            "fused": {"voxel_size_m": [0.004]},
+        },
+    },
     # the Fused approach's acceptance runs (issue #6): every recording, beside both Assisted update rules
-    "fused": {"downsample": [1], "recordings": "all", "approaches": {
-        "assisted": {"voxel_size_m": [0.004], "update": ["binary", "hits"]},
-        "fused": {"voxel_size_m": [0.004]}}},
+    "fused": {
+        "downsample": [1],
+        "recordings": "all",
+        "approaches": {
+            "assisted": {"voxel_size_m": [0.004], "update": ["binary", "hits"]},
+            "fused": {"voxel_size_m": [0.004]},
+        },
+    },
     # small enough for tests on the smoke data set
-    "smoke": {"downsample": [1, 2], "recordings": "all", "approaches": {
-        "assisted": {"voxel_size_m": [0.01]},
-        "kinfu": {"voxel_size_m": [0.01], "icp_iterations": [[5, 3, 2], [10, 6, 4]]},
-    }},
+    "smoke": {
+        "downsample": [1, 2],
+        "recordings": "all",
+        "approaches": {
+            "assisted": {"voxel_size_m": [0.01]},
+            "kinfu": {"voxel_size_m": [0.01], "icp_iterations": [[5, 3, 2], [10, 6, 4]]},
+        },
+    },
 }
 
 

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from shelfscan import code_version
-from shelfscan.files import load_yaml
 from shelfscan.errors import ConfigError
+from shelfscan.files import load_yaml
 from shelfscan.sweep.grid import RunSpec, expand, load_grid
 from shelfscan.sweep.store import Store
 from shelfscan.sweep.worker import init_worker
@@ -42,6 +42,7 @@ def dataset_recordings(dataset: Path) -> list[str]:
 
 
 REFERENCE_FOLDER = "reference"  # in the store's artefacts: the ground-truth projections, shared by its runs
+REFERENCE_APPROACH = "assisted"  # thesis §3.4: its ideal projection is the realistic runs' ground truth
 
 
 def reference_projection(dataset: Path, meta: dict, voxel: float, cache: Path) -> Path | None:
@@ -57,8 +58,12 @@ def reference_projection(dataset: Path, meta: dict, voxel: float, cache: Path) -
         return None
     path = cache / f"{name}-{voxel:g}.npy"
     if not path.exists():
-        run = run_recording(dataset / f"{name}.bag", approach="assisted", params=AssistedParams(voxel_size_m=voxel),
-                            compartments=load_compartments(dataset / f"{name}.yaml"))
+        run = run_recording(
+            dataset / f"{name}.bag",
+            approach=REFERENCE_APPROACH,
+            params=AssistedParams(voxel_size_m=voxel),
+            compartments=load_compartments(dataset / f"{name}.yaml"),
+        )
         D = next(iter(run.projections.values()))
         cache.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
@@ -128,8 +133,9 @@ def run_group(specs: list[RunSpec], dataset: str, artefacts: str) -> list[dict]:
     return rows
 
 
-def _run(spec: RunSpec, dataset: str, artefacts: str, *, share_with=None, checkpoints: list | None = None,
-         checkpoint=None) -> dict:
+def _run(
+    spec: RunSpec, dataset: str, artefacts: str, *, share_with=None, checkpoints: list | None = None, checkpoint=None
+) -> dict:
     """One run's row: run_recording (on its own, sharing its frames with share_with(compartments,
     params)'s runs, whose checkpoints it appends to `checkpoints`, or from a checkpoint), its outputs
     and scores. A failure becomes the row's error."""
@@ -137,10 +143,17 @@ def _run(spec: RunSpec, dataset: str, artefacts: str, *, share_with=None, checkp
     from shelfscan.run import OutputOptions, run_recording
 
     dataset, artefacts = Path(dataset), Path(artefacts)
-    row = {"key": spec.key, "recording": spec.recording, "approach": spec.approach, "downsample": spec.downsample,
-           "tf_drift_z_m_per_s": spec.tf_drift_z_m_per_s, "code_version": code_version(), "params": dict(spec.params)}
+    row = {
+        "key": spec.key,
+        "recording": spec.recording,
+        "approach": spec.approach,
+        "downsample": spec.downsample,
+        "tf_drift_z_m_per_s": spec.tf_drift_z_m_per_s,
+        "code_version": code_version(),
+        "params": dict(spec.params),
+    }
     start = time.perf_counter()
-    # peak RSS, not tracemalloc: tracing every allocation costs a share of a KinectFusion run
+    # peak RSS, not tracemalloc: tracing every allocation slows a KinectFusion run
     _reset_peak_rss()
     try:
         meta = load_yaml(dataset / f"{spec.recording}.yaml")
@@ -150,11 +163,19 @@ def _run(spec: RunSpec, dataset: str, artefacts: str, *, share_with=None, checkp
         compartments = load_compartments(dataset / f"{spec.recording}.yaml")
         reference = reference_projection(dataset, meta, params.voxel_size_m, artefacts / REFERENCE_FOLDER)
         run = run_recording(
-            dataset / meta["bag"], approach=spec.approach, params=params, compartments=compartments,
-            options=spec.replay_options(), out_dir=artefacts / spec.key, truth=dataset / f"{spec.recording}.yaml",
+            dataset / meta["bag"],
+            approach=spec.approach,
+            params=params,
+            compartments=compartments,
+            options=spec.replay_options(),
+            out_dir=artefacts / spec.key,
+            truth=dataset / f"{spec.recording}.yaml",
             reference=None if reference is None else np.load(reference),
-            output=OutputOptions(annotated_png=False, cloud=False), cache=_recordings(),
-            share_with=share_with(compartments, params) if share_with else (), checkpoint=checkpoint)
+            output=OutputOptions(annotated_png=False, cloud=False),
+            cache=_recordings(),
+            share_with=share_with(compartments, params) if share_with else (),
+            checkpoint=checkpoint,
+        )
         if checkpoints is not None:
             checkpoints.extend(run.replay.checkpoints)
         # the frames it took from the group's first run (run_group) and what they cost there
@@ -162,9 +183,20 @@ def _run(spec: RunSpec, dataset: str, artefacts: str, *, share_with=None, checkp
         row["frames_shared"], row["shared_s"] = (shared["frames"], shared["seconds"]) if shared else (0, 0.0)
         summary = next(iter(run.summaries.values()))
         metrics = next(iter(run.scores.values()))
-        row.update({k: metrics.get(k) for k in ("ate_thesis_m", "ate_true_m", "mismatch_reference",
-                                                "mismatch_analytic", "travel_estimated_m", "travel_true_m",
-                                                "frames_integrated")})
+        row.update(
+            {
+                k: metrics.get(k)
+                for k in (
+                    "ate_thesis_m",
+                    "ate_true_m",
+                    "mismatch_reference",
+                    "mismatch_analytic",
+                    "travel_estimated_m",
+                    "travel_true_m",
+                    "frames_integrated",
+                )
+            }
+        )
         row["frames_skipped"] = sum(summary["frames"]["skipped"].values())
         row["status"], row["error"] = ("failed", str(run.error)) if run.error else ("ok", None)
     except Exception as err:  # the sweep goes on: the run is stored with its error
@@ -188,15 +220,14 @@ class SweepResult:
 
 
 def expected_cost_s(spec: RunSpec) -> float:
-    """Rough seconds of one run on one core: a least-squares fit to the whole thesis grid measured on
-    a 2-core machine (2240 runs, median error 10 %; 150-image scans). A volumetric approach pays
-    ~0.4 s + its direct projection ~5.7 s mm^2 / voxel^2 per run and ~34 ms + 220 ms mm^2 / voxel^2
-    per frame; Assisted ~0.25 s + 3.5 ms a frame. Only orders the queue (queue_order) and weighs the ETA."""
+    """Rough seconds of one run on one core, by its approach's cost model (Approach.cost; 150-image
+    scans). Only orders the queue (queue_order) and weighs the ETA."""
+    from shelfscan.recon.approaches import approach
+
     frames = 150 / spec.downsample
-    if spec.approach == "assisted":
-        return 0.25 + 0.0035 * frames
+    run_s, run_s_mm2, frame_s, frame_s_mm2 = approach(spec.approach).cost
     voxel_mm = 1e3 * spec.make_params().voxel_size_m  # the grid's value, or the approach's default
-    return 0.4 + 5.7 / voxel_mm ** 2 + frames * (0.034 + 0.22 / voxel_mm ** 2)
+    return run_s + run_s_mm2 / voxel_mm**2 + frames * (frame_s + frame_s_mm2 / voxel_mm**2)
 
 
 class Progress:
@@ -218,30 +249,41 @@ class Progress:
         eta = max(0.0, elapsed / max(self._cost_done, 1e-9) * (self._cost_total - self._cost_done))
         width = 30
         bar = "#" * int(width * self.done / max(self.total, 1))
-        self.stream.write(f"\r[{bar:<{width}}] {self.done}/{self.total} runs, {self.failed} failed, "
-                          f"ETA {int(eta // 60)}:{int(eta % 60):02d} ")
+        self.stream.write(
+            f"\r[{bar:<{width}}] {self.done}/{self.total} runs, {self.failed} failed, "
+            f"ETA {int(eta // 60)}:{int(eta % 60):02d} "
+        )
         if self.done == self.total:
             self.stream.write("\n")
         self.stream.flush()
 
 
-def run_sweep(dataset: Path | str, db: Path | str, grid="thesis", *, workers: int | None = None,
-              scheduler: str | None = None, dask_local: int | None = None, progress: bool = True) -> SweepResult:
+def run_sweep(
+    dataset: Path | str,
+    db: Path | str,
+    grid="thesis",
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    dask_local: int | None = None,
+    progress: bool = True,
+) -> SweepResult:
     dataset, store = Path(dataset).resolve(), Store(db)
     specs = expand(load_grid(grid), dataset_recordings(dataset))
     done = store.done_keys()
     todo = [s for s in specs if s.key not in done]
     start = time.monotonic()
-    failed = execute(todo, dataset, store, workers=workers, scheduler=scheduler, dask_local=dask_local,
-                     progress=progress)
+    failed = execute(
+        todo, dataset, store, workers=workers, scheduler=scheduler, dask_local=dask_local, progress=progress
+    )
     return SweepResult(len(specs), len(specs) - len(todo), len(todo), failed, time.monotonic() - start)
 
 
 def queue_order(todo: list[RunSpec]) -> list[RunSpec]:
     """A recording's runs one after another, longest first, the recordings longest in total first.
     A worker then replays a recording's runs from its RecordingCache, decoding and preprocessing each
-    image once instead of once a run (measured, the 20 runs of one recording at every 2nd image on
-    one worker: 71.1 -> 62.4 s, the same rows); no long run is left alone at the end, as the last
+    image once instead of once a run (the same rows, in less time: bench/results/design-measurements.md);
+    no long run is left alone at the end, as the last
     recording's runs end with its short ones."""
     return [spec for group in queue_groups(todo) for spec in group]
 
@@ -267,12 +309,26 @@ def queue_groups(todo: list[RunSpec]) -> list[list[RunSpec]]:
         return [values[name] for name in approach(spec.approach).bounded_params]
 
     ordered = [sorted(group, key=caps, reverse=True) for group in groups.values()]
-    return sorted(ordered, key=lambda group: (-per_recording[group[0].recording], group[0].recording,
-                                              -sum(cost[spec.key] for spec in group)))
+    return sorted(
+        ordered,
+        key=lambda group: (
+            -per_recording[group[0].recording],
+            group[0].recording,
+            -sum(cost[spec.key] for spec in group),
+        ),
+    )
 
 
-def execute(todo: list[RunSpec], dataset: Path, store: Store, *, workers: int | None = None,
-            scheduler: str | None = None, dask_local: int | None = None, progress: bool = True) -> int:
+def execute(
+    todo: list[RunSpec],
+    dataset: Path,
+    store: Store,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    dask_local: int | None = None,
+    progress: bool = True,
+) -> int:
     """Run the specs in queue_order on a local process pool (default), a Dask LocalCluster of
     dask_local workers, or the Dask scheduler at `scheduler`; the client alone writes the store.
     Returns how many failed."""
@@ -291,20 +347,28 @@ def execute(todo: list[RunSpec], dataset: Path, store: Store, *, workers: int | 
         from distributed import Client, LocalCluster
         from distributed import as_completed as dask_completed
 
-        cluster = None if scheduler else LocalCluster(n_workers=dask_local, threads_per_worker=1,
-                                                      processes=True, dashboard_address=None)
+        cluster = (
+            None
+            if scheduler
+            else LocalCluster(n_workers=dask_local, threads_per_worker=1, processes=True, dashboard_address=None)
+        )
         with Client(scheduler or cluster) as client:
             # the scheduler runs higher priorities first: the queue's order
-            futures = [client.submit(run_group, group, dataset=args[0], artefacts=args[1], pure=False,
-                                     priority=len(groups) - i) for i, group in enumerate(groups)]
+            futures = [
+                client.submit(
+                    run_group, group, dataset=args[0], artefacts=args[1], pure=False, priority=len(groups) - i
+                )
+                for i, group in enumerate(groups)
+            ]
             for future in dask_completed(futures):
                 for row in future.result():
                     record(row)
         if cluster is not None:
             cluster.close()
     elif todo:
-        with ProcessPoolExecutor(max_workers=workers or os.cpu_count(), mp_context=get_context("spawn"),
-                                 initializer=init_worker) as pool:
+        with ProcessPoolExecutor(
+            max_workers=workers or os.cpu_count(), mp_context=get_context("spawn"), initializer=init_worker
+        ) as pool:
             futures = [pool.submit(run_group, group, *args) for group in groups]
             for future in as_completed(futures):
                 for row in future.result():

@@ -10,11 +10,35 @@ from pathlib import Path
 
 from shelfscan.errors import InputError
 
-METRICS = ("ate_thesis_m", "ate_true_m", "mismatch_reference", "mismatch_analytic", "travel_estimated_m",
-           "travel_true_m", "frames_integrated", "frames_skipped", "run_time_s", "peak_memory_mb", "frames_shared",
-           "shared_s")
-BASE_COLUMNS = ("key", "recording", "mode", "direction", "arrangement", "approach", "downsample",
-                "tf_drift_z_m_per_s", "code_version", "status", "error", "params_json", "finished_at")
+METRICS = (
+    "ate_thesis_m",
+    "ate_true_m",
+    "mismatch_reference",
+    "mismatch_analytic",
+    "travel_estimated_m",
+    "travel_true_m",
+    "frames_integrated",
+    "frames_skipped",
+    "run_time_s",
+    "peak_memory_mb",
+    "frames_shared",
+    "shared_s",
+)
+BASE_COLUMNS = (
+    "key",
+    "recording",
+    "mode",
+    "direction",
+    "arrangement",
+    "approach",
+    "downsample",
+    "tf_drift_z_m_per_s",
+    "code_version",
+    "status",
+    "error",
+    "params_json",
+    "finished_at",
+)
 
 
 class Store:
@@ -57,8 +81,9 @@ class Store:
                 if column not in existing:
                     self.db.execute(f'ALTER TABLE runs ADD COLUMN "{column}"')
             names = ", ".join(f'"{c}"' for c in row)
-            self.db.execute(f"INSERT OR REPLACE INTO runs ({names}) VALUES ({', '.join('?' * len(row))})",
-                            list(row.values()))
+            self.db.execute(
+                f"INSERT OR REPLACE INTO runs ({names}) VALUES ({', '.join('?' * len(row))})", list(row.values())
+            )
 
     def rows(self) -> list[dict]:
         cursor = self.db.execute("SELECT * FROM runs ORDER BY recording, approach, params_json, downsample")

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from shelfscan import geometry
 from shelfscan.errors import LookupFailed, SkipReason
 
@@ -107,12 +108,15 @@ class TfBuffer:
     def frames(self) -> set[str]:
         return set(self._links) | {link.parent for link in self._links.values()}
 
-    def set_transform(self, parent: str, child: str, stamp_ns: int, T_parent_child: np.ndarray, *, static: bool) -> None:
+    def set_transform(
+        self, parent: str, child: str, stamp_ns: int, T_parent_child: np.ndarray, *, static: bool
+    ) -> None:
         t, q = geometry.to_quat(np.asarray(T_parent_child, dtype=np.float64))
         self.set_transform_quat(parent, child, stamp_ns, t, q, static=static)
 
-    def set_transform_quat(self, parent: str, child: str, stamp_ns: int, translation, quat_xyzw, *,
-                           static: bool) -> None:
+    def set_transform_quat(
+        self, parent: str, child: str, stamp_ns: int, translation, quat_xyzw, *, static: bool
+    ) -> None:
         """set_transform from a translation and a quaternion (x, y, z, w), as tf messages carry them
         (the buffer keeps quaternions: no round trip through a matrix, ~0.15 s of a 146-image bag)."""
         parent, child = _clean(parent), _clean(child)

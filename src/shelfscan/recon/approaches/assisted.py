@@ -39,8 +39,9 @@ class AssistedModel:
         return Tracked(T_C_S_hint)
 
     def commit(self, frame: DepthFrame, tracked: Tracked) -> dict:
-        inside = integrate_points(depth_m=frame.depth_m, camera=frame.camera, T_C_S=tracked.T_M_S, grid=self.grid,
-                                  counts=self.counts)
+        inside = integrate_points(
+            depth_m=frame.depth_m, camera=frame.camera, T_C_S=tracked.T_M_S, grid=self.grid, counts=self.counts
+        )
         return {"points_in_grid": inside}
 
     def projection(self) -> np.ndarray:

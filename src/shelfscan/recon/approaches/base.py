@@ -65,3 +65,9 @@ class Model(Protocol):
 
     def summary(self) -> dict:
         """Model-level diagnostics for summary.json ({} where none)."""
+
+
+def integrate(model: Model, frame: DepthFrame, T_C_S_hint: np.ndarray | None) -> tuple[np.ndarray, dict]:
+    """Track and commit one frame (what the aggregator does for each model): (T_M_S, diagnostics)."""
+    tracked = model.track(frame, T_C_S_hint)
+    return tracked.T_M_S, model.commit(frame, tracked)

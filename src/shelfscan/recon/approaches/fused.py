@@ -93,17 +93,26 @@ class FusedModel:
             info = {"frames": n}
             if p.structure_anchor and n:
                 points, normals = self.core.volume.surface_points()
-                offset, counts = structure_offset(points @ T[:3, :3].T + T[:3, 3], normals @ T[:3, :3].T,
-                                                  self.compartment, p.structure_window_m, p.structure_min_points,
-                                                  travel_axis=self.anchor.travel_axis)
+                offset, counts = structure_offset(
+                    points @ T[:3, :3].T + T[:3, 3],
+                    normals @ T[:3, :3].T,
+                    self.compartment,
+                    p.structure_window_m,
+                    p.structure_min_points,
+                    travel_axis=self.anchor.travel_axis,
+                )
                 # Along an axis the depth left to tf for part of the scan, the tracked poses there carry
                 # tf's error of that moment, so the faces' offset (seen from a few frames, often only near
                 # the pillars) fits those frames, and tf's mean the others: weight by the constrained share.
                 weight = 1.0 - self.anchor.degenerate_share if p.structure_weight_by_constraint else np.ones(3)
                 offset = offset * weight
                 T = geometry.transform(None, offset) @ T
-                info.update(structure_offset_m=offset.tolist(), structure_points=counts,
-                            structure_weight=weight.tolist(), travel_axis=self.anchor.travel_axis)
+                info.update(
+                    structure_offset_m=offset.tolist(),
+                    structure_points=counts,
+                    structure_weight=weight.tolist(),
+                    travel_axis=self.anchor.travel_axis,
+                )
             info["T_C_M"] = T.tolist()
             self._anchor_cache = ((n, self.params), T, info)
         return self._anchor_cache[1], self._anchor_cache[2]

@@ -88,7 +88,7 @@ class FrameToModel:
         _, vertices, normals = self.volume.raycast(strided_camera(camera, stride), self.T_M_S)
         levels = []
         for level in range(self.params.pyramid_levels):
-            s = 2 ** level
+            s = 2**level
             levels.append((strided_camera(camera, s * stride), vertices[::s, ::s], normals[::s, ::s]))
         self.model = ModelView(levels, self.T_M_S)
 
@@ -111,8 +111,14 @@ def tsdf_projection(core: FrameToModel, grid: VoxelGrid, T_C_M: np.ndarray, para
         D = project_points(points_C=points_C, grid=grid)
         return D, np.ones(D.shape, bool)
     vol = core.volume
-    return direct_projection(tsdf=vol.tsdf, block_mask=vol.blocks_seen, voxel_size_m=vol.voxel, truncation_m=vol.trunc,
-                             T_V_C=vol.T_V_M @ geometry.inverse(T_C_M), grid=grid)
+    return direct_projection(
+        tsdf=vol.tsdf,
+        block_mask=vol.blocks_seen,
+        voxel_size_m=vol.voxel,
+        truncation_m=vol.trunc,
+        T_V_C=vol.T_V_M @ geometry.inverse(T_C_M),
+        grid=grid,
+    )
 
 
 def tsdf_cloud(core: FrameToModel, T_C_M: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -168,8 +174,10 @@ class KinfuModel:
         if stats is None or "capped" not in stats or len(caps) != len(self.params.icp_iterations):
             return False
         levels = reversed(range(len(caps)))  # the statistics run coarse to fine
-        return all(done == caps[level] if capped else done <= caps[level]
-                   for level, done, capped in zip(levels, stats["iterations"], stats["capped"]))
+        return all(
+            done == caps[level] if capped else done <= caps[level]
+            for level, done, capped in zip(levels, stats["iterations"], stats["capped"])
+        )
 
     def fork(self, params: KinfuParams) -> KinfuModel:
         """An independent model in this one's state, continuing under params (bounded_params only)."""

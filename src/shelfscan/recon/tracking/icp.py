@@ -25,8 +25,22 @@ ICP_CHUNKS = 16  # row chunks of the ICP reduction, each with its own partial su
 
 
 @njit(**NJIT_PARALLEL_OPTIONS)
-def _icp_reduce(vertices, normals, T_M_S, model_vertices, model_normals, T_R_M, fx, fy, cx, cy,
-               dist_thresh, cos_angle_thresh, n_chunks, huber_delta=0.0):
+def _icp_reduce(
+    vertices,
+    normals,
+    T_M_S,
+    model_vertices,
+    model_normals,
+    T_R_M,
+    fx,
+    fy,
+    cx,
+    cy,
+    dist_thresh,
+    cos_angle_thresh,
+    n_chunks,
+    huber_delta=0.0,
+):
     """Point-to-plane normal equations of projective frame-to-model ICP (KinectFusion §3.4).
 
     vertices/normals: current frame, camera frame; T_M_S: its pose estimate. model_*: raycast of the
@@ -38,7 +52,7 @@ def _icp_reduce(vertices, normals, T_M_S, model_vertices, model_normals, T_R_M, 
 
     Two passes a chunk: the branchy association writes each inlier's Jacobian row, residual and
     weight to a buffer, and a straight loop over it sums the products, which LLVM vectorises
-    (measured: 1.3x faster than one fused loop on 120 captured calls, same sums to 1e-14).
+    (faster than one fused loop; the same sums to rounding).
     """
     h, w = vertices.shape[0], vertices.shape[1]
     n_chunks = max(1, min(h, n_chunks))
@@ -47,8 +61,24 @@ def _icp_reduce(vertices, normals, T_M_S, model_vertices, model_normals, T_R_M, 
         row_start, row_stop = c * h // n_chunks, (c + 1) * h // n_chunks
         # one small buffer a chunk: it stays in cache (one shared full-image buffer was slower)
         rows = np.empty((8, (row_stop - row_start) * w))
-        n = _icp_associate(vertices, normals, T_M_S, model_vertices, model_normals, T_R_M, fx, fy, cx, cy,
-                           dist_thresh, cos_angle_thresh, huber_delta, row_start, row_stop, rows)
+        n = _icp_associate(
+            vertices,
+            normals,
+            T_M_S,
+            model_vertices,
+            model_normals,
+            T_R_M,
+            fx,
+            fy,
+            cx,
+            cy,
+            dist_thresh,
+            cos_angle_thresh,
+            huber_delta,
+            row_start,
+            row_stop,
+            rows,
+        )
         _icp_accumulate(rows, n, partial[c])
     total = partial.sum(axis=0)
     A = np.zeros((6, 6))
@@ -62,8 +92,24 @@ def _icp_reduce(vertices, normals, T_M_S, model_vertices, model_normals, T_R_M, 
 
 
 @njit(**NJIT_FAST_OPTIONS)
-def _icp_associate(vertices, normals, T_M_S, model_vertices, model_normals, T_R_M, fx, fy, cx, cy,
-                   dist_thresh, cos_angle_thresh, huber_delta, row_start, row_stop, rows):
+def _icp_associate(
+    vertices,
+    normals,
+    T_M_S,
+    model_vertices,
+    model_normals,
+    T_R_M,
+    fx,
+    fy,
+    cx,
+    cy,
+    dist_thresh,
+    cos_angle_thresh,
+    huber_delta,
+    row_start,
+    row_stop,
+    rows,
+):
     """Write each inlier's Jacobian [p x n, n], residual and weight as a column of rows; returns the count."""
     w = vertices.shape[1]
     T_R_S = T_R_M @ T_M_S
@@ -155,16 +201,55 @@ def _icp_accumulate(rows, n, out):
         b5 += w5 * r
         sse += r * r
     k = 0
-    for value in (a00, a01, a02, a03, a04, a05, a11, a12, a13, a14, a15, a22, a23, a24, a25, a33, a34, a35,
-                  a44, a45, a55, b0, b1, b2, b3, b4, b5, float(n), sse):
+    for value in (
+        a00,
+        a01,
+        a02,
+        a03,
+        a04,
+        a05,
+        a11,
+        a12,
+        a13,
+        a14,
+        a15,
+        a22,
+        a23,
+        a24,
+        a25,
+        a33,
+        a34,
+        a35,
+        a44,
+        a45,
+        a55,
+        b0,
+        b1,
+        b2,
+        b3,
+        b4,
+        b5,
+        float(n),
+        sse,
+    ):
         out[k] += value
         k += 1
 
 
-def icp_normal_equations(*, vertices: np.ndarray, normals: np.ndarray, T_M_S: np.ndarray, model_vertices: np.ndarray,
-                         model_normals: np.ndarray, T_R_M: np.ndarray, model_camera: PinholeCamera,
-                         distance_threshold_m: float, cos_angle_threshold: float, n_chunks: int = ICP_CHUNKS,
-                         huber_delta_m: float = 0.0) -> tuple[np.ndarray, np.ndarray, int, float]:
+def icp_normal_equations(
+    *,
+    vertices: np.ndarray,
+    normals: np.ndarray,
+    T_M_S: np.ndarray,
+    model_vertices: np.ndarray,
+    model_normals: np.ndarray,
+    T_R_M: np.ndarray,
+    model_camera: PinholeCamera,
+    distance_threshold_m: float,
+    cos_angle_threshold: float,
+    n_chunks: int = ICP_CHUNKS,
+    huber_delta_m: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, int, float]:
     """(A 6x6, b 6, inliers, sum of squared residuals) of point-to-plane ICP for the update
     xi = [omega, tau] applied as T_M_S <- exp(xi) T_M_S. vertices, normals: the frame's, sensor
     frame; model_*: the raycast model in M, seen by model_camera from the reference pose (T_R_M
@@ -175,10 +260,22 @@ def icp_normal_equations(*, vertices: np.ndarray, normals: np.ndarray, T_M_S: np
     _checks.array(model_normals, "model_normals", np.float32, 3, model_vertices.shape)
     if n_chunks < 1:
         raise ValueError(f"n_chunks must be >= 1, got {n_chunks}")
-    return _icp_reduce(vertices, normals, _checks.transform(T_M_S, "T_M_S"), model_vertices, model_normals,
-                       _checks.transform(T_R_M, "T_R_M"), model_camera.fx, model_camera.fy, model_camera.cx,
-                       model_camera.cy, float(distance_threshold_m), float(cos_angle_threshold), int(n_chunks),
-                       float(huber_delta_m))
+    return _icp_reduce(
+        vertices,
+        normals,
+        _checks.transform(T_M_S, "T_M_S"),
+        model_vertices,
+        model_normals,
+        _checks.transform(T_R_M, "T_R_M"),
+        model_camera.fx,
+        model_camera.fy,
+        model_camera.cx,
+        model_camera.cy,
+        float(distance_threshold_m),
+        float(cos_angle_threshold),
+        int(n_chunks),
+        float(huber_delta_m),
+    )
 
 
 @dataclass(frozen=True)
@@ -195,8 +292,9 @@ def exp_se3(xi: np.ndarray) -> np.ndarray:
     return geometry.transform(Rotation.from_rotvec(xi[:3]).as_matrix(), xi[3:])
 
 
-def track(levels, model: ModelView, T_init: np.ndarray, solve, params, huber_delta_m: float = 0.0
-          ) -> tuple[np.ndarray, dict]:
+def track(
+    levels, model: ModelView, T_init: np.ndarray, solve, params, huber_delta_m: float = 0.0
+) -> tuple[np.ndarray, dict]:
     """Projective ICP of the frame's levels against the model, coarse to fine, from T_init (M <- S).
     solve(A, b, inliers, level, T) returns the update xi, or None to leave the level; iterations
     also stop once an update is negligible or undoes the one before (params.icp_stop_on_cycle).
@@ -215,10 +313,18 @@ def track(levels, model: ModelView, T_init: np.ndarray, solve, params, huber_del
         try:
             for _ in range(p.icp_iterations[level]):
                 A, b, inliers, sse = icp_normal_equations(
-                    vertices=vertices, normals=normals, T_M_S=T, model_vertices=model_vertices,
-                    model_normals=model_normals, T_R_M=T_R_M, model_camera=model_cam,
-                    distance_threshold_m=p.icp_distance_threshold_m, cos_angle_threshold=cos_angle,
-                    n_chunks=ICP_CHUNKS, huber_delta_m=huber_delta_m)
+                    vertices=vertices,
+                    normals=normals,
+                    T_M_S=T,
+                    model_vertices=model_vertices,
+                    model_normals=model_normals,
+                    T_R_M=T_R_M,
+                    model_camera=model_cam,
+                    distance_threshold_m=p.icp_distance_threshold_m,
+                    cos_angle_threshold=cos_angle,
+                    n_chunks=ICP_CHUNKS,
+                    huber_delta_m=huber_delta_m,
+                )
                 done += 1
                 xi = solve(A, b, inliers, level, T)
                 if xi is None:
@@ -245,8 +351,9 @@ def track(levels, model: ModelView, T_init: np.ndarray, solve, params, huber_del
     return T, stats
 
 
-def check_step(levels, stats: dict, T_from: np.ndarray, T: np.ndarray, params, *, need_inliers: bool,
-               what: str) -> float:
+def check_step(
+    levels, stats: dict, T_from: np.ndarray, T: np.ndarray, params, *, need_inliers: bool, what: str
+) -> float:
     """Tracking failure (TrackingLost, with stats): too few correspondences at the finest level, or
     an implausible jump from T_from; returns the rotation of that step in degrees."""
     p = params
@@ -256,14 +363,18 @@ def check_step(levels, stats: dict, T_from: np.ndarray, T: np.ndarray, params, *
     if need_inliers and inliers < max(6, p.min_inlier_fraction * normals.shape[0] * normals.shape[1]):
         with_normal = int(np.count_nonzero(~np.isnan(normals[..., 0])))
         if inliers < max(6, p.min_inlier_fraction * with_normal):
-            raise TrackingLost(f"ICP found {inliers} correspondences for {with_normal} pixels",
-                               reason=SkipReason.TRACKING_TOO_FEW_CORRESPONDENCES, stats=stats)
+            raise TrackingLost(
+                f"ICP found {inliers} correspondences for {with_normal} pixels",
+                reason=SkipReason.TRACKING_TOO_FEW_CORRESPONDENCES,
+                stats=stats,
+            )
     step = geometry.inverse(T_from) @ T
     moved = float(np.linalg.norm(step[:3, 3]))
     turned = float(np.degrees(Rotation.from_matrix(step[:3, :3]).magnitude()))
     if moved > p.max_jump_m or turned > p.max_jump_deg:
-        raise TrackingLost(f"{what} {moved:.3f} m / {turned:.1f} deg in one frame", reason=SkipReason.TRACKING_JUMP,
-                           stats=stats)
+        raise TrackingLost(
+            f"{what} {moved:.3f} m / {turned:.1f} deg in one frame", reason=SkipReason.TRACKING_JUMP, stats=stats
+        )
     return turned
 
 
@@ -282,9 +393,11 @@ class KinfuSolver:
         self.eigenvalues = np.linalg.eigvalsh(A)
         if not self.eigenvalues[0] > self.min_eigenvalue_ratio * self.eigenvalues[-1]:
             if level == 0:
-                raise TrackingLost(f"ICP system singular at the finest level (eigenvalues "
-                                   f"{self.eigenvalues[0]:.3g} ... {self.eigenvalues[-1]:.3g})",
-                                   reason=SkipReason.TRACKING_ILL_CONDITIONED)
+                raise TrackingLost(
+                    f"ICP system singular at the finest level (eigenvalues "
+                    f"{self.eigenvalues[0]:.3g} ... {self.eigenvalues[-1]:.3g})",
+                    reason=SkipReason.TRACKING_ILL_CONDITIONED,
+                )
             return None
         return np.linalg.solve(A, b)
 

@@ -22,15 +22,22 @@ from shelfscan.recon import _checks
 
 def level_camera(camera: PinholeCamera, level: int) -> PinholeCamera:
     """Intrinsics of pyramid level `level` (each halves the image; pixel centres stay consistent)."""
-    s = 2 ** level
-    return PinholeCamera(camera.width // s, camera.height // s, camera.fx / s, camera.fy / s,
-                         (camera.cx + 0.5) / s - 0.5, (camera.cy + 0.5) / s - 0.5)
+    s = 2**level
+    return PinholeCamera(
+        camera.width // s,
+        camera.height // s,
+        camera.fx / s,
+        camera.fy / s,
+        (camera.cx + 0.5) / s - 0.5,
+        (camera.cy + 0.5) / s - 0.5,
+    )
 
 
 def strided_camera(camera: PinholeCamera, s: int) -> PinholeCamera:
     """Intrinsics of every s-th pixel of an image (pixel u' is pixel s u' of the original)."""
-    return PinholeCamera(-(-camera.width // s), -(-camera.height // s), camera.fx / s, camera.fy / s,
-                         camera.cx / s, camera.cy / s)
+    return PinholeCamera(
+        -(-camera.width // s), -(-camera.height // s), camera.fx / s, camera.fy / s, camera.cx / s, camera.cy / s
+    )
 
 
 class FrameBuffers:
@@ -62,14 +69,21 @@ class FrameBuffers:
         self._pool = self._finalizer = None
 
 
-def bilateral_filter(*, depth_m: np.ndarray, kernel_size: int, sigma_depth_m: float, sigma_spatial_px: float,
-                     out: np.ndarray | None = None, scratch: np.ndarray | None = None,
-                     buffers: FrameBuffers | None = None) -> np.ndarray:
+def bilateral_filter(
+    *,
+    depth_m: np.ndarray,
+    kernel_size: int,
+    sigma_depth_m: float,
+    sigma_spatial_px: float,
+    out: np.ndarray | None = None,
+    scratch: np.ndarray | None = None,
+    buffers: FrameBuffers | None = None,
+) -> np.ndarray:
     """Edge-preserving smoothing for tracking (KinectFusion §3.2), as OpenCV's KinFu does it:
     cv2.bilateralFilter (circular window of radius kernel_size // 2, reflected border) over depth
     with 0 for no return. An invalid neighbour's range weight exp(-d0^2 / 2 sigma^2) is below 1e-8
     for any d0 > 0.25 m at the default sigma, so it takes no part; invalid pixels stay invalid.
-    OpenCV's SIMD filter is faster here than a numba loop of the same definition.
+    OpenCV's SIMD filter is faster than a numba loop of the same definition.
     out, scratch: float32 arrays of depth's shape to reuse; buffers: whose thread pool runs the
     strips where numba has more than one thread (else a pool for this call).
     """
@@ -91,7 +105,7 @@ def bilateral_filter(*, depth_m: np.ndarray, kernel_size: int, sigma_depth_m: fl
         start, stop = n * h // n_strips, (n + 1) * h // n_strips
         lo, hi = max(0, start - radius), min(h, stop + radius)
         part = cv2.bilateralFilter(scratch[lo:hi], int(kernel_size), float(sigma_depth_m), float(sigma_spatial_px))
-        out[start:stop] = part[start - lo:stop - lo]
+        out[start:stop] = part[start - lo : stop - lo]
 
     if n_strips == 1:
         cv2.bilateralFilter(scratch, int(kernel_size), float(sigma_depth_m), float(sigma_spatial_px), dst=out)
@@ -176,8 +190,13 @@ def _vertex_normal_maps(depth, fx, fy, cx, cy, vertices=None, normals=None):
             normals[v, u, 0] = normals[v, u, 1] = normals[v, u, 2] = np.nan
             if v == 0 or v == h - 1 or u == 0 or u == w - 1:
                 continue
-            if not (depth[v, u] > 0.0 and depth[v, u - 1] > 0.0 and depth[v, u + 1] > 0.0
-                    and depth[v - 1, u] > 0.0 and depth[v + 1, u] > 0.0):
+            if not (
+                depth[v, u] > 0.0
+                and depth[v, u - 1] > 0.0
+                and depth[v, u + 1] > 0.0
+                and depth[v - 1, u] > 0.0
+                and depth[v + 1, u] > 0.0
+            ):
                 continue
             ax = vertices[v, u + 1, 0] - vertices[v, u - 1, 0]
             ay = vertices[v, u + 1, 1] - vertices[v, u - 1, 1]
@@ -205,23 +224,31 @@ def pyramid_down(*, depth_m: np.ndarray, max_diff_m: float, out: np.ndarray | No
     return _pyramid_down(depth_m, float(max_diff_m), out)
 
 
-def vertex_normal_maps(*, depth_m: np.ndarray, camera: PinholeCamera, vertices: np.ndarray | None = None,
-                       normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def vertex_normal_maps(
+    *, depth_m: np.ndarray, camera: PinholeCamera, vertices: np.ndarray | None = None, normals: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Back-projected points (eq. 2.2) and normals in the sensor frame, (h, w, 3) float32, NaN where missing."""
     _checks.depth_image(depth_m, camera)
     return _vertex_normal_maps(depth_m, camera.fx, camera.fy, camera.cx, camera.cy, vertices, normals)
 
 
-def prepare_levels(depth_m: np.ndarray, camera: PinholeCamera, params, buffers: FrameBuffers,
-                   derived: dict | None = None) -> list[tuple[PinholeCamera, np.ndarray, np.ndarray]]:
+def prepare_levels(
+    depth_m: np.ndarray, camera: PinholeCamera, params, buffers: FrameBuffers, derived: dict | None = None
+) -> list[tuple[PinholeCamera, np.ndarray, np.ndarray]]:
     """Bilateral filter, pyramid, vertex and normal maps per level (fine first), under a TSDF
     approach's parameter record.
 
     derived: the frame's memo (DepthFrame.derived) where it is replayed again: the maps are made
     once per frame and these parameters, read-only, and kept there (else in reused buffers)."""
     p = params
-    key = ("kinfu_levels", p.depth_truncation_m, p.bilateral_kernel_size, p.bilateral_sigma_depth_m,
-           p.bilateral_sigma_spatial_px, p.pyramid_levels)
+    key = (
+        "kinfu_levels",
+        p.depth_truncation_m,
+        p.bilateral_kernel_size,
+        p.bilateral_sigma_depth_m,
+        p.bilateral_sigma_spatial_px,
+        p.pyramid_levels,
+    )
     if derived is not None and key in derived:
         return derived[key]
     buf = buffers.array
@@ -231,22 +258,28 @@ def prepare_levels(depth_m: np.ndarray, camera: PinholeCamera, params, buffers: 
         # which the ICP passes over them then miss in the TLB less often
         kept = np.empty(2 * sum(math.prod(shape) for shape in shapes), np.float32)
         offsets = np.cumsum([0] + [math.prod(shape) for shape in shapes for _ in range(2)])
-        maps = [kept[offsets[n]:offsets[n + 1]].reshape(shapes[n // 2]) for n in range(2 * len(shapes))]
+        maps = [kept[offsets[n] : offsets[n + 1]].reshape(shapes[n // 2]) for n in range(2 * len(shapes))]
     else:
-        maps = [buf(f"{name}{level}", shape) for level, shape in enumerate(shapes)
-                for name in ("vertices", "normals")]
-    filtered = bilateral_filter(depth_m=depth_m, kernel_size=p.bilateral_kernel_size,
-                                sigma_depth_m=p.bilateral_sigma_depth_m, sigma_spatial_px=p.bilateral_sigma_spatial_px,
-                                out=buf("filtered", depth_m.shape), scratch=buf("zero_filled", depth_m.shape),
-                                buffers=buffers)
+        maps = [buf(f"{name}{level}", shape) for level, shape in enumerate(shapes) for name in ("vertices", "normals")]
+    filtered = bilateral_filter(
+        depth_m=depth_m,
+        kernel_size=p.bilateral_kernel_size,
+        sigma_depth_m=p.bilateral_sigma_depth_m,
+        sigma_spatial_px=p.bilateral_sigma_spatial_px,
+        out=buf("filtered", depth_m.shape),
+        scratch=buf("zero_filled", depth_m.shape),
+        buffers=buffers,
+    )
     levels = []
     for level in range(p.pyramid_levels):
         if level:
-            filtered = pyramid_down(depth_m=filtered, max_diff_m=3 * p.bilateral_sigma_depth_m,
-                                    out=buf(f"depth{level}", shapes[level][:2]))
+            filtered = pyramid_down(
+                depth_m=filtered, max_diff_m=3 * p.bilateral_sigma_depth_m, out=buf(f"depth{level}", shapes[level][:2])
+            )
         cam = level_camera(camera, level)
-        vertices, normals = vertex_normal_maps(depth_m=filtered, camera=cam, vertices=maps[2 * level],
-                                               normals=maps[2 * level + 1])
+        vertices, normals = vertex_normal_maps(
+            depth_m=filtered, camera=cam, vertices=maps[2 * level], normals=maps[2 * level + 1]
+        )
         levels.append((cam, vertices, normals))
     if derived is not None:
         for _, vertices, normals in levels:

@@ -28,9 +28,10 @@ def prior_information(distance_m: float, dt_s: float, params) -> np.ndarray:
     """Information (inverse covariance, u coordinates) of a tf increment over distance_m and dt_s."""
     p = params
     sigma_t = max(p.odom_sigma_floor_m, p.odom_sigma_per_m * distance_m + p.odom_sigma_m_per_s * dt_s)
-    sigma_r = math.radians(max(p.odom_sigma_floor_deg, p.odom_sigma_deg_per_m * distance_m
-                               + p.odom_sigma_deg_per_s * dt_s))
-    return np.diag([sigma_r ** -2] * 3 + [sigma_t ** -2] * 3)
+    sigma_r = math.radians(
+        max(p.odom_sigma_floor_deg, p.odom_sigma_deg_per_m * distance_m + p.odom_sigma_deg_per_s * dt_s)
+    )
+    return np.diag([sigma_r**-2] * 3 + [sigma_t**-2] * 3)
 
 
 def with_plane_motion(T_prior: np.ndarray, info_prior: np.ndarray, dt_s: float, T_M_S_before: np.ndarray, params):
@@ -42,10 +43,11 @@ def with_plane_motion(T_prior: np.ndarray, info_prior: np.ndarray, dt_s: float, 
     p = params
     sigma_r = math.radians(max(p.odom_sigma_floor_deg, p.plane_sigma_deg_per_s * dt_s))
     sigma_y = max(p.odom_sigma_floor_m, p.plane_sigma_m_per_s * dt_s)
-    info_plane = np.diag([sigma_r ** -2] * 3 + [0.0, sigma_y ** -2, 0.0])
+    info_plane = np.diag([sigma_r**-2] * 3 + [0.0, sigma_y**-2, 0.0])
     T_prev = T_M_S_before
-    plane_offset = np.concatenate([Rotation.from_matrix(T_prev[:3, :3] @ T_prior[:3, :3].T).as_rotvec(),
-                                   [0.0, T_prev[1, 3] - T_prior[1, 3], 0.0]])
+    plane_offset = np.concatenate(
+        [Rotation.from_matrix(T_prev[:3, :3] @ T_prior[:3, :3].T).as_rotvec(), [0.0, T_prev[1, 3] - T_prior[1, 3], 0.0]]
+    )
     info = info_prior + info_plane
     mean = np.linalg.solve(info, info_plane @ plane_offset)  # the tf prior's offset is 0
     T = geometry.transform(Rotation.from_rotvec(mean[:3]).as_matrix() @ T_prior[:3, :3], T_prior[:3, 3] + mean[3:])
@@ -77,12 +79,11 @@ class PriorSolver:
         c = T[:3, 3]
         M_inv = np.eye(6)
         M_inv[3:, :3] = _skew(c)
-        scale = p.icp_effective_points / (max(inliers, 1) * p.icp_sigma_m ** 2)
+        scale = p.icp_effective_points / (max(inliers, 1) * p.icp_sigma_m**2)
         A_u = M_inv.T @ A @ M_inv * scale
         b_u = M_inv.T @ b * scale
         # where the estimate stands relative to the prior, in u
-        offset = np.concatenate([Rotation.from_matrix(T[:3, :3] @ T_prior[:3, :3].T).as_rotvec(),
-                                 c - T_prior[:3, 3]])
+        offset = np.concatenate([Rotation.from_matrix(T[:3, :3] @ T_prior[:3, :3].T).as_rotvec(), c - T_prior[:3, 3]])
         to_prior = -offset
         H, g = A_u, b_u
         if p.use_prior:
@@ -106,8 +107,9 @@ class PriorSolver:
         return M_inv @ step
 
 
-def track_with_prior(levels, model: ModelView, T_prior: np.ndarray, info_prior: np.ndarray, params
-                     ) -> tuple[np.ndarray, dict, np.ndarray]:
+def track_with_prior(
+    levels, model: ModelView, T_prior: np.ndarray, info_prior: np.ndarray, params
+) -> tuple[np.ndarray, dict, np.ndarray]:
     """One frame tracked from the prior; returns (T_M_S, stats, per translation axis the share of it
     the remapping took from the prior)."""
     p = params
@@ -122,12 +124,14 @@ def track_with_prior(levels, model: ModelView, T_prior: np.ndarray, info_prior: 
     degenerate_xyz = np.diag(solver.last["remapped"])[3:] if p.degeneracy_handling else np.zeros(3)
     # with a prior, a blinded sensor is no failure: the odometry carries the frame
     turned = check_step(levels, stats, T_prior, T, p, need_inliers=not p.use_prior, what="depth moved the prior")
-    stats.update({
-        "eigenvalues": [float(e) for e in eig],
-        "constrained": [int(x) for x in constrained],
-        "facing_xyz": [round(float(x), 4) for x in facing],
-        "prior_correction_mm": 1e3 * float(np.linalg.norm(T[:3, 3] - T_prior[:3, 3])),
-        "prior_correction_deg": turned,
-        "degenerate_xyz": [round(float(x), 4) for x in degenerate_xyz],
-    })
+    stats.update(
+        {
+            "eigenvalues": [float(e) for e in eig],
+            "constrained": [int(x) for x in constrained],
+            "facing_xyz": [round(float(x), 4) for x in facing],
+            "prior_correction_mm": 1e3 * float(np.linalg.norm(T[:3, 3] - T_prior[:3, 3])),
+            "prior_correction_deg": turned,
+            "degenerate_xyz": [round(float(x), 4) for x in degenerate_xyz],
+        }
+    )
     return T, stats, degenerate_xyz

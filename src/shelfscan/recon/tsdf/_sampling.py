@@ -133,8 +133,9 @@ def cell_exit_grid(ox, oy, oz, inv_dx, inv_dy, inv_dz, ci, cj, ck, cell):
 def groups_seen(block_mask):
     """Groups of GROUP^3 blocks, marked when any of their blocks is."""
     nbx, nby, nbz = block_mask.shape
-    group_mask = np.zeros(((nbx + GROUP - 1) // GROUP, (nby + GROUP - 1) // GROUP, (nbz + GROUP - 1) // GROUP),
-                          np.uint8)
+    group_mask = np.zeros(
+        ((nbx + GROUP - 1) // GROUP, (nby + GROUP - 1) // GROUP, (nbz + GROUP - 1) // GROUP), np.uint8
+    )
     for i in range(nbx):
         for j in range(nby):
             for k in range(nbz):

@@ -76,7 +76,7 @@ def _mark_seen_in_front(depth, x_over_z, y_over_z, T_V_S, voxel, trunc, stride, 
 @njit(**NJIT_OPTIONS)
 def _marked_blocks(block_mask):
     """(n, 3) indices (i, j, k) of the marked blocks in the volume's memory order (i fastest), as
-    np.argwhere(block_mask.T)[:, ::-1] lists them (measured: 0.86 -> 0.41 ms on a 2 mm volume)."""
+    np.argwhere(block_mask.T)[:, ::-1] lists them, without argwhere's temporaries."""
     nbx, nby, nbz = block_mask.shape
     n = 0
     for k in range(nbz):
@@ -102,11 +102,11 @@ def _integrate_blocks(depth, fx, fy, cx, cy, T_S_V, voxel, trunc, trunc_behind, 
     `trunc` (clipped at 1 in front); voxels more than `trunc_behind` behind the surface are left
     alone (KinectFusion: trunc_behind = trunc); the running weighted mean is capped at max_weight.
     Each block row in two passes: the pixels its voxels project to, branch-free (LLVM vectorises
-    the divisions), then the updates (measured: 1.2x faster than one loop, same values).
+    the divisions), then the updates: faster than one loop, the same values.
     """
     h, w = depth.shape
     nx, ny, nz = tsdf.shape
-    depth_flat = depth.ravel()  # one index to check, not two (measured: 52 -> 48 ms a 2 mm frame)
+    depth_flat = depth.ravel()  # one index for numba to check, not two
     per_block = np.zeros(blocks.shape[0], np.int64)
     for b in prange(blocks.shape[0]):  # blocks are disjoint: no two threads touch one voxel
         pixel = np.empty(BLOCK, np.int64)  # v w + u; -1: off the image or behind the camera
@@ -160,21 +160,47 @@ def _block_mask(block_mask: np.ndarray, name: str = "block_mask") -> np.ndarray:
     return _checks.array(block_mask, name, np.uint8, 3)
 
 
-def mark_band_blocks(*, depth_m: np.ndarray, camera: PinholeCamera, T_V_S: np.ndarray, voxel_size_m: float,
-                     truncation_m: float, truncation_behind_m: float, stride: int, block_mask: np.ndarray) -> int:
+def mark_band_blocks(
+    *,
+    depth_m: np.ndarray,
+    camera: PinholeCamera,
+    T_V_S: np.ndarray,
+    voxel_size_m: float,
+    truncation_m: float,
+    truncation_behind_m: float,
+    stride: int,
+    block_mask: np.ndarray,
+) -> int:
     """Mark (block_mask = 1) every block of BLOCK^3 voxels that the band [d - truncation_m,
     d + truncation_behind_m] of every stride-th pixel's depth d crosses; returns the blocks newly marked."""
     _checks.depth_image(depth_m, camera)
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
     x_over_z, y_over_z = camera.rays()
-    return _mark_band_blocks(depth_m, x_over_z, y_over_z, _checks.transform(T_V_S, "T_V_S"),
-                             _checks.positive(voxel_size_m, "voxel_size_m"), _checks.positive(truncation_m, "truncation_m"),
-                             float(truncation_behind_m), int(stride), _block_mask(block_mask))
+    return _mark_band_blocks(
+        depth_m,
+        x_over_z,
+        y_over_z,
+        _checks.transform(T_V_S, "T_V_S"),
+        _checks.positive(voxel_size_m, "voxel_size_m"),
+        _checks.positive(truncation_m, "truncation_m"),
+        float(truncation_behind_m),
+        int(stride),
+        _block_mask(block_mask),
+    )
 
 
-def mark_seen_in_front(*, depth_m: np.ndarray, camera: PinholeCamera, T_V_S: np.ndarray, voxel_size_m: float,
-                       truncation_m: float, stride: int, blocks_seen: np.ndarray, block_mask: np.ndarray) -> int:
+def mark_seen_in_front(
+    *,
+    depth_m: np.ndarray,
+    camera: PinholeCamera,
+    T_V_S: np.ndarray,
+    voxel_size_m: float,
+    truncation_m: float,
+    stride: int,
+    blocks_seen: np.ndarray,
+    block_mask: np.ndarray,
+) -> int:
     """Free-space carving: mark every already-seen block (blocks_seen) that a stride-th pixel's ray
     crosses in front of its band; returns the blocks newly marked."""
     _checks.depth_image(depth_m, camera)
@@ -182,10 +208,17 @@ def mark_seen_in_front(*, depth_m: np.ndarray, camera: PinholeCamera, T_V_S: np.
         raise ValueError(f"stride must be >= 1, got {stride}")
     _checks.array(blocks_seen, "blocks_seen", np.uint8, 3, block_mask.shape)
     x_over_z, y_over_z = camera.rays()
-    return _mark_seen_in_front(depth_m, x_over_z, y_over_z, _checks.transform(T_V_S, "T_V_S"),
-                               _checks.positive(voxel_size_m, "voxel_size_m"),
-                               _checks.positive(truncation_m, "truncation_m"), int(stride), blocks_seen,
-                               _block_mask(block_mask))
+    return _mark_seen_in_front(
+        depth_m,
+        x_over_z,
+        y_over_z,
+        _checks.transform(T_V_S, "T_V_S"),
+        _checks.positive(voxel_size_m, "voxel_size_m"),
+        _checks.positive(truncation_m, "truncation_m"),
+        int(stride),
+        blocks_seen,
+        _block_mask(block_mask),
+    )
 
 
 def marked_blocks(*, block_mask: np.ndarray) -> np.ndarray:
@@ -193,9 +226,19 @@ def marked_blocks(*, block_mask: np.ndarray) -> np.ndarray:
     return _marked_blocks(_block_mask(block_mask))
 
 
-def integrate_blocks(*, depth_m: np.ndarray, camera: PinholeCamera, T_S_V: np.ndarray, voxel_size_m: float,
-                     truncation_m: float, truncation_behind_m: float, max_weight: float, blocks: np.ndarray,
-                     tsdf: np.ndarray, weight: np.ndarray) -> int:
+def integrate_blocks(
+    *,
+    depth_m: np.ndarray,
+    camera: PinholeCamera,
+    T_S_V: np.ndarray,
+    voxel_size_m: float,
+    truncation_m: float,
+    truncation_behind_m: float,
+    max_weight: float,
+    blocks: np.ndarray,
+    tsdf: np.ndarray,
+    weight: np.ndarray,
+) -> int:
     """Update every voxel of the listed blocks from one depth image seen from T_S_V (sensor <- volume);
     returns how many voxels changed."""
     _checks.depth_image(depth_m, camera)
@@ -203,6 +246,18 @@ def integrate_blocks(*, depth_m: np.ndarray, camera: PinholeCamera, T_S_V: np.nd
     _checks.array(blocks, "blocks", np.int64, 2)
     if blocks.shape[1] != 3:
         raise ValueError(f"blocks must be (n, 3) block indices, got {blocks.shape}")
-    return _integrate_blocks(depth_m, camera.fx, camera.fy, camera.cx, camera.cy, _checks.transform(T_S_V, "T_S_V"),
-                             _checks.positive(voxel_size_m, "voxel_size_m"), _checks.positive(truncation_m, "truncation_m"),
-                             float(truncation_behind_m), float(max_weight), blocks, tsdf, weight)
+    return _integrate_blocks(
+        depth_m,
+        camera.fx,
+        camera.fy,
+        camera.cx,
+        camera.cy,
+        _checks.transform(T_S_V, "T_S_V"),
+        _checks.positive(voxel_size_m, "voxel_size_m"),
+        _checks.positive(truncation_m, "truncation_m"),
+        float(truncation_behind_m),
+        float(max_weight),
+        blocks,
+        tsdf,
+        weight,
+    )

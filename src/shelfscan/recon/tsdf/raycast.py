@@ -24,7 +24,7 @@ def _raycast(T_V_S, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fac
     Returns depth (along the optical axis), and vertices and normals in the volume frame. The step
     inside the truncation band is trunc * step_factor; unseen blocks are crossed in one jump. The
     march goes in voxels (o / voxel + t d / voxel): its samples and jumps divide nothing
-    (measured: 8-10 % faster, the same maps).
+    (the same maps, faster).
     """
     h, w = y_over_z.shape[0], x_over_z.shape[0]
     nx, ny, nz = tsdf.shape
@@ -102,11 +102,13 @@ def _raycast(T_V_S, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fac
                     hx, hy, hz = ox + t_hit * direction[0], oy + t_hit * direction[1], oz + t_hit * direction[2]
                     ok, ngx, ngy, ngz = gradient(tsdf, hx, hy, hz, voxel)
                     if not ok:  # the hit's cell touches an unseen voxel: use the seen bracket ends
-                        ok, ngx, ngy, ngz = gradient(tsdf, ox + t_lo * direction[0], oy + t_lo * direction[1],
-                                                      oz + t_lo * direction[2], voxel)
+                        ok, ngx, ngy, ngz = gradient(
+                            tsdf, ox + t_lo * direction[0], oy + t_lo * direction[1], oz + t_lo * direction[2], voxel
+                        )
                     if not ok:
-                        ok, ngx, ngy, ngz = gradient(tsdf, ox + t_hi * direction[0], oy + t_hi * direction[1],
-                                                      oz + t_hi * direction[2], voxel)
+                        ok, ngx, ngy, ngz = gradient(
+                            tsdf, ox + t_hi * direction[0], oy + t_hi * direction[1], oz + t_hi * direction[2], voxel
+                        )
                     if ok:
                         depth[v, u] = t_hit
                         vertices[v, u, 0], vertices[v, u, 1], vertices[v, u, 2] = hx, hy, hz
@@ -129,8 +131,17 @@ def _raycast(T_V_S, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fac
     return depth, vertices, normals
 
 
-def raycast(*, T_V_S: np.ndarray, camera: PinholeCamera, tsdf: np.ndarray, block_mask: np.ndarray,
-            voxel_size_m: float, truncation_m: float, step_factor: float, max_range_m: float):
+def raycast(
+    *,
+    T_V_S: np.ndarray,
+    camera: PinholeCamera,
+    tsdf: np.ndarray,
+    block_mask: np.ndarray,
+    voxel_size_m: float,
+    truncation_m: float,
+    step_factor: float,
+    max_range_m: float,
+):
     """(depth, vertices, normals) of the camera's pixels seen from T_V_S (volume <- sensor): depth
     along the optical axis (float32 m, NaN: no surface), vertices and unit normals in the volume
     frame V ((h, w, 3) float32, NaN where none)."""
@@ -139,6 +150,14 @@ def raycast(*, T_V_S: np.ndarray, camera: PinholeCamera, tsdf: np.ndarray, block
     if not 0.0 < step_factor <= 1.0:
         raise ValueError(f"step_factor must be in (0, 1], got {step_factor}")
     x_over_z, y_over_z = camera.rays()
-    return _raycast(_checks.transform(T_V_S, "T_V_S"), x_over_z, y_over_z, tsdf, block_mask,
-                    _checks.positive(voxel_size_m, "voxel_size_m"), _checks.positive(truncation_m, "truncation_m"),
-                    float(step_factor), _checks.positive(max_range_m, "max_range_m"))
+    return _raycast(
+        _checks.transform(T_V_S, "T_V_S"),
+        x_over_z,
+        y_over_z,
+        tsdf,
+        block_mask,
+        _checks.positive(voxel_size_m, "voxel_size_m"),
+        _checks.positive(truncation_m, "truncation_m"),
+        float(step_factor),
+        _checks.positive(max_range_m, "max_range_m"),
+    )

@@ -22,9 +22,19 @@ class TsdfVolume:
     """A dense TSDF of dims voxels whose frame V sits at T_M_V in the model frame M (where the
     tracker's poses live)."""
 
-    def __init__(self, T_M_V: np.ndarray, dims: tuple[int, int, int], *, voxel_size_m: float,
-                 truncation_m: float, truncation_behind_m: float, max_weight: int, raycast_step_factor: float,
-                 free_space_carving: bool, max_grid_bytes: int) -> None:
+    def __init__(
+        self,
+        T_M_V: np.ndarray,
+        dims: tuple[int, int, int],
+        *,
+        voxel_size_m: float,
+        truncation_m: float,
+        truncation_behind_m: float,
+        max_weight: int,
+        raycast_step_factor: float,
+        free_space_carving: bool,
+        max_grid_bytes: int,
+    ) -> None:
         self.voxel = voxel_size_m
         self.trunc = truncation_m
         self.trunc_behind = truncation_behind_m
@@ -41,7 +51,8 @@ class TsdfVolume:
             raise ConfigError(
                 f"voxel_size_m={self.voxel}: the TSDF volume would be {dims[0]}x{dims[1]}x{dims[2]} voxels = "
                 f"{need / 2**30:.2f} GiB, above the limit of {max_grid_bytes / 2**30:.2f} GiB "
-                "(use a larger voxel size or raise max_grid_bytes)")
+                "(use a larger voxel size or raise max_grid_bytes)"
+            )
         # x varies fastest in memory (Fortran order): the raycast's cells and steps then share cache
         # lines more often than with z fastest
         self.tsdf, self.weight = self._new_arrays()
@@ -54,10 +65,17 @@ class TsdfVolume:
     @classmethod
     def for_params(cls, T_M_V: np.ndarray, dims: tuple[int, int, int], params) -> TsdfVolume:
         """A volume under a TSDF approach's parameter record (KinfuParams, FusedParams)."""
-        return cls(T_M_V, dims, voxel_size_m=params.voxel_size_m, truncation_m=params.truncation_distance_m,
-                   truncation_behind_m=params.truncation_behind_fraction * params.truncation_distance_m,
-                   max_weight=params.max_weight, raycast_step_factor=params.raycast_step_factor,
-                   free_space_carving=params.free_space_carving, max_grid_bytes=params.max_grid_bytes)
+        return cls(
+            T_M_V,
+            dims,
+            voxel_size_m=params.voxel_size_m,
+            truncation_m=params.truncation_distance_m,
+            truncation_behind_m=params.truncation_behind_fraction * params.truncation_distance_m,
+            max_weight=params.max_weight,
+            raycast_step_factor=params.raycast_step_factor,
+            free_space_carving=params.free_space_carving,
+            max_grid_bytes=params.max_grid_bytes,
+        )
 
     @property
     def nbytes(self) -> int:
@@ -90,27 +108,55 @@ class TsdfVolume:
         frame_blocks = np.zeros_like(self.blocks_seen)
         # a pixel every ~half a block at 1 m is enough to find every block the band crosses
         stride = min(4, max(1, int(0.5 * BLOCK * self.voxel * camera.fx / 1.0)))
-        _integrate.mark_band_blocks(depth_m=depth_m, camera=camera, T_V_S=T_V_S, voxel_size_m=self.voxel,
-                                    truncation_m=self.trunc, truncation_behind_m=self.trunc_behind, stride=stride,
-                                    block_mask=frame_blocks)
+        _integrate.mark_band_blocks(
+            depth_m=depth_m,
+            camera=camera,
+            T_V_S=T_V_S,
+            voxel_size_m=self.voxel,
+            truncation_m=self.trunc,
+            truncation_behind_m=self.trunc_behind,
+            stride=stride,
+            block_mask=frame_blocks,
+        )
         if self.free_space_carving:
-            _integrate.mark_seen_in_front(depth_m=depth_m, camera=camera, T_V_S=T_V_S, voxel_size_m=self.voxel,
-                                          truncation_m=self.trunc, stride=2 * stride, blocks_seen=self.blocks_seen,
-                                          block_mask=frame_blocks)
+            _integrate.mark_seen_in_front(
+                depth_m=depth_m,
+                camera=camera,
+                T_V_S=T_V_S,
+                voxel_size_m=self.voxel,
+                truncation_m=self.trunc,
+                stride=2 * stride,
+                blocks_seen=self.blocks_seen,
+                block_mask=frame_blocks,
+            )
         # blocks in memory order (x fastest, as the volume): neighbouring blocks share cache lines
         blocks = _integrate.marked_blocks(block_mask=frame_blocks)
         self.blocks_seen |= frame_blocks
-        return _integrate.integrate_blocks(depth_m=depth_m, camera=camera, T_S_V=geometry.inverse(T_V_S),
-                                           voxel_size_m=self.voxel, truncation_m=self.trunc,
-                                           truncation_behind_m=self.trunc_behind, max_weight=float(self.max_weight),
-                                           blocks=blocks, tsdf=self.tsdf, weight=self.weight)
+        return _integrate.integrate_blocks(
+            depth_m=depth_m,
+            camera=camera,
+            T_S_V=geometry.inverse(T_V_S),
+            voxel_size_m=self.voxel,
+            truncation_m=self.trunc,
+            truncation_behind_m=self.trunc_behind,
+            max_weight=float(self.max_weight),
+            blocks=blocks,
+            tsdf=self.tsdf,
+            weight=self.weight,
+        )
 
     def raycast(self, camera: PinholeCamera, T_M_S: np.ndarray, max_range_m: float = 10.0):
         """(depth, vertices, normals) seen from T_M_S; vertices and normals in the model frame M."""
         depth, vertices, normals = _raycast.raycast(
-            T_V_S=self.T_V_M @ T_M_S, camera=camera, tsdf=self.tsdf, block_mask=self.blocks_seen,
-            voxel_size_m=self.voxel, truncation_m=self.trunc, step_factor=self.raycast_step_factor,
-            max_range_m=max_range_m)
+            T_V_S=self.T_V_M @ T_M_S,
+            camera=camera,
+            tsdf=self.tsdf,
+            block_mask=self.blocks_seen,
+            voxel_size_m=self.voxel,
+            truncation_m=self.trunc,
+            step_factor=self.raycast_step_factor,
+            max_range_m=max_range_m,
+        )
         t = self.T_M_V[:3, 3].astype(np.float32)
         if (self.T_M_V[:3, :3] == np.eye(3)).all():  # a volume not turned in M needs no rotation
             return depth, vertices + t, normals

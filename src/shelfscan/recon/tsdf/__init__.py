@@ -1,0 +1,1 @@
+"""The TSDF volume and the operations over it: integration, raycast, surface points."""
