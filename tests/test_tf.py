@@ -5,6 +5,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from shelfscan import geometry
 from shelfscan.errors import LookupFailed
 from shelfscan.tf import TfBuffer
+from shelfscan.tf.buffer import BadTransform
 
 S = 1_000_000_000
 
@@ -106,5 +107,12 @@ def test_quaternion_samples_match_matrix_samples():
     by_quat.set_transform_quat("b", "c", 0, *geometry.to_quat(T_static), static=True)
     for stamp in (0, S // 3, S, 2 * S):
         np.testing.assert_allclose(by_quat.lookup("a", "c", stamp), by_matrix.lookup("a", "c", stamp), atol=1e-12)
-    with pytest.raises(ValueError, match="zero quaternion"):
-        by_quat.set_transform_quat("a", "d", 0, (0, 0, 0), (0, 0, 0, 0), static=False)
+
+    # what the buffer refuses, it never holds: a lookup through it fails as if it never came
+    nan, inf = float("nan"), float("inf")
+    for t, q, what in [((0, 0, 0), (0, 0, 0, 0), "quaternion"), ((0, 0, 0), (nan, 0, 0, 1), "quaternion"),
+                       ((0, 0, 0), (inf, 0, 0, 1), "quaternion"), ((nan, 0, 0), (0, 0, 0, 1), "translation"),
+                       ((0, -inf, 0), (0, 0, 0, 1), "translation"), ((1e7, 0, 0), (0, 0, 0, 1), "translation")]:
+        with pytest.raises(BadTransform, match=f"tf a -> d at 0.000 s: {what}"):
+            by_quat.set_transform_quat("a", "d", 0, t, q, static=False)
+    assert "d" not in by_quat.frames

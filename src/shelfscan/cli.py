@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import sys
 from pathlib import Path
 
 from shelfscan.compartment import load_compartments
 from shelfscan.config import AssistedParams, ReplayOptions, Topics, UpdateRule, make_params
 from shelfscan.errors import ConfigError, ShelfscanError
-from shelfscan.files import load_yaml
+from shelfscan.files import load_yaml, writable_file, writable_folder
 from shelfscan.recon.approaches import APPROACHES, approach
 from shelfscan.report.table import print_table
 
@@ -47,7 +48,10 @@ def _approach_params(args):
         name, sep, text = item.partition("=")
         if not sep:
             raise ConfigError(f"--set {item!r}: expected NAME=VALUE")
-        values[name.strip().replace("-", "_")] = yaml.safe_load(text)
+        try:
+            values[name.strip().replace("-", "_")] = yaml.safe_load(text)
+        except yaml.YAMLError:
+            raise ConfigError(f"--set {item!r}: the value is not valid YAML") from None
     for name in ("voxel_size_m", "update", "min_hits"):
         cli = getattr(args, {"voxel_size_m": "voxel_size"}.get(name, name))
         if cli is not None:
@@ -140,6 +144,13 @@ def cmd_sweep(args) -> int:
 
     if args.scheduler and args.dask_local:
         raise ConfigError("--scheduler and --dask-local: give one of them")
+    for option, value in (("--workers", args.workers), ("--dask-local", args.dask_local)):
+        if value is not None and not 1 <= value <= 1024:
+            raise ConfigError(f"{option}: must be in [1, 1024], got {value}")
+    if args.scheduler and not re.fullmatch(r"(tcp|tls|inproc|ucx)://[^\s:/]+(:\d{1,5})?", args.scheduler):
+        raise ConfigError(f"--scheduler {args.scheduler!r}: expected an address such as tcp://HOST:PORT")
+    if args.export:
+        writable_file(args.export, "--export")
     result = run_sweep(
         args.dataset_dir, args.db, args.grid, workers=args.workers, scheduler=args.scheduler, dask_local=args.dask_local
     )
@@ -155,6 +166,7 @@ def cmd_sweep(args) -> int:
 def cmd_report(args) -> int:
     from shelfscan.report.build import build_report
 
+    writable_folder(args.out, "--out")
     print(f"report in {build_report(args.db, args.out)}")
     return 0
 

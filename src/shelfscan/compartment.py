@@ -34,6 +34,11 @@ class Compartment:
 
 
 def _positive_float(value: Any, where: str) -> float:
+    if isinstance(value, str):  # YAML 1.1 reads 1e-9 (no dot) as a string
+        try:
+            value = float(value)
+        except ValueError:
+            pass
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
         raise InputError(f"{where}: expected a positive number of metres, got {value!r}")
     return float(value)

@@ -7,11 +7,31 @@ import enum
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import yaml
 
 from shelfscan.errors import ConfigError
+
+
+def check_ranges(record) -> None:
+    """Every field named in the record's RANGES lies in its interval ("(0, 1]", "[1, 255]", ...;
+    a tuple's every element), else a ConfigError naming the field and its range."""
+    for name, interval in type(record).RANGES.items():
+        value = getattr(record, name)
+        for item in value if isinstance(value, tuple) else (value,):
+            if not in_interval(item, interval):
+                raise ConfigError(f"{name}: must be in {interval}, got {value!r}")
+
+
+def in_interval(value, interval: str) -> bool:
+    lo_text, hi_text = interval[1:-1].split(",")
+    lo, hi = float(lo_text), float(hi_text)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+        return False
+    above = value > lo if interval[0] == "(" else value >= lo
+    below = value < hi if interval[-1] == ")" else value <= hi
+    return above and below
 
 
 class UpdateRule(enum.StrEnum):
@@ -44,12 +64,15 @@ class AssistedParams:
     # Refuse a voxel grid above this size before allocating it (uint16 hit counts per voxel).
     max_grid_bytes: int = 2 * 1024**3
 
+    RANGES: ClassVar[dict[str, str]] = {
+        "voxel_size_m": "(0, 1]",
+        "min_hits": "[1, 65535]",
+        "max_grid_bytes": "[1, 1099511627776]",
+    }
+
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.voxel_size_m) and self.voxel_size_m > 0):
-            raise ConfigError(f"voxel_size_m: must be a positive number of metres, got {self.voxel_size_m!r}")
+        check_ranges(self)
         object.__setattr__(self, "update", UpdateRule(self.update))
-        if self.min_hits < 1:
-            raise ConfigError(f"min_hits: must be >= 1, got {self.min_hits!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -96,22 +119,47 @@ class TsdfParams:
     max_jump_deg: float = 15.0
     max_grid_bytes: int = 2 * 1024**3
 
+    # every parameter's range, checked before any work (a tuple's every element)
+    RANGES: ClassVar[dict[str, str]] = {
+        "voxel_size_m": "(0, 1]",
+        "truncation_voxels": "[1, 100]",
+        "truncation_behind_fraction": "(0, 1]",
+        "max_weight": "[1, 255]",
+        "raycast_step_factor": "(0, 1]",
+        "icp_iterations": "[0, 1000]",
+        "icp_distance_threshold_m": "(0, 10]",
+        "icp_angle_threshold_deg": "(0, 180]",
+        "bilateral_kernel_size": "[1, 31]",
+        "bilateral_sigma_depth_m": "(0, 10]",
+        "bilateral_sigma_spatial_px": "(0, 100]",
+        "depth_truncation_m": "[0, 100]",
+        "volume_margin_m": "[0, 10]",
+        "model_stride": "[1, 16]",
+        "icp_convergence": "(0, 1]",
+        "min_inlier_fraction": "[0, 1]",
+        "min_eigenvalue_ratio": "[0, 1)",
+        "max_jump_m": "(0, 100]",
+        "max_jump_deg": "(0, 180]",
+        "max_grid_bytes": "[1, 1099511627776]",
+    }
+    MAX_PYRAMID_LEVELS: ClassVar[int] = 5  # a 640x480 image's fifth level is 40x30 pixels
+
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.voxel_size_m) and self.voxel_size_m > 0):
-            raise ConfigError(f"voxel_size_m: must be a positive number of metres, got {self.voxel_size_m!r}")
-        if not 0.0 < self.truncation_behind_fraction <= 1.0:
-            raise ConfigError(f"truncation_behind_fraction: must be in (0, 1], got {self.truncation_behind_fraction!r}")
-        object.__setattr__(self, "projection", ProjectionMethod(self.projection))
-        iterations = tuple(int(n) for n in self.icp_iterations)
-        if not iterations or min(iterations) < 0:
+        if isinstance(self.icp_iterations, (int, float, str)) or not all(
+            isinstance(n, int) and not isinstance(n, bool) for n in self.icp_iterations
+        ):
             raise ConfigError(
-                f"icp_iterations: expected counts per level (fine -> coarse), got {self.icp_iterations!r}"
+                f"icp_iterations: expected whole counts per level (fine -> coarse), got {self.icp_iterations!r}"
             )
-        object.__setattr__(self, "icp_iterations", iterations)
-        if self.bilateral_kernel_size < 1 or self.bilateral_kernel_size % 2 == 0:
-            raise ConfigError(f"bilateral_kernel_size: must be odd and >= 1, got {self.bilateral_kernel_size}")
-        if not 1 <= self.max_weight <= 255:
-            raise ConfigError(f"max_weight: must be in 1..255 (uint8 weights), got {self.max_weight}")
+        object.__setattr__(self, "icp_iterations", tuple(self.icp_iterations))
+        if not 1 <= len(self.icp_iterations) <= self.MAX_PYRAMID_LEVELS:
+            raise ConfigError(
+                f"icp_iterations: expected 1 to {self.MAX_PYRAMID_LEVELS} levels, got {self.icp_iterations!r}"
+            )
+        check_ranges(self)
+        object.__setattr__(self, "projection", ProjectionMethod(self.projection))
+        if self.bilateral_kernel_size % 2 == 0:
+            raise ConfigError(f"bilateral_kernel_size: must be odd, got {self.bilateral_kernel_size}")
 
     @property
     def pyramid_levels(self) -> int:
@@ -189,6 +237,26 @@ class FusedParams(TsdfParams):
     # (distance 0) in the outermost rows and columns, the back panel elsewhere
     structure_prior: bool = True
 
+    RANGES: ClassVar[dict[str, str]] = {
+        **TsdfParams.RANGES,
+        "odom_sigma_per_m": "[0, 10]",
+        "odom_sigma_m_per_s": "[0, 10]",
+        "odom_sigma_floor_m": "(0, 1]",
+        "odom_sigma_deg_per_m": "[0, 360]",
+        "odom_sigma_deg_per_s": "[0, 360]",
+        "odom_sigma_floor_deg": "(0, 90]",
+        "icp_sigma_m": "(0, 1]",
+        "icp_effective_points": "(0, 1000000000]",
+        "degeneracy_factor": "[0, 1000000]",
+        "facing_min_fraction": "[0, 1]",
+        "plane_sigma_deg_per_s": "(0, 360]",
+        "plane_sigma_m_per_s": "(0, 10]",
+        "huber_delta_m": "[0, 10]",
+        "reanchor_max_trend_m": "[0, 100]",
+        "structure_window_m": "(0, 1]",
+        "structure_min_points": "[1, 1000000000]",
+    }
+
 
 @dataclass(frozen=True, kw_only=True)
 class ReplayOptions:
@@ -200,11 +268,10 @@ class ReplayOptions:
     # times the time since the first image, as a localisation drifting in z would (0 = off)
     tf_drift_z_m_per_s: float = 0.0
 
+    RANGES: ClassVar[dict[str, str]] = {"downsample": "[1, 100000]", "tf_drift_z_m_per_s": "[-10, 10]"}
+
     def __post_init__(self) -> None:
-        if self.downsample < 1:
-            raise ConfigError(f"downsample: must be >= 1, got {self.downsample!r}")
-        if not math.isfinite(self.tf_drift_z_m_per_s):
-            raise ConfigError(f"tf_drift_z_m_per_s: must be a finite number, got {self.tf_drift_z_m_per_s!r}")
+        check_ranges(self)
 
 
 def make_params(cls, values: Any, where: str):

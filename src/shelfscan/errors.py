@@ -18,7 +18,9 @@ class SkipReason(enum.StrEnum):
     SIZE_MISMATCH = "size_mismatch"
     BAD_CAMERA_INFO = "bad_camera_info"
     NO_CAMERA_INFO = "no_camera_info"
-    # the sensor's pose in a compartment (tf)
+    NO_DEPTH = "no_depth"  # every pixel is no return: nothing to integrate or track
+    # the sensor's pose in a compartment (tf); BAD_TF counts the tf messages refused, not frames
+    BAD_TF = "bad_tf"
     TF_BEFORE_BUFFER = "tf_before_buffer"
     TF_AFTER_BUFFER = "tf_after_buffer"
     TF_GAP = "tf_gap"

@@ -11,9 +11,11 @@ from __future__ import annotations
 import collections
 from collections import Counter
 from dataclasses import dataclass
+from typing import ClassVar
 
 from shelfscan.aggregator import SceneAggregator
 from shelfscan.compartment import Compartment
+from shelfscan.config import check_ranges
 from shelfscan.errors import FrameError, LookupFailed, SkipReason
 from shelfscan.io.messages import CameraInfoTrack, add_tf_message, frame_from_messages, stamp_ns
 from shelfscan.tf import TfBuffer
@@ -28,6 +30,17 @@ class LiveParams:
     time_jump_s: float = 1.0  # a stamp this far behind the newest one means time went backwards
     tf_cache_s: float = 30.0
     camera_info_kept: int = 300
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "wait_for_tf_s": "[0, 60]",
+        "max_wait_wall_s": "[0, 600]",
+        "time_jump_s": "(0, 3600]",
+        "tf_cache_s": "(0, 86400]",
+        "camera_info_kept": "[1, 1000000]",
+    }
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
 
 
 class LiveAggregator:
@@ -65,7 +78,8 @@ class LiveAggregator:
             stamp = max(stamp_ns(t.header) for t in msg.transforms)
             self._time(stamp)
             self.newest_tf_stamp_ns = stamp if self.newest_tf_stamp_ns is None else max(self.newest_tf_stamp_ns, stamp)
-        add_tf_message(self.tf, msg, static=static)
+        for refused in add_tf_message(self.tf, msg, static=static):
+            self._problem(refused.reason, str(refused))
 
     def on_camera_info(self, msg) -> None:
         self._time(stamp_ns(msg.header))

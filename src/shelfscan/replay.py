@@ -40,6 +40,8 @@ class ReplayResult:
     source: dict = dataclasses.field(default_factory=lambda: {"format": "bag"})  # what summary.json says of it
     checkpoints: list[Checkpoint] = dataclasses.field(default_factory=list)  # one per share_with, if shared
     shared: dict | None = None  # resumed from a checkpoint: the frames and seconds it took from another run
+    messages_rejected: dict = dataclasses.field(default_factory=dict)  # reason -> count (tf, camera_info)
+    messages_rejected_examples: dict = dataclasses.field(default_factory=dict)
 
 
 @dataclass
@@ -53,6 +55,8 @@ class _ReadRecording:
     items: list
     stopped: InputError | None  # damage that ended the image pass (the images before it are in items)
     damage: InputError | None  # damage met by the first (tf) pass
+    rejected: dict = dataclasses.field(default_factory=dict)  # refused messages of the first pass, by reason
+    rejected_examples: dict = dataclasses.field(default_factory=dict)
 
 
 class RecordingCache:
@@ -88,7 +92,9 @@ def _read_whole(path: Path, topics) -> _ReadRecording:
                 items.append(item)
         except InputError as err:
             stopped = err
-        return _ReadRecording(tf, cameras, bag.image_count, items, stopped, bag.damage)
+        return _ReadRecording(
+            tf, cameras, bag.image_count, items, stopped, bag.damage, dict(bag.rejected), dict(bag.rejected_examples)
+        )
 
 
 def _frames(recording: _ReadRecording, downsample: int, first: int = 0):
@@ -196,7 +202,7 @@ def replay(
             cameras = bag.read_tf_and_camera_info(tf)
             # the images are read as they are integrated
             result = _replay(
-                _ReadRecording(tf, cameras, bag.image_count, [], None, bag.damage),
+                _ReadRecording(tf, cameras, bag.image_count, [], None, bag.damage, bag.rejected, bag.rejected_examples),
                 bag.frames(cameras, downsample=options.downsample),
                 path,
                 compartments,
@@ -247,7 +253,14 @@ def _replay(
         tf = recording.tf
         view = DriftingTf(tf, options.tf_drift_z_m_per_s) if options.tf_drift_z_m_per_s else tf
         aggregator = SceneAggregator(compartments, approach, params, view)
-    result = ReplayResult(aggregator, path, recording.image_count, 0.0)
+    result = ReplayResult(
+        aggregator,
+        path,
+        recording.image_count,
+        0.0,
+        messages_rejected=dict(recording.rejected),
+        messages_rejected_examples=dict(recording.rejected_examples),
+    )
     sharing = _PrefixSharing(aggregator, share_with, recording, path, options, start) if share_with else None
     try:
         for item in frames:
@@ -265,6 +278,13 @@ def _replay(
     except InputError as err:
         result.error = err
     result.error = result.error or recording.damage
+    expected = len(range(0, recording.image_count, options.downsample))
+    if result.error is None and aggregator.frames_seen < expected:
+        # the index promised more images than the data held: damage the reader passed over in silence
+        result.error = InputError(
+            f"{path}: {options.topics.image}: read {aggregator.frames_seen} of the {expected} images its index "
+            f"lists; {expected - aggregator.frames_seen} lost to damaged or missing data"
+        )
     if result.error is not None and aggregator.frames_integrated == 0:
         raise result.error
     if sharing:

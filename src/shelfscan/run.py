@@ -4,6 +4,7 @@ sweep all run a recording through run_recording; summary.json has one schema (RE
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -12,8 +13,9 @@ import numpy as np
 from shelfscan import code_version
 from shelfscan.compartment import Compartment
 from shelfscan.config import ReplayOptions, params_to_dict
-from shelfscan.errors import ConfigError
+from shelfscan.errors import ConfigError, InputError
 from shelfscan.evaluation.evaluate import Truth, score
+from shelfscan.files import writable_folder
 from shelfscan.io import outputs, tum
 from shelfscan.io.tum_rgbd import is_tum_folder
 from shelfscan.replay import Checkpoint, RecordingCache, ReplayResult, replay, replay_tum, resume
@@ -68,6 +70,8 @@ def run_recording(
     NAME.yaml; None: no scores). cache, share_with: as replay's; checkpoint: finish that run
     instead (recording and compartments are the checkpoint's). A recording damaged part-way still
     writes what it read; its error is RunResult.error."""
+    if out_dir is not None:
+        writable_folder(out_dir, "--out")  # before any work: nothing computed is lost to it
     if truth is not None and not isinstance(truth, Truth):
         truth = Truth.load(truth)  # a bad description fails before the replay
     if checkpoint is not None:
@@ -85,6 +89,8 @@ def run_recording(
         if not compartments:
             raise ConfigError("--compartments: required for a bag (only a TUM RGB-D folder does without)")
         result = replay(recording, compartments, approach, params, options, cache=cache, share_with=share_with)
+    if result.error is None and result.aggregator.frames_integrated == 0:
+        result.error = nothing_integrated(result)
     run = RunResult(result)
     run.summaries, run.projections = _outputs(result, out_dir, options, output)
     if truth is not None:
@@ -98,6 +104,25 @@ def run_recording(
                 outputs.write_json(folder / "metrics.json", entry)
                 outputs.write_json(Path(out_dir) / "metrics.json", run.scores)
     return run
+
+
+def nothing_integrated(result: ReplayResult) -> InputError:
+    """Why a run integrated no image in any compartment: its commonest skip reason, with an example,
+    and the messages refused (a failed run, exit 2)."""
+    skipped, examples = Counter(), {}
+    for state in result.aggregator.states.values():
+        skipped.update(state.skipped)
+        for reason, message in state.skip_examples.items():
+            examples.setdefault(reason, message)
+    why = "no image was read"
+    if skipped:
+        reason, count = skipped.most_common(1)[0]
+        why = f"{count} of {result.aggregator.frames_seen} images skipped as {reason} (e.g. {examples[reason]})"
+    refused = "".join(
+        f"; {n} message(s) refused as {reason} (e.g. {result.messages_rejected_examples[reason]})"
+        for reason, n in result.messages_rejected.items()
+    )
+    return InputError(f"{result.recording}: nothing integrated: {why}{refused}")
 
 
 def write_outputs(
@@ -183,6 +208,7 @@ def _summary(result: ReplayResult, state, D: np.ndarray | None, projection_s: fl
             "projection": projection_s * 1e3,
             "replay_total": result.read_s * 1e3,
         },
+        "messages_rejected": {"counts": dict(result.messages_rejected), "examples": result.messages_rejected_examples},
         "error": str(result.error) if result.error else None,
         "model": state.model.summary(),
         "shared_prefix": result.shared,

@@ -27,17 +27,29 @@ class Truth:
     gt_stamps_ns: np.ndarray
     gt_poses: np.ndarray
     estimates: dict
+    bag: str | None = None  # the recording's bag (file or folder name), which a run's summary names
 
     @classmethod
     def load(cls, recording_yaml: Path | str) -> Truth:
         recording_yaml = Path(recording_yaml)
         meta = load_yaml(recording_yaml)
-        if not isinstance(meta, dict) or "scene" not in meta or "localisation_estimates" not in meta:
+        required = ("scene", "localisation_estimates", "ground_truth")
+        missing = [key for key in required if not isinstance(meta, dict) or key not in meta]
+        if missing:
+            raise InputError(f"{recording_yaml}: not a shelfscan recording description (no '{missing[0]}')")
+        estimates = meta["localisation_estimates"]
+        try:
+            scene = scene_from_yaml(meta)
+            for end in ("start", "end"):
+                tum.parse_stamp(str(estimates[end]["stamp"]))
+                if len(estimates[end]["position"]) != 3:
+                    raise ValueError(f"localisation_estimates.{end}.position: expected x, y, z")
+        except (KeyError, TypeError, ValueError, IndexError) as err:
             raise InputError(
-                f"{recording_yaml}: not a shelfscan recording description (no 'scene'/'localisation_estimates')"
-            )
-        gt_stamps, gt_poses = tum.read_tum(recording_yaml.parent / meta["ground_truth"])
-        return cls(recording_yaml, scene_from_yaml(meta), gt_stamps, gt_poses, meta["localisation_estimates"])
+                f"{recording_yaml}: scene or localisation estimates malformed ({type(err).__name__}: {err})"
+            ) from None
+        gt_stamps, gt_poses = tum.read_tum(recording_yaml.parent / str(meta["ground_truth"]))
+        return cls(recording_yaml, scene, gt_stamps, gt_poses, estimates, meta.get("bag"))
 
     @property
     def frame_id(self) -> str:
@@ -130,6 +142,12 @@ def evaluate_run(run_dir: Path | str, recording_yaml: Path | str, reference: Pat
         compartment = summary.get("compartment") or {}
         if compartment.get("frame_id") != truth.frame_id:
             continue
+        made_from = Path(str(summary.get("recording", ""))).name
+        if truth.bag is not None and made_from != Path(str(truth.bag)).name:
+            raise InputError(
+                f"{folder / 'summary.json'}: the run was made from {made_from}, not from "
+                f"{truth.bag} that {truth.path.name} describes"
+            )
         entry = score(
             truth,
             D,

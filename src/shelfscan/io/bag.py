@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -9,7 +10,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from shelfscan.config import Topics
-from shelfscan.errors import FrameError, InputError
+from shelfscan.errors import FrameError, InputError, SkipReason
 from shelfscan.io.images import DepthFrame
 from shelfscan.io.messages import CameraInfoTrack, add_tf_message, frame_from_messages, stamp_ns
 from shelfscan.tf import TfBuffer
@@ -36,6 +37,9 @@ class BagRecording:
         self.topics = topics
         self._reader: AnyReader | None = None
         self.damage: InputError | None = None  # set when the first pass met a damaged part
+        # messages of the first pass that were refused (a bad tf transform, an unusable camera_info)
+        self.rejected: Counter = Counter()
+        self.rejected_examples: dict[str, str] = {}
 
     def __enter__(self) -> BagRecording:
         if not self.path.exists():
@@ -86,6 +90,10 @@ class BagRecording:
             count += 1
             yield connection, msg
 
+    def _refuse(self, reason: SkipReason, message: str) -> None:
+        self.rejected[reason] += 1
+        self.rejected_examples.setdefault(reason, f"{self.path}: {message}")
+
     @property
     def image_count(self) -> int:
         return sum(c.msgcount for c in self._connections(self.topics.image, IMAGE_TYPE))
@@ -100,9 +108,13 @@ class BagRecording:
         try:
             for connection, msg in self._messages(tf + tf_static + info):
                 if connection.msgtype == CAMERA_INFO_TYPE:
-                    track.add(msg)
+                    try:
+                        track.add(msg)
+                    except FrameError as err:  # its images are skipped under its reason; the pass goes on
+                        self._refuse(err.reason, f"{connection.topic}: {err}")
                 else:
-                    add_tf_message(buffer, msg, static=connection.id in static_ids)
+                    for refused in add_tf_message(buffer, msg, static=connection.id in static_ids):
+                        self._refuse(refused.reason, f"{connection.topic}: {refused}")
         except InputError as err:
             # Damage part-way: the images before it can still be integrated with the tf read so far.
             self.damage = err

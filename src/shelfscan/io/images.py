@@ -15,6 +15,7 @@ DEPTH_ENCODINGS: dict[str, tuple[str, float]] = {
     "mono16": ("u2", 1e-3),
     "32FC1": ("f4", 1.0),
 }
+MAX_IMAGE_SIDE = 16384  # pixels: larger is a corrupt header, not a depth camera
 
 
 @dataclass(frozen=True)
@@ -24,7 +25,7 @@ class DepthFrame:
     stamp_ns: int
     frame_id: str
     # What approaches derive from this image alone (KinectFusion's filtered pyramid), kept with a
-    # frame that is replayed again (pipeline.RecordingCache); None: the frame is used once.
+    # frame that is replayed again (replay.RecordingCache); None: the frame is used once.
     derived: dict | None = field(default=None, compare=False, repr=False)
 
 
@@ -57,6 +58,12 @@ def decode_depth(*, encoding: str, height: int, width: int, step: int, is_bigend
     return depth
 
 
+def require_depth(depth_m: np.ndarray, what: str) -> None:
+    """FrameError (no_depth) for an image in which every pixel is no return."""
+    if not np.isfinite(depth_m).any():
+        raise FrameError(f"{what}: every pixel is no return (NaN, 0, negative or inf)", reason=SkipReason.NO_DEPTH)
+
+
 def encode_depth(depth_m: np.ndarray, encoding: str, *, is_bigendian: bool = False, row_padding: int = 0):
     """(data bytes, step) for a depth image; NaN becomes 0 in 16UC1 and stays NaN in 32FC1."""
     kind, scale = DEPTH_ENCODINGS[encoding]
@@ -77,13 +84,22 @@ def camera_from_info(*, width: int, height: int, K, P) -> PinholeCamera:
     """Intrinsics of a rectified image: P's projection (what /image_rect is rectified to), else K."""
     P = np.asarray(P, dtype=float).reshape(-1)
     K = np.asarray(K, dtype=float).reshape(-1)
-    if P.size == 12 and P[0] > 0 and P[5] > 0:
+
+    def usable(fx, fy, cx, cy):
+        return np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0
+
+    if P.size == 12 and usable(P[0], P[5], P[2], P[6]):
         fx, fy, cx, cy = P[0], P[5], P[2], P[6]
-    elif K.size == 9 and K[0] > 0 and K[4] > 0:
+    elif K.size == 9 and usable(K[0], K[4], K[2], K[5]):
         fx, fy, cx, cy = K[0], K[4], K[2], K[5]
     else:
         raise FrameError(
-            "camera_info has neither a valid P nor K matrix (focal lengths must be > 0)",
+            "camera_info has neither a valid P nor K matrix (focal lengths must be finite and > 0)",
+            reason=SkipReason.BAD_CAMERA_INFO,
+        )
+    if not (0 < int(width) <= MAX_IMAGE_SIDE and 0 < int(height) <= MAX_IMAGE_SIDE):
+        raise FrameError(
+            f"camera_info size {width}x{height}: each side must be 1..{MAX_IMAGE_SIDE} pixels",
             reason=SkipReason.BAD_CAMERA_INFO,
         )
     return PinholeCamera(int(width), int(height), float(fx), float(fy), float(cx), float(cy))

@@ -6,8 +6,9 @@ import numpy as np
 
 from shelfscan.errors import FrameError, SkipReason
 from shelfscan.geometry import PinholeCamera
-from shelfscan.io.images import DepthFrame, camera_from_info, decode_depth
+from shelfscan.io.images import DepthFrame, camera_from_info, decode_depth, require_depth
 from shelfscan.tf import TfBuffer
+from shelfscan.tf.buffer import BadTransform
 
 
 def stamp_ns(header) -> int:
@@ -18,18 +19,24 @@ def stamp_ns(header) -> int:
     return int(stamp.secs) * 1_000_000_000 + int(stamp.nsecs)
 
 
-def add_tf_message(buffer: TfBuffer, msg, *, static: bool) -> int:
+def add_tf_message(buffer: TfBuffer, msg, *, static: bool) -> list[BadTransform]:
+    """Every transform of a TFMessage into the buffer; returns the ones refused (BadTransform: a
+    non-finite or huge translation, an invalid quaternion), which the buffer never holds."""
+    refused = []
     for ts in msg.transforms:
         t, r = ts.transform.translation, ts.transform.rotation
-        buffer.set_transform_quat(
-            ts.header.frame_id,
-            ts.child_frame_id,
-            stamp_ns(ts.header),
-            (t.x, t.y, t.z),
-            (r.x, r.y, r.z, r.w),
-            static=static,
-        )
-    return len(msg.transforms)
+        try:
+            buffer.set_transform_quat(
+                ts.header.frame_id,
+                ts.child_frame_id,
+                stamp_ns(ts.header),
+                (t.x, t.y, t.z),
+                (r.x, r.y, r.z, r.w),
+                static=static,
+            )
+        except BadTransform as err:
+            refused.append(err)
+    return refused
 
 
 def frame_from_messages(image, camera: PinholeCamera) -> DepthFrame:
@@ -47,7 +54,9 @@ def frame_from_messages(image, camera: PinholeCamera) -> DepthFrame:
         is_bigendian=bool(image.is_bigendian),
         data=image.data,
     )
-    return DepthFrame(depth, camera, stamp_ns(image.header), image.header.frame_id.lstrip("/"))
+    stamp = stamp_ns(image.header)
+    require_depth(depth, f"image at {stamp / 1e9:.3f} s")
+    return DepthFrame(depth, camera, stamp, image.header.frame_id.lstrip("/"))
 
 
 class CameraInfoTrack:
@@ -60,11 +69,19 @@ class CameraInfoTrack:
         self.max_entries = max_entries
 
     def add(self, msg) -> None:
+        """Keep one camera_info. An unusable one is kept too, as the FrameError it gave (raised here
+        as well): the images it pairs with are skipped under its reason, the others go on."""
         # ROS 1 names the matrices K and P, ROS 2 k and p.
         K = msg.k if hasattr(msg, "k") else msg.K
         P = msg.p if hasattr(msg, "p") else msg.P
-        self._by_stamp[stamp_ns(msg.header)] = camera_from_info(width=msg.width, height=msg.height, K=K, P=P)
-        self._stamps = None
+        stamp = stamp_ns(msg.header)
+        try:
+            self._by_stamp[stamp] = camera_from_info(width=msg.width, height=msg.height, K=K, P=P)
+        except FrameError as err:
+            self._by_stamp[stamp] = FrameError(f"{err} (camera_info at {stamp / 1e9:.3f} s)", reason=err.reason)
+            raise self._by_stamp[stamp] from err
+        finally:
+            self._stamps = None
         if self.max_entries is not None and len(self._by_stamp) > self.max_entries:
             del self._by_stamp[min(self._by_stamp)]
 
@@ -83,13 +100,18 @@ class CameraInfoTrack:
         return len(self._by_stamp)
 
     def at(self, stamp: int) -> PinholeCamera:
+        """The intrinsics for an image at stamp; FrameError where there are none, or they are unusable."""
         if stamp in self._by_stamp:
-            return self._by_stamp[stamp]
-        if self._stamps is None:
-            self._stamps = np.array(sorted(self._by_stamp), dtype=np.int64)
-        i = int(np.searchsorted(self._stamps, stamp, side="right")) - 1
-        if i < 0:
-            raise FrameError(
-                f"no camera_info at or before image stamp {stamp / 1e9:.3f} s", reason=SkipReason.NO_CAMERA_INFO
-            )
-        return self._by_stamp[int(self._stamps[i])]
+            found = self._by_stamp[stamp]
+        else:
+            if self._stamps is None:
+                self._stamps = np.array(sorted(self._by_stamp), dtype=np.int64)
+            i = int(np.searchsorted(self._stamps, stamp, side="right")) - 1
+            if i < 0:
+                raise FrameError(
+                    f"no camera_info at or before image stamp {stamp / 1e9:.3f} s", reason=SkipReason.NO_CAMERA_INFO
+                )
+            found = self._by_stamp[int(self._stamps[i])]
+        if isinstance(found, FrameError):
+            raise FrameError(str(found), reason=found.reason)
+        return found

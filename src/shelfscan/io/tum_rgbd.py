@@ -11,7 +11,7 @@ import numpy as np
 from shelfscan.errors import FrameError, InputError, SkipReason
 from shelfscan.geometry import PinholeCamera
 from shelfscan.io import tum
-from shelfscan.io.images import DepthFrame
+from shelfscan.io.images import DepthFrame, require_depth
 from shelfscan.io.tum import associate
 
 DEPTH_SCALE = 5000.0  # PNG units per metre
@@ -89,5 +89,10 @@ class TumSequence:
                 continue
             depth = raw.astype(np.float32) / np.float32(DEPTH_SCALE)
             depth[depth <= 0] = np.nan
+            try:
+                require_depth(depth, str(path))
+            except FrameError as err:
+                yield err
+                continue
             h, w = depth.shape
             yield DepthFrame(depth, PinholeCamera(w, h, fx, fy, cx, cy), stamp, OPTICAL_FRAME)

@@ -296,6 +296,7 @@ def direct_projection(
         v,
         bool(skip_clear),
     )
-    # the cell holding the surface, as Alg. 2 reports it: v * (j_max - j)
-    j = np.floor(y_hit / v + 1e-9)
+    # the cell holding the surface, as Alg. 2 reports it: v * (j_max - j); a surface on the front
+    # face itself (y = (j_max + 1) v, where the march starts) belongs to the front layer
+    j = np.minimum(np.floor(y_hit / v + 1e-9), grid.j_max)
     return np.where(np.isnan(y_hit), grid.fall_through_m, v * (grid.j_max - j)), observed

@@ -55,9 +55,7 @@ def _mean(values):
 
 class Report:
     def __init__(self, db: Path | str, out_dir: Path | str) -> None:
-        if not Path(db).exists():
-            raise InputError(f"{db}: no such results store")
-        self.store = Store(db)
+        self.store = Store(db, create=False)
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         ok = []

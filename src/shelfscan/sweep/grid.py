@@ -117,25 +117,48 @@ def _tuple(value):
     return tuple(value) if isinstance(value, list) else value
 
 
+def _axis(values, where: str, kind=None) -> list:
+    """A grid axis: a non-empty list of values (of kind, where given), else a ConfigError naming it."""
+    if not isinstance(values, list) or not values:
+        raise ConfigError(f"grid: {where}: expected a non-empty list of values, got {values!r}")
+    if kind is None:
+        return values
+    out = []
+    for value in values:
+        whole = kind is int and isinstance(value, float) and value.is_integer()
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float))
+            or (kind is int and not (isinstance(value, int) or whole))
+        ):
+            raise ConfigError(f"grid: {where}: expected {'whole ' if kind is int else ''}numbers, got {value!r}")
+        out.append(kind(value))
+    return out
+
+
 def expand(grid: Mapping, recordings: list[str]) -> list[RunSpec]:
     """Every run of the grid over the given recordings (a grid's list, if any, selects among them)."""
     chosen = grid.get("recordings", "all")
     if chosen != "all":
+        if not isinstance(chosen, list) or not all(isinstance(r, str) for r in chosen):
+            raise ConfigError(f"grid: recordings: expected 'all' or a list of recording names, got {chosen!r}")
         unknown = sorted(set(chosen) - set(recordings))
         if unknown:
             raise ConfigError(f"grid: recordings: '{unknown[0]}' is not in the dataset")
         recordings = [r for r in recordings if r in chosen]
-    downsamples = grid.get("downsample", [1])
-    drifts = grid.get("tf_drift_z_m_per_s", [0.0])
+    downsamples = _axis(grid.get("downsample", [1]), "downsample", int)
+    drifts = _axis(grid.get("tf_drift_z_m_per_s", [0.0]), "tf_drift_z_m_per_s", float)
     runs = []
     for name, axes in grid["approaches"].items():
         approach(name)  # unknown approach -> ConfigError naming it
-        axes = dict(axes or {})
+        if axes is not None and not isinstance(axes, Mapping):
+            raise ConfigError(f"grid: approaches.{name}: expected a mapping of parameter axes, got {axes!r}")
+        axes = {n: _axis(values, f"approaches.{name}.{n}") for n, values in (axes or {}).items()}
         names = sorted(axes)
         for values in itertools.product(*(axes[n] for n in names)):
             params = tuple((n, _tuple(v)) for n, v in zip(names, values))
             for recording, downsample, drift in itertools.product(recordings, downsamples, drifts):
-                spec = RunSpec(recording, name, params, int(downsample), float(drift))
+                spec = RunSpec(recording, name, params, downsample, drift)
                 spec.make_params()  # a bad value fails here, before any run starts
                 spec.replay_options()
                 runs.append(spec)

@@ -268,14 +268,19 @@ def run_sweep(
     dask_local: int | None = None,
     progress: bool = True,
 ) -> SweepResult:
-    dataset, store = Path(dataset).resolve(), Store(db)
-    specs = expand(load_grid(grid), dataset_recordings(dataset))
-    done = store.done_keys()
-    todo = [s for s in specs if s.key not in done]
-    start = time.monotonic()
-    failed = execute(
-        todo, dataset, store, workers=workers, scheduler=scheduler, dask_local=dask_local, progress=progress
-    )
+    dataset = Path(dataset).resolve()
+    specs = expand(load_grid(grid), dataset_recordings(dataset))  # a bad grid fails before the store is touched
+    store = Store(db)
+    lock = store.lock_for_writing()
+    try:
+        done = store.done_keys()
+        todo = [s for s in specs if s.key not in done]
+        start = time.monotonic()
+        failed = execute(
+            todo, dataset, store, workers=workers, scheduler=scheduler, dask_local=dask_local, progress=progress
+        )
+    finally:
+        lock.close()
     return SweepResult(len(specs), len(specs) - len(todo), len(todo), failed, time.monotonic() - start)
 
 

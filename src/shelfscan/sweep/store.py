@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import sqlite3
 import time
 from pathlib import Path
 
-from shelfscan.errors import InputError
+from shelfscan.errors import ConfigError, InputError
 
 METRICS = (
     "ate_thesis_m",
@@ -42,8 +43,12 @@ BASE_COLUMNS = (
 
 
 class Store:
-    def __init__(self, path: Path | str) -> None:
+    """create: make the store if missing (a sweep); else it must exist and be one (a report)."""
+
+    def __init__(self, path: Path | str, *, create: bool = True) -> None:
         self.path = Path(path)
+        if not create:
+            self._check_existing()
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self.db = sqlite3.connect(self.path)
@@ -55,6 +60,43 @@ class Store:
             self.db.commit()
         except (sqlite3.DatabaseError, OSError) as err:
             raise InputError(f"{self.path}: not a usable SQLite results store ({err})") from err
+
+    def _check_existing(self) -> None:
+        if not self.path.is_file():
+            raise InputError(f"{self.path}: no such results store")
+        try:
+            with sqlite3.connect(f"file:{self.path}?mode=ro", uri=True) as db:
+                columns = {row[1] for row in db.execute("PRAGMA table_info(runs)")}
+        except sqlite3.DatabaseError as err:
+            raise InputError(f"{self.path}: not an SQLite file ({err})") from err
+        missing = {"key", *BASE_COLUMNS} - columns
+        if missing:
+            raise InputError(
+                f"{self.path}: not a shelfscan results store (its 'runs' table lacks "
+                f"{', '.join(sorted(missing)[:3])}; make one with `shelfscan sweep`)"
+            )
+
+    def lock_for_writing(self):
+        """Hold the store for one writing sweep (an flock the OS drops with the process, even on
+        kill -9); a second sweep on the same store is refused, naming the first."""
+        import fcntl
+
+        handle = open(self.path.with_suffix(self.path.suffix + ".lock"), "a+")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            handle.close()
+            raise ConfigError(
+                f"{self.path}: another sweep ({holder}) is writing to this store; wait for it "
+                "to finish or give another --db"
+            ) from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"pid {os.getpid()}")
+        handle.flush()
+        return handle
 
     @property
     def artefacts(self) -> Path:

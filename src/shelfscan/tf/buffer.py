@@ -12,9 +12,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shelfscan import geometry
-from shelfscan.errors import LookupFailed, SkipReason
+from shelfscan.errors import InputError, LookupFailed, SkipReason
 
 DEFAULT_MAX_GAP_NS = 500_000_000  # 0.5 s: wider gaps between tf samples are a dropout, not motion
+MAX_TRANSLATION_M = 1e6  # a link longer than 1000 km is a corrupt message, not a robot
+MIN_QUATERNION_NORM = 1e-6  # shorter quaternions are zero up to noise: no rotation can be read from them
+
+
+class BadTransform(InputError):
+    """A transform the buffer refuses (it never holds a non-finite or meaningless pose)."""
+
+    reason = SkipReason.BAD_TF
 
 
 def _clean(frame: str) -> str:
@@ -121,15 +129,19 @@ class TfBuffer:
         (the buffer keeps quaternions: no round trip through a matrix, ~0.15 s of a 146-image bag)."""
         parent, child = _clean(parent), _clean(child)
         q = np.asarray(quat_xyzw, dtype=np.float64)
+        t = np.asarray(translation, dtype=np.float64)
+        where = f"tf {parent} -> {child} at {int(stamp_ns) / 1e9:.3f} s"
+        if not (np.isfinite(t).all() and np.abs(t).max() <= MAX_TRANSLATION_M):
+            raise BadTransform(f"{where}: translation {t.tolist()} is not finite or beyond {MAX_TRANSLATION_M:g} m")
         norm = float(np.sqrt(q @ q))
-        if not norm > 0.0:
-            raise ValueError(f"tf {parent} -> {child}: zero quaternion")
+        if not (np.isfinite(q).all() and norm > MIN_QUATERNION_NORM):
+            raise BadTransform(f"{where}: quaternion {q.tolist()} is not a rotation (zero, NaN or inf)")
         q = q / norm
         link = self._links.get(child)
         if link is None or link.parent != parent or link.static != static:
             # A new or re-parented link starts a fresh history: old samples belong to another tree.
             link = self._links[child] = _Link(parent, static)
-        link.add(stamp_ns, np.asarray(translation, dtype=np.float64), q)
+        link.add(stamp_ns, t, q)
         self._added += 1
         if self.cache_ns is not None and not static and self._added % 256 == 0:
             for other in self._links.values():
