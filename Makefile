@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
+.PHONY: demo test lint fuzz bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON_SYS) -m venv --system-site-packages $(VENV)
@@ -30,6 +30,11 @@ lint: $(STAMP)
 test: $(STAMP) ros lint
 	bash tools/system-deps.sh
 	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+# the whole fuzz suite (300 byte-level mutants of ROS 1, mcap and sqlite3 smoke bags, 60+ semantic
+# cases; a sample runs in make test): results table in bench/results/fuzz.md
+fuzz: $(STAMP)
+	$(PY) tests/fuzz.py --byte 300 --out bench/results/fuzz.md
 
 bench: $(STAMP)
 	$(PY) bench/assisted.py

@@ -19,8 +19,9 @@ def rewrite(src: Path, dst: Path, edit) -> Path:
         connections = {}
         for c in reader.connections:
             latching = 1 if c.topic == "/tf_static" else None
-            connections[c.id] = writer.add_connection(c.topic, c.msgtype, typestore=store,
-                                                      **({"latching": latching} if latching else {}))
+            connections[c.id] = writer.add_connection(
+                c.topic, c.msgtype, typestore=store, **({"latching": latching} if latching else {})
+            )
         for connection, timestamp, raw in reader.messages():
             msg = store.deserialize_ros1(raw, connection.msgtype)
             n = counts.get(connection.topic, 0)
@@ -42,10 +43,12 @@ def with_transform(msg, index: int = 0, *, translation=None, rotation=None):
     ts = transforms[index]
     transform = ts.transform
     if translation is not None:
-        transform = replace(transform, translation=replace(transform.translation, x=translation[0],
-                                                           y=translation[1], z=translation[2]))
+        transform = replace(
+            transform, translation=replace(transform.translation, x=translation[0], y=translation[1], z=translation[2])
+        )
     if rotation is not None:
-        transform = replace(transform, rotation=replace(transform.rotation, x=rotation[0], y=rotation[1],
-                                                        z=rotation[2], w=rotation[3]))
+        transform = replace(
+            transform, rotation=replace(transform.rotation, x=rotation[0], y=rotation[1], z=rotation[2], w=rotation[3])
+        )
     transforms[index] = replace(ts, transform=transform)
     return replace(msg, transforms=transforms)

@@ -110,9 +110,14 @@ def test_quaternion_samples_match_matrix_samples():
 
     # what the buffer refuses, it never holds: a lookup through it fails as if it never came
     nan, inf = float("nan"), float("inf")
-    for t, q, what in [((0, 0, 0), (0, 0, 0, 0), "quaternion"), ((0, 0, 0), (nan, 0, 0, 1), "quaternion"),
-                       ((0, 0, 0), (inf, 0, 0, 1), "quaternion"), ((nan, 0, 0), (0, 0, 0, 1), "translation"),
-                       ((0, -inf, 0), (0, 0, 0, 1), "translation"), ((1e7, 0, 0), (0, 0, 0, 1), "translation")]:
+    for t, q, what in [
+        ((0, 0, 0), (0, 0, 0, 0), "quaternion"),
+        ((0, 0, 0), (nan, 0, 0, 1), "quaternion"),
+        ((0, 0, 0), (inf, 0, 0, 1), "quaternion"),
+        ((nan, 0, 0), (0, 0, 0, 1), "translation"),
+        ((0, -inf, 0), (0, 0, 0, 1), "translation"),
+        ((1e7, 0, 0), (0, 0, 0, 1), "translation"),
+    ]:
         with pytest.raises(BadTransform, match=f"tf a -> d at 0.000 s: {what}"):
             by_quat.set_transform_quat("a", "d", 0, t, q, static=False)
     assert "d" not in by_quat.frames

@@ -15,6 +15,7 @@ import resource
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -26,7 +27,7 @@ from shelfscan.errors import ConfigError
 from shelfscan.files import load_yaml
 from shelfscan.sweep.grid import RunSpec, expand, load_grid
 from shelfscan.sweep.store import Store
-from shelfscan.sweep.worker import init_worker
+from shelfscan.sweep.worker import init_pool_worker, init_worker
 
 
 def dataset_recordings(dataset: Path) -> list[str]:
@@ -371,11 +372,49 @@ def execute(
         if cluster is not None:
             cluster.close()
     elif todo:
-        with ProcessPoolExecutor(
-            max_workers=workers or os.cpu_count(), mp_context=get_context("spawn"), initializer=init_worker
-        ) as pool:
-            futures = [pool.submit(run_group, group, *args) for group in groups]
-            for future in as_completed(futures):
-                for row in future.result():
-                    record(row)
+        _run_on_local_pool(groups, args, workers or os.cpu_count(), record)
     return failed
+
+
+WORKER_LOSSES_TOLERATED = 2  # a group whose worker died this often more is stored as failed
+
+
+def _run_on_local_pool(groups: list[list[RunSpec]], args: tuple, workers: int, record) -> None:
+    """The groups on a process pool whose workers end with this process (init_pool_worker). A
+    worker that dies (killed, out of memory) breaks the pool: the groups not yet done run again
+    on a new one, each at most WORKER_LOSSES_TOLERATED more times, then are stored as failed."""
+    losses = collections.Counter()
+    pending = list(range(len(groups)))
+    while pending:
+        with ProcessPoolExecutor(
+            max_workers=workers, mp_context=get_context("spawn"), initializer=init_pool_worker
+        ) as pool:
+            futures = {pool.submit(run_group, groups[n], *args): n for n in pending}
+            pending = []
+            for future in as_completed(futures):
+                n = futures[future]
+                try:
+                    rows = future.result()
+                except BrokenProcessPool:
+                    losses[n] += 1
+                    if losses[n] > WORKER_LOSSES_TOLERATED:
+                        rows = [_lost_row(spec, losses[n]) for spec in groups[n]]
+                    else:
+                        pending.append(n)
+                        continue
+                for row in rows:
+                    record(row)
+
+
+def _lost_row(spec: RunSpec, losses: int) -> dict:
+    return {
+        "key": spec.key,
+        "recording": spec.recording,
+        "approach": spec.approach,
+        "downsample": spec.downsample,
+        "tf_drift_z_m_per_s": spec.tf_drift_z_m_per_s,
+        "code_version": code_version(),
+        "params": spec.params_dict(),
+        "status": "failed",
+        "error": f"WorkerLost: the worker running it died {losses} times",
+    }

@@ -34,3 +34,22 @@ def init_worker() -> None:
 
     _tune_process()
     numba.set_num_threads(1)
+
+
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def init_pool_worker() -> None:
+    """init_worker for the local process pool's workers, which also end with the sweep: Linux sends
+    them SIGKILL when the process that started them dies (a kill -9 of the sweep leaves no orphan
+    computing on)."""
+    import ctypes
+    import ctypes.util
+    import signal
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):
+        pass  # not Linux: the pool's own shutdown still ends them with a clean exit
+    init_worker()

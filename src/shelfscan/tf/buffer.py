@@ -133,10 +133,11 @@ class TfBuffer:
         where = f"tf {parent} -> {child} at {int(stamp_ns) / 1e9:.3f} s"
         if not (np.isfinite(t).all() and np.abs(t).max() <= MAX_TRANSLATION_M):
             raise BadTransform(f"{where}: translation {t.tolist()} is not finite or beyond {MAX_TRANSLATION_M:g} m")
-        norm = float(np.sqrt(q @ q))
-        if not (np.isfinite(q).all() and norm > MIN_QUATERNION_NORM):
+        largest = float(np.abs(q).max()) if np.isfinite(q).all() else float("nan")
+        if not largest > MIN_QUATERNION_NORM:
             raise BadTransform(f"{where}: quaternion {q.tolist()} is not a rotation (zero, NaN or inf)")
-        q = q / norm
+        q = q / largest  # scaled first: the squares of a huge component would overflow
+        q = q / float(np.sqrt(q @ q))
         link = self._links.get(child)
         if link is None or link.parent != parent or link.static != static:
             # A new or re-parented link starts a fresh history: old samples belong to another tree.
