@@ -36,7 +36,7 @@ def test_ros_parameters_alone(tmp_path):
     [
         ("approach: magic", "approach: unknown 'magic'"),
         ("parameters: {voxel: 1}", r"parameters\.voxel: unknown field"),
-        ("parameters: {voxel_size_m: -1}", "voxel_size_m: must be in (0, 1], got -1"),
+        ("parameters: {voxel_size_m: -1}", r"voxel_size_m: must be in \(0, 1\], got -1"),
         ("topics: {images: /x}", r"topics\.images: unknown field"),
         ("compartments: [{frame_id: a, size: [1, 2]}]", r"compartments\[0\]\.size"),
         ("colour: red", "unknown key 'colour'"),
