@@ -241,3 +241,24 @@ def test_rosservice_call_from_the_command_line(node, ros_env, smoke_dir):
     assert proc.returncode == 0, proc.stderr
     assert "success: True" in proc.stdout and 'encoding: "32FC1"' in proc.stdout
     assert "images_integrated: " in proc.stdout
+
+
+def test_a_nan_tf_and_a_malformed_image_are_counted_and_the_node_goes_on(node, ros_env, smoke_dir, tmp_path):
+    import bagedit
+
+    def edit(topic, n, msg):
+        if topic == "/tf" and n in (12, 13):
+            return bagedit.with_transform(msg, 0, translation=(float("nan"), 0.0, 0.0))
+        if topic == "/image_rect" and n == 7:
+            return bagedit.replace(msg, data=msg.data[:100])  # shorter than step x height
+        return msg
+
+    bad = bagedit.rewrite(smoke_dir / f"{NAME}.bag", tmp_path / "bad.bag", edit)
+    _play(ros_env, bad)
+    echo = subprocess.run(
+        ["rostopic", "echo", "-n", "1", "/diagnostics"], env=ros_env, capture_output=True, text=True, timeout=60
+    )
+    assert "problem_bad_tf" in echo.stdout and "problem_broken_image" in echo.stdout, echo.stdout[-2000:]
+    assert node.poll() is None  # still running
+    reply = _call()
+    assert 40 <= reply.images_integrated <= 48  # the broken image, and any the refused tf left uncovered
