@@ -326,3 +326,19 @@ def test_a_killed_workers_runs_are_run_again(smoke_dir, tmp_path):
     rows = Store(tmp_path / "s.sqlite").rows()
     assert result.planned == len(rows) == 24 and result.failed == 0
     assert all(row["status"] == "ok" for row in rows)
+
+
+def test_a_cut_short_mcap_bag_writes_what_it_held(tmp_path):
+    """An mcap file without its end (a recording cut short: no summary, no footer) is read forward:
+    the outputs hold the images before the cut, and the run exits 2 saying what was lost."""
+    from shelfscan.sim.datasets import DATASETS, simulate_recording
+
+    yaml_path = simulate_recording(tmp_path / "data", DATASETS["smoke"], "realistic", "left", "2-boxes", fmt="ros2")
+    (mcap,) = (tmp_path / "data" / NAME).glob("*.mcap")
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[: int(0.6 * len(data))])
+    proc = _reconstruct(tmp_path / "data" / NAME, yaml_path, tmp_path / "out", "assisted")
+    _one_line_error(proc, "end is missing or damaged", "images recovered")
+    summary = _summary(tmp_path / "out")
+    assert 10 < summary["frames"]["integrated"] < 49 and "read forward" in summary["error"]
+    assert (tmp_path / "out" / "shelf_1_c2" / "projection.npy").exists()

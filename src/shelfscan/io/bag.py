@@ -44,14 +44,37 @@ class BagRecording:
     def __enter__(self) -> BagRecording:
         if not self.path.exists():
             raise InputError(f"{self.path}: no such bag file or folder")
+        store = typestore_for(ros1=self.path.suffix == ".bag")
         try:
-            store = typestore_for(ros1=self.path.suffix == ".bag")
             self._reader = AnyReader([self.path], default_typestore=store)
             self._reader.open()
         except Exception as err:  # rosbags raises many types for damaged files; all mean "unreadable"
-            raise InputError(f"{self.path}: not a readable bag ({_describe(err)})") from err
+            self._reader = self._forward_reader(store, err)
         self._check_topics()
         return self
+
+    def _forward_reader(self, store, err: Exception):
+        """A ROS 2 mcap bag rosbags cannot open (its end is missing or damaged: a recording cut
+        short) is read forward instead, and what it holds is used; the damage is kept as the
+        recording's error. Anything else is unreadable."""
+        from shelfscan.io.mcap_forward import ForwardMcapReader
+
+        files = sorted(self.path.glob("*.mcap")) if self.path.is_dir() else []
+        if len(files) != 1:
+            raise InputError(f"{self.path}: not a readable bag ({_describe(err)})") from err
+        reader = ForwardMcapReader(files[0], store)
+        try:
+            reader.open()
+        except Exception as forward_err:
+            raise InputError(f"{self.path}: not a readable bag ({_describe(err)})") from forward_err
+        if not reader.connections:
+            raise InputError(f"{self.path}: not a readable bag ({_describe(err)}; no channel read forward)") from err
+        images = sum(c.msgcount for c in reader.connections if c.topic == self.topics.image)
+        self.damage = InputError(
+            f"{self.path}: the bag's end is missing or damaged ({_describe(err)}); read "
+            f"forward, {images} images recovered, any after them lost"
+        )
+        return reader
 
     def __exit__(self, *exc) -> None:
         if self._reader is not None:
