@@ -100,7 +100,7 @@ def vertex_normal_maps(depth, camera):
     return vertices, normals
 
 
-def integrate_blocks(depth, camera, T_C_V, voxel, trunc, max_weight, blocks, tsdf, weight, block=8, trunc_behind=None):
+def integrate_blocks(depth, camera, T_S_V, voxel, trunc, max_weight, blocks, tsdf, weight, block=8, trunc_behind=None):
     for bi, bj, bk in blocks:
         idx = np.stack(
             np.meshgrid(
@@ -109,7 +109,7 @@ def integrate_blocks(depth, camera, T_C_V, voxel, trunc, max_weight, blocks, tsd
             ),
             -1,
         ).reshape(-1, 3)
-        p = ((idx + 0.5) * voxel) @ T_C_V[:3, :3].T + T_C_V[:3, 3]
+        p = ((idx + 0.5) * voxel) @ T_S_V[:3, :3].T + T_S_V[:3, 3]
         front = p[:, 2] > 0
         with np.errstate(divide="ignore", invalid="ignore"):
             u = np.floor(camera.fx * p[:, 0] / p[:, 2] + camera.cx + 0.5)
@@ -144,15 +144,15 @@ def trilinear(tsdf, p, voxel):
     return np.where(bad, np.nan, out / TSDF_SCALE)
 
 
-def raycast_depth(T_V_C, camera, tsdf, voxel, max_range, step):
+def raycast_depth(T_V_S, camera, tsdf, voxel, max_range, step):
     """Fine fixed-step march of every ray to its first + -> - crossing; linear interpolation."""
     xz, yz = camera.rays()
     rays = np.stack(np.broadcast_arrays(xz[None, :], yz[:, None], 1.0), -1).reshape(-1, 3)
-    dirs = rays @ T_V_C[:3, :3].T
+    dirs = rays @ T_V_S[:3, :3].T
     ts = np.arange(step, max_range, step)
     out = np.full(len(rays), np.nan)
     for n, d in enumerate(dirs):
-        f = trilinear(tsdf, T_V_C[:3, 3] + ts[:, None] * d, voxel)
+        f = trilinear(tsdf, T_V_S[:3, 3] + ts[:, None] * d, voxel)
         cross = np.nonzero((f[:-1] > 0) & (f[1:] <= 0))[0]
         if len(cross):
             c = cross[0]
@@ -161,13 +161,13 @@ def raycast_depth(T_V_C, camera, tsdf, voxel, max_range, step):
 
 
 def icp_reduce(
-    vertices, normals, T_W_C, model_vertices, model_normals, T_P_W, model_camera, dist, cos_angle, huber_delta=0.0
+    vertices, normals, T_M_S, model_vertices, model_normals, T_R_M, model_camera, dist, cos_angle, huber_delta=0.0
 ):
     ok = np.isfinite(normals[..., 0])
     v, n = vertices[ok].astype(np.float64), normals[ok].astype(np.float64)
-    p = v @ T_W_C[:3, :3].T + T_W_C[:3, 3]
-    rn = n @ T_W_C[:3, :3].T
-    q = p @ T_P_W[:3, :3].T + T_P_W[:3, 3]
+    p = v @ T_M_S[:3, :3].T + T_M_S[:3, 3]
+    rn = n @ T_M_S[:3, :3].T
+    q = p @ T_R_M[:3, :3].T + T_R_M[:3, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
         mu = np.floor(model_camera.fx * q[:, 0] / q[:, 2] + model_camera.cx + 0.5)
         mv = np.floor(model_camera.fy * q[:, 1] / q[:, 2] + model_camera.cy + 0.5)
@@ -183,7 +183,7 @@ def icp_reduce(
     return J.T @ (w[:, None] * J), J.T @ (w * r), len(r), float(r @ r)
 
 
-def mark_seen_in_front(depth, camera, T_V_C, voxel, trunc, stride, blocks_seen, block=8):
+def mark_seen_in_front(depth, camera, T_V_S, voxel, trunc, stride, blocks_seen, block=8):
     """Twin of the carving marks: every seen block a sampled ray meets at half-block steps before d - trunc."""
     marks = np.zeros_like(blocks_seen)
     x_over_z, y_over_z = camera.rays()
@@ -195,8 +195,8 @@ def mark_seen_in_front(depth, camera, T_V_C, voxel, trunc, stride, blocks_seen, 
                 continue
             t = np.arange(1, int(np.ceil((d - trunc) / step)) + 1) * step
             t = t[t < d - trunc]
-            ray = T_V_C[:3, :3] @ np.array([x_over_z[u], y_over_z[v], 1.0])
-            idx = np.floor((T_V_C[:3, 3] + t[:, None] * ray) / (block * voxel)).astype(int)
+            ray = T_V_S[:3, :3] @ np.array([x_over_z[u], y_over_z[v], 1.0])
+            idx = np.floor((T_V_S[:3, 3] + t[:, None] * ray) / (block * voxel)).astype(int)
             idx = idx[np.all((idx >= 0) & (idx < blocks_seen.shape), axis=1)]
             idx = idx[blocks_seen[idx[:, 0], idx[:, 1], idx[:, 2]] > 0]
             marks[idx[:, 0], idx[:, 1], idx[:, 2]] = 1

@@ -313,16 +313,22 @@ def test_a_killed_workers_runs_are_run_again(smoke_dir, tmp_path):
     """kill -9 of one pool worker used to abort the sweep (BrokenProcessPool); its runs go on."""
     from shelfscan.sweep.runner import run_sweep
 
+    killed = []
+
     def kill_one_worker():
-        if _wait_for(lambda: any(c.name.startswith("SpawnProcess") for c in multiprocessing.active_children()), 60):
-            time.sleep(3)  # a worker mid-run
-            victim = next(c for c in multiprocessing.active_children() if c.name.startswith("SpawnProcess"))
+        def workers():
+            return [c for c in multiprocessing.active_children() if c.name.startswith("SpawnProcess")]
+
+        if _wait_for(lambda: workers(), 60):  # as soon as one exists: the sweep cannot be over yet
+            victim = workers()[0]
             os.kill(victim.pid, signal.SIGKILL)
+            killed.append(victim.pid)
 
     killer = threading.Thread(target=kill_one_worker)
     killer.start()
     result = run_sweep(smoke_dir, tmp_path / "s.sqlite", "smoke", workers=2, progress=False)
     killer.join()
+    assert killed, "no worker was killed: the test tested nothing"
     rows = Store(tmp_path / "s.sqlite").rows()
     assert result.planned == len(rows) == 24 and result.failed == 0
     assert all(row["status"] == "ok" for row in rows)

@@ -172,7 +172,7 @@ def _march_front(
 
 @njit(**NJIT_OPTIONS)
 def _line_j(T_V_C, x, z, y, voxel):
-    """The lower interpolation corner's j of an axis-aligned line's sample at y, as _trilinear finds it."""
+    """The lower interpolation corner's j of an axis-aligned line's sample at y, as trilinear finds it."""
     py = T_V_C[1, 0] * x + T_V_C[1, 1] * y + T_V_C[1, 2] * z + T_V_C[1, 3]
     return int(math.floor(py / voxel - 0.5))
 

@@ -54,7 +54,7 @@ def trilinear(tsdf, x, y, z, voxel):
 
 @njit(**NJIT_FAST_OPTIONS)
 def trilinear_grid(tsdf, x, y, z):
-    """_trilinear at a point given in voxels (x / voxel ...): the raycast marches in these units.
+    """trilinear at a point given in voxels (x / voxel ...): the raycast marches in these units.
 
     Reads each corner once (the raycast's inner loop spends its time here)."""
     nx, ny, nz = tsdf.shape
@@ -117,7 +117,7 @@ def cell_exit(ox, oy, oz, dx, dy, dz, ci, cj, ck, cell_m):
 
 @njit(**NJIT_FAST_OPTIONS)
 def cell_exit_grid(ox, oy, oz, inv_dx, inv_dy, inv_dz, ci, cj, ck, cell):
-    """_cell_exit in voxels, from the direction's reciprocals (0 for a zero component): the
+    """cell_exit in voxels, from the direction's reciprocals (0 for a zero component): the
     raycast's jumps then divide nothing."""
     t_exit = 1e30
     if inv_dx != 0.0:
