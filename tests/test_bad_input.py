@@ -344,7 +344,8 @@ def test_a_cut_short_mcap_bag_writes_what_it_held(tmp_path):
     data = mcap.read_bytes()
     mcap.write_bytes(data[: int(0.6 * len(data))])
     proc = _reconstruct(tmp_path / "data" / NAME, yaml_path, tmp_path / "out", "assisted")
-    _one_line_error(proc, "end is missing or damaged", "images recovered")
+    _one_line_error(proc, "end is missing or damaged", "of the 49 its metadata.yaml lists recovered")
     summary = _summary(tmp_path / "out")
-    assert 10 < summary["frames"]["integrated"] < 49 and "read forward" in summary["error"]
+    assert 10 < summary["frames"]["integrated"] < summary["frames"]["in_recording"] == 49
+    assert "read forward" in summary["error"]
     assert (tmp_path / "out" / "shelf_1_c2" / "projection.npy").exists()

@@ -40,6 +40,7 @@ class BagRecording:
         # messages of the first pass that were refused (a bad tf transform, an unusable camera_info)
         self.rejected: Counter = Counter()
         self.rejected_examples: dict[str, str] = {}
+        self._images_listed: int | None = None  # a bag read forward: the images its metadata lists
 
     def __enter__(self) -> BagRecording:
         if not self.path.exists():
@@ -70,11 +71,26 @@ class BagRecording:
         if not reader.connections:
             raise InputError(f"{self.path}: not a readable bag ({_describe(err)}; no channel read forward)") from err
         images = sum(c.msgcount for c in reader.connections if c.topic == self.topics.image)
+        listed = self._listed_in_metadata(self.topics.image)
+        of = ""
+        if listed is not None and listed >= images:
+            of, self._images_listed = f" of the {listed} its metadata.yaml lists", listed
         self.damage = InputError(
             f"{self.path}: the bag's end is missing or damaged ({_describe(err)}); read "
-            f"forward, {images} images recovered, any after them lost"
+            f"forward, {images} images{of} recovered, any after them lost"
         )
         return reader
+
+    def _listed_in_metadata(self, topic: str) -> int | None:
+        """The message count a ROS 2 bag's metadata.yaml gives for topic (None where it says nothing)."""
+        from shelfscan.files import load_yaml
+
+        try:
+            info = load_yaml(self.path / "metadata.yaml")["rosbag2_bagfile_information"]
+            counts = {t["topic_metadata"]["name"]: int(t["message_count"]) for t in info["topics_with_message_count"]}
+        except (InputError, KeyError, TypeError, ValueError):
+            return None
+        return counts.get(topic)
 
     def __exit__(self, *exc) -> None:
         if self._reader is not None:
@@ -119,6 +135,9 @@ class BagRecording:
 
     @property
     def image_count(self) -> int:
+        """The image messages the recording holds (a bag read forward: those its metadata lists)."""
+        if self._images_listed is not None:
+            return self._images_listed
         return sum(c.msgcount for c in self._connections(self.topics.image, IMAGE_TYPE))
 
     def read_tf_and_camera_info(self, buffer: TfBuffer) -> CameraInfoTrack:

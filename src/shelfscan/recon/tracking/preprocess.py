@@ -48,6 +48,7 @@ class FrameBuffers:
     def __init__(self) -> None:
         self._arrays: dict[tuple, np.ndarray] = {}
         self._pool: ThreadPoolExecutor | None = None
+        self._pool_threads = 0
         self._finalizer = None
 
     def array(self, name: str, shape: tuple, dtype=np.float32) -> np.ndarray:
@@ -57,9 +58,9 @@ class FrameBuffers:
         return self._arrays[key]
 
     def pool(self, n_threads: int) -> ThreadPoolExecutor:
-        if self._pool is None or self._pool._max_workers != n_threads:
+        if self._pool is None or self._pool_threads != n_threads:
             self.close()
-            self._pool = ThreadPoolExecutor(n_threads, thread_name_prefix="bilateral")
+            self._pool, self._pool_threads = ThreadPoolExecutor(n_threads, thread_name_prefix="bilateral"), n_threads
             self._finalizer = weakref.finalize(self, self._pool.shutdown, wait=False)
         return self._pool
 
