@@ -14,6 +14,7 @@ from shelfscan.errors import ConfigError, ShelfscanError
 from shelfscan.files import load_yaml, writable_file, writable_folder
 from shelfscan.recon.approaches import APPROACHES, approach
 from shelfscan.report.table import print_table
+from shelfscan.run import TumOptions
 
 EXIT_INPUT = 2
 
@@ -79,7 +80,7 @@ def _intrinsics(text: str | None) -> tuple[float, float, float, float] | None:
 
 def cmd_reconstruct(args) -> int:
     from shelfscan.io.tum_rgbd import is_tum_folder
-    from shelfscan.run import TumOptions, run_recording
+    from shelfscan.run import run_recording
 
     params = _approach_params(args)
     options = _replay_options(args)
@@ -95,7 +96,10 @@ def cmd_reconstruct(args) -> int:
         compartments=compartments,
         options=options,
         out_dir=args.out,
-        tum_options=TumOptions(volume_size_m=args.volume_size, intrinsics=_intrinsics(args.intrinsics)),
+        tum_options=TumOptions(
+            intrinsics=_intrinsics(args.intrinsics),
+            **({} if args.volume_size is None else {"volume_size_m": args.volume_size}),
+        ),
     )
     rows = []
     for frame_id, s in run.summaries.items():
@@ -222,7 +226,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME=VALUE",
         help="one parameter of the approach, e.g. --set icp_iterations=20,12,8 (repeatable)",
     )
-    p.add_argument("--volume-size", type=float, default=3.0, help="TUM folders: edge of the cubic volume, m")
+    p.add_argument(
+        "--volume-size",
+        type=float,
+        help=f"TUM folders: edge of the cubic volume, m (default {TumOptions().volume_size_m})",
+    )
     p.add_argument("--intrinsics", help="TUM folders: fx,fy,cx,cy (default: the benchmark's 525,525,319.5,239.5)")
     for f in dataclasses.fields(Topics):
         p.add_argument(f"--topic-{f.name.replace('_', '-')}", dest=f"topic_{f.name}", help=f"default {f.default}")

@@ -7,12 +7,13 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
 from shelfscan import code_version
 from shelfscan.compartment import Compartment
-from shelfscan.config import ReplayOptions, params_to_dict
+from shelfscan.config import ReplayOptions, check_ranges, params_to_dict
 from shelfscan.errors import ConfigError, InputError
 from shelfscan.evaluation.evaluate import Truth, score
 from shelfscan.files import writable_folder
@@ -35,6 +36,11 @@ class TumOptions:
 
     volume_size_m: float = 3.0
     intrinsics: tuple[float, float, float, float] | None = None  # None: the benchmark's defaults
+
+    RANGES: ClassVar[dict[str, str]] = {"volume_size_m": "(0, 100]"}
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
 
 
 @dataclass
