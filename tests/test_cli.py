@@ -1,5 +1,6 @@
 """The command line as a user meets it: every subcommand, and bad input -> one line, exit code 2."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -258,3 +259,36 @@ def test_tiny_valid_bag_reconstructs(tmp_path):
     assert proc.returncode == 0, proc.stderr
     stamps, _ = tum.read_tum(tmp_path / "o" / "c" / "trajectory.tum")
     assert list(stamps) == [10 * 10**9]
+
+
+def test_params_prints_every_parameter_loadable_by_params(smoke_dir, tmp_path):
+    import yaml
+
+    from shelfscan.config import make_params
+    from shelfscan.recon.approaches import APPROACHES
+
+    for name, entry in APPROACHES.items():
+        text = run_cli("params", name, check_rc=0).stdout
+        values = yaml.safe_load(text)
+        assert set(values) == {f.name for f in dataclasses.fields(entry.params_type)}
+        assert make_params(entry.params_type, values, "params") == entry.params_type()
+        assert "# m; range (0, 1]" in text  # voxel_size_m's unit and range
+    (tmp_path / "fused.yaml").write_text(
+        run_cli("params", "fused", check_rc=0).stdout.replace("voxel_size_m: 0.004", "voxel_size_m: 0.01")
+    )
+    run_cli(
+        "reconstruct",
+        smoke_dir / f"{NAME}.bag",
+        "--compartments",
+        smoke_dir / f"{NAME}.yaml",
+        "--approach",
+        "fused",
+        "--params",
+        tmp_path / "fused.yaml",
+        "--out",
+        tmp_path / "out",
+        check_rc=0,
+    )
+    summary = json.loads((tmp_path / "out" / "shelf_1_c2" / "summary.json").read_text())
+    assert summary["parameters"]["voxel_size_m"] == 0.01
+    assert run_cli("--version", check_rc=0).stdout.startswith("shelfscan 0.1.0+")

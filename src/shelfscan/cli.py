@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import enum
 import re
 import sys
 from pathlib import Path
 
+from shelfscan import code_version
 from shelfscan.compartment import load_compartments
-from shelfscan.config import AssistedParams, ReplayOptions, Topics, UpdateRule, make_params
+from shelfscan.config import AssistedParams, ReplayOptions, Topics, UpdateRule, make_params, params_to_dict
 from shelfscan.errors import ConfigError, ShelfscanError
 from shelfscan.files import load_yaml, writable_file, writable_folder
 from shelfscan.recon.approaches import APPROACHES, approach
@@ -188,9 +190,57 @@ def cmd_node(args) -> int:
     return run_node(args.config)
 
 
+UNITS = {
+    "_m": "m",
+    "_deg": "degrees",
+    "_px": "pixels",
+    "_s": "s",
+    "_m_per_s": "m/s",
+    "_deg_per_s": "degrees/s",
+    "_per_m": "per m travelled",
+    "_deg_per_m": "degrees per m travelled",
+    "_bytes": "bytes",
+}
+
+
+def params_yaml(name: str) -> str:
+    """Every parameter of an approach as YAML, with its default, unit and range as comments:
+    what --params loads."""
+    import json
+
+    entry = approach(name)
+    defaults = params_to_dict(entry.params_type())
+    lines = [f"# {name}: {entry.summary}", "# every parameter at its default; edit and load with --params FILE"]
+    for field in dataclasses.fields(entry.params_type):
+        notes = []
+        unit = next(
+            (u for suffix, u in sorted(UNITS.items(), key=lambda kv: -len(kv[0])) if field.name.endswith(suffix)), None
+        )
+        if unit:
+            notes.append(unit)
+        interval = entry.params_type.RANGES.get(field.name)
+        if interval:
+            notes.append(f"range {interval}")
+        if isinstance(getattr(entry.params_type(), field.name), enum.Enum):
+            notes.append("one of " + ", ".join(m.value for m in type(getattr(entry.params_type(), field.name))))
+        comment = f"  # {'; '.join(notes)}" if notes else ""
+        lines.append(f"{field.name}: {json.dumps(defaults[field.name])}{comment}")
+    return "\n".join(lines) + "\n"
+
+
+def cmd_params(args) -> int:
+    print(params_yaml(args.approach), end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="shelfscan", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"shelfscan {code_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("params", help="print an approach's parameters as YAML (defaults, units, ranges), for --params")
+    p.add_argument("approach", choices=list(APPROACHES), help="the approach whose parameters to print")
+    p.set_defaults(func=cmd_params)
 
     p = sub.add_parser("simulate", help="write the thesis's test scans (or the smoke set) as bags")
     p.add_argument("out_dir", type=Path)
