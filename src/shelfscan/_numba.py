@@ -4,9 +4,14 @@ the sweep runs one worker per core."""
 
 NJIT_OPTIONS = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
 NJIT_PARALLEL_OPTIONS = {**NJIT_OPTIONS, "parallel": True}
-# Hot loops may reassociate and contract floating point (what lets LLVM vectorise a reduction, as
-# ICP's) but keep NaN and infinity semantics: no "nnan"/"ninf", so the kernels' NaN = no-return
-# checks still hold.
-FAST_MATH = {"contract", "arcp", "reassoc", "nsz"}
+# Hot loops may contract floating point and divide by reciprocals, but keep NaN and infinity
+# semantics: no "nnan"/"ninf", so the kernels' NaN = no-return checks still hold. They may not
+# reassociate: with "reassoc" the raycast's and integration's helpers came out differently when a
+# process compiled them itself than when it loaded them from numba's cache, and KinectFusion's
+# results then depended on which had happened (bench/results/design-measurements.md).
+FAST_MATH = {"contract", "arcp", "nsz"}
 NJIT_FAST_OPTIONS = {**NJIT_OPTIONS, "fastmath": FAST_MATH}
 NJIT_FAST_PARALLEL_OPTIONS = {**NJIT_PARALLEL_OPTIONS, "fastmath": FAST_MATH}
+# ... except a plain sum over a buffer, with no helper inlined into it (ICP's accumulation): there
+# reassociation is what lets LLVM vectorise it, and it compiles the same either way.
+NJIT_REDUCTION_OPTIONS = {**NJIT_OPTIONS, "fastmath": FAST_MATH | {"reassoc"}}

@@ -16,7 +16,7 @@ from numba import njit, prange
 from scipy.spatial.transform import Rotation
 
 from shelfscan import geometry
-from shelfscan._numba import NJIT_FAST_OPTIONS, NJIT_PARALLEL_OPTIONS
+from shelfscan._numba import NJIT_FAST_OPTIONS, NJIT_PARALLEL_OPTIONS, NJIT_REDUCTION_OPTIONS
 from shelfscan.errors import SkipReason, TrackingLost
 from shelfscan.geometry import PinholeCamera
 from shelfscan.recon import _checks
@@ -161,7 +161,7 @@ def _icp_associate(
     return n
 
 
-@njit(**NJIT_FAST_OPTIONS)
+@njit(**NJIT_REDUCTION_OPTIONS)
 def _icp_accumulate(rows, n, out):
     """out[:29] += the upper triangle of sum w J J^T, sum w J r, the count and sum r^2 of rows[:, :n]."""
     # scalar accumulators: LLVM keeps them in registers (sums into `out` went through memory)
