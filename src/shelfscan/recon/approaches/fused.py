@@ -14,7 +14,7 @@ import numpy as np
 
 from shelfscan import geometry
 from shelfscan.compartment import Compartment
-from shelfscan.config import FusedParams, ProjectionMethod
+from shelfscan.config import FusedParams
 from shelfscan.errors import FrameSkipped, SkipReason
 from shelfscan.io.images import DepthFrame
 from shelfscan.recon.anchor import TfAnchor, structure_offset
@@ -122,7 +122,7 @@ class FusedModel:
 
     def projection(self) -> np.ndarray:
         D, observed = tsdf_projection(self.core, self.grid, self.T_C_M(), self.params)
-        if self.params.structure_prior and self.params.projection is ProjectionMethod.DIRECT:
+        if self.params.structure_prior:  # (Alg. 3 over points reports every cell observed: no change)
             D = self._unobserved_as_empty(D, observed)
         return D.astype(np.float32)
 
