@@ -10,6 +10,7 @@ from numba import njit
 
 from shelfscan._numba import NJIT_OPTIONS
 from shelfscan.geometry import PinholeCamera
+from shelfscan.recon import _checks
 from shelfscan.recon.grid import VoxelGrid
 
 COUNT_MAX = np.iinfo(np.uint16).max
@@ -51,15 +52,10 @@ def integrate_points(
     *, depth_m: np.ndarray, camera: PinholeCamera, T_C_S: np.ndarray, grid: VoxelGrid, counts: np.ndarray
 ) -> int:
     """Add one depth image's points to the hit counts; returns how many points fell inside the grid."""
-    if depth_m.dtype != np.float32 or depth_m.ndim != 2:
-        raise TypeError(f"depth_m must be a 2-D float32 array, got {depth_m.dtype} {depth_m.shape}")
-    if depth_m.shape != (camera.height, camera.width):
-        raise ValueError(f"depth is {depth_m.shape[::-1]} but the camera is {camera.width}x{camera.height}")
+    _checks.depth_image(depth_m, camera)
     if counts.dtype != np.uint16 or counts.shape != grid.shape:
         raise TypeError(f"counts must be uint16 of shape {grid.shape}, got {counts.dtype} {counts.shape}")
-    T = np.ascontiguousarray(T_C_S, dtype=np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"T_C_S must be 4x4, got {T.shape}")
+    T = _checks.transform(T_C_S, "T_C_S")
     x_over_z, y_over_z = camera.rays()
     return _integrate_points(
         depth_m, x_over_z, y_over_z, T, grid.voxel_size_m, grid.i_min, grid.j_min, grid.k_min, counts

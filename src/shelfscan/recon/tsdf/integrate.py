@@ -160,6 +160,14 @@ def _block_mask(block_mask: np.ndarray, name: str = "block_mask") -> np.ndarray:
     return _checks.array(block_mask, name, np.uint8, 3)
 
 
+def _sampled_rays(depth_m: np.ndarray, camera: PinholeCamera, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """The camera's rays, after checking the depth image and the pixel stride the marks sample."""
+    _checks.depth_image(depth_m, camera)
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    return camera.rays()
+
+
 def mark_band_blocks(
     *,
     depth_m: np.ndarray,
@@ -173,10 +181,7 @@ def mark_band_blocks(
 ) -> int:
     """Mark (block_mask = 1) every block of BLOCK^3 voxels that the band [d - truncation_m,
     d + truncation_behind_m] of every stride-th pixel's depth d crosses; returns the blocks newly marked."""
-    _checks.depth_image(depth_m, camera)
-    if stride < 1:
-        raise ValueError(f"stride must be >= 1, got {stride}")
-    x_over_z, y_over_z = camera.rays()
+    x_over_z, y_over_z = _sampled_rays(depth_m, camera, stride)
     return _mark_band_blocks(
         depth_m,
         x_over_z,
@@ -203,11 +208,8 @@ def mark_seen_in_front(
 ) -> int:
     """Free-space carving: mark every already-seen block (blocks_seen) that a stride-th pixel's ray
     crosses in front of its band; returns the blocks newly marked."""
-    _checks.depth_image(depth_m, camera)
-    if stride < 1:
-        raise ValueError(f"stride must be >= 1, got {stride}")
+    x_over_z, y_over_z = _sampled_rays(depth_m, camera, stride)
     _checks.array(blocks_seen, "blocks_seen", np.uint8, 3, block_mask.shape)
-    x_over_z, y_over_z = camera.rays()
     return _mark_seen_in_front(
         depth_m,
         x_over_z,
