@@ -15,20 +15,10 @@ import math
 import sys
 from pathlib import Path
 
-from shelfscan.sweep.store import Store
+from shelfscan.sweep.store import SCORES, Store
 
-SCORES = (
-    "ate_thesis_m",
-    "ate_true_m",
-    "mismatch_analytic",
-    "mismatch_reference",
-    "travel_estimated_m",
-    "travel_true_m",
-    "frames_integrated",
-    "frames_skipped",
-    "frames_shared",
-    "status",
-)
+# the scores a run is judged by, and what says how it ran
+COMPARED = (*SCORES, "frames_skipped", "frames_shared", "status")
 
 
 def _identity(row: dict) -> tuple:
@@ -55,7 +45,7 @@ def compare(before: Path, after: Path) -> list[str]:
     common = sorted(set(old) & set(new))
     identical, worst, differing = 0, {}, []
     for key in common:
-        diffs = {s: _relative(old[key].get(s), new[key].get(s)) for s in SCORES}
+        diffs = {s: _relative(old[key].get(s), new[key].get(s)) for s in COMPARED}
         if not any(diffs.values()):
             identical += 1
             continue

@@ -26,7 +26,7 @@ from shelfscan import code_version
 from shelfscan.errors import ConfigError
 from shelfscan.files import load_yaml
 from shelfscan.sweep.grid import RunSpec, expand, load_grid
-from shelfscan.sweep.store import Store
+from shelfscan.sweep.store import SCORES, Store
 from shelfscan.sweep.worker import init_pool_worker, init_worker
 
 
@@ -144,15 +144,7 @@ def _run(
     from shelfscan.run import OutputOptions, run_recording
 
     dataset, artefacts = Path(dataset), Path(artefacts)
-    row = {
-        "key": spec.key,
-        "recording": spec.recording,
-        "approach": spec.approach,
-        "downsample": spec.downsample,
-        "tf_drift_z_m_per_s": spec.tf_drift_z_m_per_s,
-        "code_version": code_version(),
-        "params": dict(spec.params),
-    }
+    row = _spec_row(spec)
     start = time.perf_counter()
     # peak RSS, not tracemalloc: tracing every allocation slows a KinectFusion run
     _reset_peak_rss()
@@ -184,20 +176,7 @@ def _run(
         row["frames_shared"], row["shared_s"] = (shared["frames"], shared["seconds"]) if shared else (0, 0.0)
         summary = next(iter(run.summaries.values()))
         metrics = next(iter(run.scores.values()))
-        row.update(
-            {
-                k: metrics.get(k)
-                for k in (
-                    "ate_thesis_m",
-                    "ate_true_m",
-                    "mismatch_reference",
-                    "mismatch_analytic",
-                    "travel_estimated_m",
-                    "travel_true_m",
-                    "frames_integrated",
-                )
-            }
-        )
+        row.update({k: metrics.get(k) for k in SCORES})
         row["frames_skipped"] = sum(summary["frames"]["skipped"].values())
         row["status"], row["error"] = ("failed", str(run.error)) if run.error else ("ok", None)
     except Exception as err:  # the sweep goes on: the run is stored with its error
@@ -406,7 +385,8 @@ def _run_on_local_pool(groups: list[list[RunSpec]], args: tuple, workers: int, r
                     record(row)
 
 
-def _lost_row(spec: RunSpec, losses: int) -> dict:
+def _spec_row(spec: RunSpec) -> dict:
+    """A row's columns that come from its RunSpec alone (params: the grid's axes)."""
     return {
         "key": spec.key,
         "recording": spec.recording,
@@ -414,6 +394,13 @@ def _lost_row(spec: RunSpec, losses: int) -> dict:
         "downsample": spec.downsample,
         "tf_drift_z_m_per_s": spec.tf_drift_z_m_per_s,
         "code_version": code_version(),
+        "params": dict(spec.params),
+    }
+
+
+def _lost_row(spec: RunSpec, losses: int) -> dict:
+    return {
+        **_spec_row(spec),
         "params": spec.params_dict(),
         "status": "failed",
         "error": f"WorkerLost: the worker running it died {losses} times",

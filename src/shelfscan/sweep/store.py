@@ -11,7 +11,8 @@ from pathlib import Path
 
 from shelfscan.errors import ConfigError, InputError
 
-METRICS = (
+# a run's scores (evaluate's metrics.json), then what the runner measures of the run itself
+SCORES = (
     "ate_thesis_m",
     "ate_true_m",
     "mismatch_reference",
@@ -19,6 +20,9 @@ METRICS = (
     "travel_estimated_m",
     "travel_true_m",
     "frames_integrated",
+)
+METRICS = (
+    *SCORES,
     "frames_skipped",
     "run_time_s",
     "peak_memory_mb",
