@@ -58,7 +58,7 @@ def writable_file(path: Path | str, what: str) -> Path:
         raise ConfigError(f"{what} {path}: is a folder, not a file")
     if path.exists() and not path.is_file():
         raise ConfigError(f"{what} {path}: exists and is not a regular file")
-    writable_folder(path.parent if str(path.parent) else Path("."), what)
+    writable_folder(path.parent, what)
     if path.exists() and not os.access(path, os.W_OK):
         raise ConfigError(f"{what} {path}: cannot write there (permission denied)")
     return path
