@@ -76,3 +76,29 @@ def test_missing_camera_info_is_counted_and_reported_once(smoke_dir):
     assert state.frames_integrated == 0
     assert state.skipped["no_camera_info"] == 49 == live.problems["no_camera_info"]
     assert said == ["no_camera_info"]
+
+
+def test_images_delivered_ahead_of_tf_are_no_time_jump(smoke_dir):
+    """A client library may hand over a backlog of images seconds before the tf of the same time
+    (ROS 2's executor after a pause): each stream is monotonic, so nothing is reset, and the images
+    wait for their tf."""
+    compartments = load_compartments(smoke_dir / f"{NAME}.yaml")
+    offline = replay(smoke_dir / f"{NAME}.bag", compartments, "assisted", PARAMS).aggregator.states["shelf_1_c2"]
+    live = LiveAggregator(compartments, "assisted", PARAMS)
+    events = list(_events(smoke_dir / f"{NAME}.bag"))
+    # every image and camera_info 1.5 s early (within max_wait_wall_s): each stream keeps its order
+    early = [(topic, t - (1_500_000_000 if topic != "/tf" else 0), msg) for topic, t, msg in events]
+    early.sort(key=lambda e: e[1])
+    _feed(live, early)
+    assert live.resets == 0
+    state = live.aggregator.states["shelf_1_c2"]
+    assert state.frames_integrated == 49, state.skipped
+    np.testing.assert_array_equal(state.model.projection(), offline.model.projection())
+
+
+def test_warm_up_runs_every_approach_on_a_throwaway_model():
+    from shelfscan.config import FusedParams, KinfuParams
+    from shelfscan.live import warm_up
+
+    for name, params in (("assisted", PARAMS), ("kinfu", KinfuParams(voxel_size_m=0.004)), ("fused", FusedParams())):
+        warm_up(name, params)  # raises if a kernel fails on the synthetic frames

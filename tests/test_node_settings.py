@@ -3,7 +3,7 @@
 import pytest
 
 from shelfscan.config import UpdateRule
-from shelfscan.errors import ShelfscanError
+from shelfscan.errors import ConfigError, ShelfscanError
 from shelfscan.io.outputs import colour_image
 from shelfscan.ros.settings import load_settings
 
@@ -58,3 +58,36 @@ def test_colour_image_is_the_front_view():
     rgb = colour_image(D, 0.5)
     assert rgb.shape == (3, 4, 3) and rgb.dtype == np.uint8
     assert rgb[0, 0].sum() < rgb[1, 1].sum()
+
+
+def test_ros2_parameters_become_the_settings_mapping():
+    from shelfscan.ros.settings import from_ros2_parameters, parse_settings
+
+    flat = {
+        "approach": "fused",
+        "parameters.voxel_size_m": 0.008,
+        "compartments.shelf_1_c2.size": [1.4, 0.5, 0.36],
+        "compartments.shelf_1_c3.size": [1.0, 0.5, 0.3],
+        "topics.image": "/camera/depth",
+        "live.time_jump_s": 2.0,
+        "use_sim_time": True,  # ROS 2's own: left out
+        "qos_overrides./tf.subscription.depth": 10,
+        "config": "node.yaml",
+    }
+    config, nested = from_ros2_parameters(flat)
+    assert config == "node.yaml" and "use_sim_time" not in nested and "qos_overrides" not in nested
+    settings = parse_settings(nested, "test")
+    assert settings.approach == "fused" and settings.parameters.voxel_size_m == 0.008
+    assert [(c.frame_id, c.width_m) for c in settings.compartments] == [("shelf_1_c2", 1.4), ("shelf_1_c3", 1.0)]
+    assert settings.topics.image == "/camera/depth" and settings.live.time_jump_s == 2.0
+
+
+def test_ros2_parameters_that_clash_or_are_no_file_name_are_refused():
+    from shelfscan.ros.settings import from_ros2_parameters
+
+    with pytest.raises(ConfigError, match="also given as"):
+        from_ros2_parameters({"parameters": 3, "parameters.voxel_size_m": 0.01})
+    with pytest.raises(ConfigError, match="also given as"):
+        from_ros2_parameters({"parameters.voxel_size_m": 0.01, "parameters": 3})
+    with pytest.raises(ConfigError, match="config: expected a file name"):
+        from_ros2_parameters({"config": 5})

@@ -12,13 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from ros_offline import offline_prefixes, offline_state
 
-from shelfscan.aggregator import SceneAggregator
-from shelfscan.compartment import load_compartments
 from shelfscan.config import AssistedParams
-from shelfscan.io.bag import BagRecording
-from shelfscan.replay import replay
-from shelfscan.tf import TfBuffer
 
 from conftest import ROOT
 
@@ -137,31 +133,15 @@ def _projection(reply) -> np.ndarray:
 
 
 def _offline(smoke_dir):
-    return replay(
-        smoke_dir / f"{NAME}.bag",
-        load_compartments(smoke_dir / f"{NAME}.yaml"),
-        "assisted",
-        AssistedParams(voxel_size_m=VOXEL),
-    ).aggregator.states["shelf_1_c2"]
+    return offline_state(
+        smoke_dir / f"{NAME}.bag", smoke_dir / f"{NAME}.yaml", "assisted", AssistedParams(voxel_size_m=VOXEL)
+    )
 
 
 def _offline_prefixes(smoke_dir, counts: set[int]) -> dict[int, np.ndarray]:
-    """The offline model's projection after the first N images, for each N in counts."""
-    tf = TfBuffer()
-    out = {}
-    with BagRecording(smoke_dir / f"{NAME}.bag") as bag:
-        cameras = bag.read_tf_and_camera_info(tf)
-        agg = SceneAggregator(
-            load_compartments(smoke_dir / f"{NAME}.yaml"), "assisted", AssistedParams(voxel_size_m=VOXEL), tf
-        )
-        if 0 in counts:
-            out[0] = agg.snapshot("shelf_1_c2").projection
-        for frame in bag.frames(cameras):
-            agg.process(frame)
-            n = agg.states["shelf_1_c2"].frames_integrated
-            if n in counts:
-                out[n] = agg.snapshot("shelf_1_c2").projection
-    return out
+    return offline_prefixes(
+        smoke_dir / f"{NAME}.bag", smoke_dir / f"{NAME}.yaml", "assisted", AssistedParams(voxel_size_m=VOXEL), counts
+    )
 
 
 def test_projection_after_playback_equals_offline_reconstruct(node, ros_env, smoke_dir):

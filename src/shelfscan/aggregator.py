@@ -201,3 +201,13 @@ class SceneAggregator:
                 state.frames_integrated,
                 state.stamps_ns[-1] if state.stamps_ns else None,
             )
+
+    def surface(self, frame_id: str) -> tuple[np.ndarray, np.ndarray | None, int]:
+        """One compartment model's surface points and normals (compartment frame) and the image
+        count they hold, taken under the lock like a snapshot."""
+        with self.lock:
+            state = self.states.get(frame_id)
+            if state is None:
+                raise ConfigError(f"compartment '{frame_id}' is not active (active: {', '.join(self.states)})")
+            points, normals, _ = state.model.cloud()
+            return points, normals, state.frames_integrated

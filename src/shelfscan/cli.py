@@ -16,6 +16,7 @@ from shelfscan.errors import ConfigError, ShelfscanError
 from shelfscan.files import load_yaml, writable_file, writable_folder
 from shelfscan.recon.approaches import APPROACHES, approach
 from shelfscan.report.table import print_table
+from shelfscan.ros.play import PlayOptions
 from shelfscan.run import TumOptions
 
 EXIT_INPUT = 2
@@ -184,10 +185,40 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _ros_version(requested: str) -> str:
+    """auto: ROS 2 where rclpy imports (the ROS 2 venv), else ROS 1."""
+    if requested != "auto":
+        return requested
+    import importlib.util
+
+    return "2" if importlib.util.find_spec("rclpy") is not None else "1"
+
+
 def cmd_node(args) -> int:
+    if _ros_version(args.ros) == "2":
+        from shelfscan.ros.node2 import run_node2
+
+        return run_node2(args.config, args.ros_args)
+    if args.ros_args:
+        raise ConfigError("--ros-args is ROS 2's; the ROS 1 node takes name:=value remappings and ~parameters")
     from shelfscan.ros.node import run_node
 
     return run_node(args.config)
+
+
+def cmd_play(args) -> int:
+    from shelfscan.ros.play import PlayOptions, play
+
+    options = PlayOptions(
+        rate=args.rate,
+        clock=not args.no_clock,
+        wait_subscribers=args.wait_subscribers,
+        linger_s=args.linger,
+        topics=tuple(args.topics or ()),
+    )
+    played = play(args.bag, options, args.ros_args)
+    print(f"played {played} messages of {args.bag}", file=sys.stderr)
+    return 0
 
 
 UNITS = {
@@ -307,9 +338,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=cmd_report)
 
-    p = sub.add_parser("node", help="run the scene_aggregator ROS 1 node (needs ROS; see README)")
+    p = sub.add_parser(
+        "node",
+        help="run the scene_aggregator ROS node (ROS 1 or ROS 2; see README); "
+        "ROS 2 arguments follow --ros-args as for any ROS 2 node",
+    )
     p.add_argument("--config", type=Path, help="YAML with approach, parameters, compartments, topics")
+    p.add_argument(
+        "--ros",
+        choices=["auto", "1", "2"],
+        default="auto",
+        help="client library: auto is ROS 2 where rclpy imports (the ROS 2 venv), else ROS 1 (default auto)",
+    )
     p.set_defaults(func=cmd_node)
+
+    p = sub.add_parser(
+        "play",
+        help="publish a ROS 1 or ROS 2 bag into a ROS 2 graph at recorded speed, with /clock "
+        "(what `ros2 bag play` does; needs the ROS 2 venv)",
+    )
+    p.add_argument("bag", type=Path, help="ROS 1 .bag file or ROS 2 bag folder")
+    p.add_argument("--rate", type=float, default=PlayOptions.rate, help="speed factor (default %(default)s)")
+    p.add_argument("--topics", nargs="+", metavar="TOPIC", help="play only these topics (default: every topic)")
+    p.add_argument("--no-clock", action="store_true", help="do not publish /clock")
+    p.add_argument(
+        "--wait-subscribers",
+        type=int,
+        default=PlayOptions.wait_subscribers,
+        metavar="N",
+        help=f"before playing, wait (up to {PlayOptions.wait_limit_s:g} s) until every played topic has N "
+        "subscribers (default %(default)s)",
+    )
+    p.add_argument(
+        "--linger",
+        type=float,
+        default=PlayOptions.linger_s,
+        metavar="S",
+        help="stay in the graph this long after the last message, for late joiners of /tf_static (default %(default)s)",
+    )
+    p.set_defaults(func=cmd_play)
 
     p = sub.add_parser("demo", help="simulate the smoke set, reconstruct and score it")
     p.add_argument("out_dir", type=Path, nargs="?", default=Path("demo_out"))
@@ -319,8 +386,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    # rosrun/roslaunch append remappings (name:=value, __name:=...) that are ROS's, not ours
+    # ROS 2's own arguments follow --ros-args; rosrun/roslaunch append remappings (name:=value,
+    # __name:=...) that are ROS 1's, not ours
+    ros_args = argv[argv.index("--ros-args") :] if "--ros-args" in argv else []
+    argv = argv[: len(argv) - len(ros_args)]
     args = build_parser().parse_args([a for a in argv if ":=" not in a])
+    args.ros_args = ros_args
     try:
         return args.func(args)
     except ShelfscanError as err:

@@ -3,20 +3,28 @@
 Offline replay reads the whole tf first; live, the tf that covers an image's stamp arrives a little
 after the image. So an image waits here until tf has passed its stamp and its camera_info is known,
 or until it has waited long enough, and is then integrated (or skipped and counted). A stamp far
-behind the newest one seen (a bag played again) clears the tf history and the models.
+behind the newest one of its own stream (tf, camera_info or images: a bag played again) clears
+the tf history and the models. Streams are compared with themselves because a client library may
+deliver a backlog of one topic ahead of another's (ROS 2's executors take a message per topic in
+turn, so after a pause images run ahead of 100 Hz tf by seconds), and that is not time going back.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 from collections import Counter
 from dataclasses import dataclass
 from typing import ClassVar
+
+import numpy as np
 
 from shelfscan.aggregator import SceneAggregator
 from shelfscan.compartment import Compartment
 from shelfscan.config import check_ranges
 from shelfscan.errors import FrameError, LookupFailed, SkipReason
+from shelfscan.geometry import PinholeCamera
+from shelfscan.io.images import DepthFrame
 from shelfscan.io.messages import CameraInfoTrack, add_tf_message, frame_from_messages, stamp_ns
 from shelfscan.tf import TfBuffer
 
@@ -58,7 +66,7 @@ class LiveAggregator:
         self.cameras = CameraInfoTrack(max_entries=live.camera_info_kept)
         self.aggregator = SceneAggregator(compartments, approach, params, self.tf)
         self.pending: collections.deque = collections.deque()  # (image msg, stamp, wall time received)
-        self.newest_stamp_ns: int | None = None
+        self.newest_stamp_ns: dict[str, int] = {}  # per stream: tf, camera_info, image
         self.newest_tf_stamp_ns: int | None = None
         self.resets = 0
         self.last_reset = ""
@@ -67,22 +75,23 @@ class LiveAggregator:
         self._on_reset = on_reset or (lambda why: None)
 
     # --- events ------------------------------------------------------------------------------
-    def _time(self, stamp: int) -> None:
-        newest = self.newest_stamp_ns
+    def _time(self, stream: str, stamp: int) -> None:
+        newest = self.newest_stamp_ns.get(stream)
         if newest is not None and stamp < newest - int(self.live.time_jump_s * S):
-            self.reset_all(f"time jumped back by {(newest - stamp) / S:.1f} s")
-        self.newest_stamp_ns = stamp if self.newest_stamp_ns is None else max(self.newest_stamp_ns, stamp)
+            self.reset_all(f"time jumped back by {(newest - stamp) / S:.1f} s ({stream})")
+            newest = None
+        self.newest_stamp_ns[stream] = stamp if newest is None else max(newest, stamp)
 
     def on_tf(self, msg, *, static: bool) -> None:
         if not static and msg.transforms:
             stamp = max(stamp_ns(t.header) for t in msg.transforms)
-            self._time(stamp)
+            self._time("tf", stamp)
             self.newest_tf_stamp_ns = stamp if self.newest_tf_stamp_ns is None else max(self.newest_tf_stamp_ns, stamp)
         for refused in add_tf_message(self.tf, msg, static=static):
             self._problem(refused.reason, str(refused))
 
     def on_camera_info(self, msg) -> None:
-        self._time(stamp_ns(msg.header))
+        self._time("camera_info", stamp_ns(msg.header))
         try:
             self.cameras.add(msg)
         except FrameError as err:
@@ -90,7 +99,7 @@ class LiveAggregator:
 
     def on_image(self, msg, wall_s: float) -> None:
         stamp = stamp_ns(msg.header)
-        self._time(stamp)
+        self._time("image", stamp)
         self.pending.append((msg, stamp, wall_s))
 
     # --- processing --------------------------------------------------------------------------
@@ -111,7 +120,9 @@ class LiveAggregator:
             try:
                 self.tf.lookup(frame_id, msg.header.frame_id, stamp)
             except LookupFailed as err:
-                if err.reason is SkipReason.TF_AFTER_BUFFER and not tf_given_up:
+                # a disconnected tree may be one whose first dynamic transforms are still on their
+                # way (delivered after the images): it waits as long as a late transform does
+                if err.reason in (SkipReason.TF_AFTER_BUFFER, SkipReason.TF_DISCONNECTED) and not tf_given_up:
                     return False
         return True
 
@@ -139,7 +150,29 @@ class LiveAggregator:
         self.cameras.clear()
         self.pending.clear()
         self.aggregator.reset()
-        self.newest_stamp_ns = self.newest_tf_stamp_ns = None
+        self.newest_stamp_ns.clear()
+        self.newest_tf_stamp_ns = None
         self.resets += 1
         self.last_reset = why
         self._on_reset(why)
+
+
+def warm_up(approach: str, params) -> None:
+    """Run the approach's kernels once on a throwaway model (a flat wall seen three times), so that
+    numba compiles or loads them now and not on the first live image: meanwhile the client
+    library's queues would overflow and drop tf (seen as a 0.6 s tf gap in a ROS 2 test)."""
+    camera = PinholeCamera(32, 24, 30.0, 30.0, 15.5, 11.5)
+    compartment = Compartment("warm_up", 0.4, 0.4, 0.3)
+    tf = TfBuffer()
+    # the camera 0.35 m in front of the compartment's centre, looking in (optical z = -y, y = -z)
+    T_C_S = np.array([[-1.0, 0, 0, 0], [0, 0, -1, 0.35], [0, -1, 0, 0], [0, 0, 0, 1]])
+    tf.set_transform("warm_up", "warm_up_camera", 0, T_C_S, static=True)
+    if dataclasses.is_dataclass(params) and hasattr(params, "voxel_size_m"):
+        params = dataclasses.replace(params, voxel_size_m=max(params.voxel_size_m, 0.01))
+    aggregator = SceneAggregator([compartment], approach, params, tf)
+    depth = np.full((camera.height, camera.width), 0.5, np.float32)
+    depth[:, :8] = np.nan  # invalid pixels take their branches too
+    for n in range(3):
+        aggregator.process(DepthFrame(depth, camera, (n + 1) * S // 10, "warm_up_camera"))
+    aggregator.snapshot("warm_up")
+    aggregator.surface("warm_up")

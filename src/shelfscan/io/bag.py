@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from rosbags.highlevel import AnyReader
@@ -32,9 +32,12 @@ def typestore_for(*, ros1: bool):
 class BagRecording:
     """A recording opened for replay. Use as a context manager."""
 
-    def __init__(self, path: Path | str, topics: Topics = Topics()) -> None:
+    def __init__(self, path: Path | str, topics: Topics = Topics(), *, require_topics: bool = True) -> None:
+        """require_topics: refuse a bag without depth images, camera_info and tf (for replay; a
+        player publishes any bag)."""
         self.path = Path(path)
         self.topics = topics
+        self.require_topics = require_topics
         self._reader: AnyReader | None = None
         self.damage: InputError | None = None  # set when the first pass met a damaged part
         # messages of the first pass that were refused (a bad tf transform, an unusable camera_info)
@@ -51,7 +54,8 @@ class BagRecording:
             self._reader.open()
         except Exception as err:  # rosbags raises many types for damaged files; all mean "unreadable"
             self._reader = self._forward_reader(store, err)
-        self._check_topics()
+        if self.require_topics:
+            self._check_topics()
         return self
 
     def _forward_reader(self, store, err: Exception):
@@ -96,6 +100,11 @@ class BagRecording:
         if self._reader is not None:
             self._reader.close()
 
+    @property
+    def connections(self) -> list:
+        """rosbags' connections: topic, msgtype, msgcount of each."""
+        return list(self._reader.connections)
+
     def _connections(self, topic: str, msgtype: str):
         return [c for c in self._reader.connections if c.topic == topic and c.msgtype == msgtype]
 
@@ -112,13 +121,14 @@ class BagRecording:
                 f"the bag has: {listing}"
             )
 
-    def _messages(self, connections) -> Iterator[tuple[object, object]]:
-        """(connection, message) in recorded order; damage inside the bag becomes one InputError."""
+    def _messages(self, connections) -> Iterator[tuple[object, int, object]]:
+        """(connection, record time ns, message) in recorded order; damage inside the bag becomes one
+        InputError."""
         iterator = self._reader.messages(connections=connections)
         count = 0
         while True:
             try:
-                connection, _, rawdata = next(iterator)
+                connection, record_ns, rawdata = next(iterator)
                 msg = self._reader.deserialize(rawdata, connection.msgtype)
             except StopIteration:
                 return
@@ -127,7 +137,17 @@ class BagRecording:
                     f"{self.path}: corrupt or truncated after {count} messages ({_describe(err)})"
                 ) from err
             count += 1
-            yield connection, msg
+            yield connection, record_ns, msg
+
+    def recorded(self, topics: Sequence[str] = ()) -> Iterator[tuple[object, int, object]]:
+        """(connection, record time ns, message) of these topics (every topic where none are given),
+        in recorded order: what a player publishes."""
+        wanted = set(topics)
+        unknown = wanted - {c.topic for c in self._reader.connections}
+        if unknown:
+            listing = ", ".join(sorted({c.topic for c in self._reader.connections}))
+            raise InputError(f"{self.path}: no topic '{sorted(unknown)[0]}'; the bag has: {listing}")
+        yield from self._messages([c for c in self._reader.connections if not wanted or c.topic in wanted])
 
     def _refuse(self, reason: SkipReason, message: str) -> None:
         self.rejected[reason] += 1
@@ -148,7 +168,7 @@ class BagRecording:
         static_ids = {c.id for c in tf_static}
         track = CameraInfoTrack()
         try:
-            for connection, msg in self._messages(tf + tf_static + info):
+            for connection, _, msg in self._messages(tf + tf_static + info):
                 if connection.msgtype == CAMERA_INFO_TYPE:
                     try:
                         track.add(msg)
@@ -164,7 +184,7 @@ class BagRecording:
 
     def frames(self, cameras: CameraInfoTrack, *, downsample: int = 1) -> Iterator[DepthFrame | FrameError]:
         """Second pass: every `downsample`-th image as a DepthFrame, or the FrameError that stops it."""
-        for n, (_, msg) in enumerate(self._messages(self._connections(self.topics.image, IMAGE_TYPE))):
+        for n, (_, _, msg) in enumerate(self._messages(self._connections(self.topics.image, IMAGE_TYPE))):
             if n % downsample:
                 continue
             try:

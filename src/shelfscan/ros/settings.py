@@ -7,6 +7,10 @@ topics: {image: /image_rect, camera_info: /camera_info, tf: /tf, tf_static: /tf_
 live: {wait_for_tf_s: 0.5, time_jump_s: 1.0}
 queue_size: 1000          # images waiting for the integration thread; beyond it they are dropped
 publish_rate_hz: 1.0      # colour-mapped projection images and diagnostics
+
+ROS 2 parameters cannot hold a list of mappings, so there the compartments are keyed by frame:
+`compartments: {shelf_1_c2: {size: [1.4, 0.5, 0.36]}}` (see `from_ros2_parameters`); a `config`
+parameter names a file in the format above.
 """
 
 from __future__ import annotations
@@ -64,6 +68,38 @@ def parse_settings(data: Mapping, source: str) -> NodeSettings:
     if settings.queue_size < 1:
         raise ConfigError(f"{source}: queue_size must be >= 1")
     return settings
+
+
+def from_ros2_parameters(flat: Mapping[str, Any]) -> tuple[str | None, dict]:
+    """ROS 2's dotted parameter names (`parameters.voxel_size_m`, `compartments.FRAME.size`) as the
+    settings mapping; returns (the `config` parameter, the mapping). Other names (use_sim_time,
+    qos_overrides...) are ROS 2's own and left out."""
+    nested: dict = {}
+    for name, value in flat.items():
+        head, *rest = name.split(".")
+        if head not in KEYS:
+            continue
+        if not rest:
+            if isinstance(nested.get(head), dict):
+                raise ConfigError(f"ROS parameter {name}: also given as {head}.*")
+            nested[head] = value
+            continue
+        node = nested.setdefault(head, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"ROS parameter {name}: '{head}' is also given as a value")
+        for part in rest[:-1]:
+            node = node.setdefault(part, {})
+        node[rest[-1]] = value
+    compartments = nested.get("compartments")
+    if isinstance(compartments, Mapping):
+        nested["compartments"] = [
+            {"frame_id": frame_id, **(entry if isinstance(entry, Mapping) else {"size": entry})}
+            for frame_id, entry in compartments.items()
+        ]
+    config = flat.get("config")
+    if config is not None and not isinstance(config, str):
+        raise ConfigError(f"ROS parameter config: expected a file name, got {config!r}")
+    return config or None, nested
 
 
 def load_settings(config_path, ros_params: Mapping | None) -> NodeSettings:

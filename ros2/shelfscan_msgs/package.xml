@@ -1,0 +1,16 @@
+<?xml version="1.0"?>
+<package format="3">
+  <name>shelfscan_msgs</name>
+  <version>0.1.0</version>
+  <description>Service definitions of shelfscan's scene_aggregator node (ROS 2).</description>
+  <maintainer email="dev@shelfscan.invalid">shelfscan developers</maintainer>
+  <license>MIT</license>
+  <buildtool_depend>ament_cmake</buildtool_depend>
+  <buildtool_depend>rosidl_default_generators</buildtool_depend>
+  <depend>builtin_interfaces</depend>
+  <depend>geometry_msgs</depend>
+  <depend>sensor_msgs</depend>
+  <exec_depend>rosidl_default_runtime</exec_depend>
+  <member_of_group>rosidl_interface_packages</member_of_group>
+  <export><build_type>ament_cmake</build_type></export>
+</package>

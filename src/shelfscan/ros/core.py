@@ -1,0 +1,222 @@
+"""What the ROS 1 and ROS 2 nodes share, free of either client library: the message queue and its
+integration thread over LiveAggregator, the services' logic, the diagnostics' values and the
+projection's image layout. Each node is a shell that turns these into its own messages.
+
+One worker thread applies every message in arrival order (tf, camera_info, images); the client
+library's callbacks only queue. Services take the aggregator's lock, so a reply is a consistent
+snapshot and images arriving meanwhile wait in the queue (or are dropped and counted when it is full).
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from shelfscan.compartment import Compartment
+from shelfscan.errors import ShelfscanError, SkipReason
+from shelfscan.live import LiveAggregator, warm_up
+from shelfscan.ros.settings import NodeSettings
+
+NODE_NAME = "scene_aggregator"
+ADD, REMOVE = 0, 1  # ManageCompartments' action constants (both interface definitions)
+
+
+@dataclass(frozen=True)
+class ImageLayout:
+    """The fields of a sensor_msgs/Image, the same in ROS 1 and ROS 2."""
+
+    height: int
+    width: int
+    encoding: str
+    is_bigendian: int
+    step: int
+    data: bytes
+
+
+def projection_image(D: np.ndarray) -> ImageLayout:
+    """32FC1, metres, rows i' along x and columns j' along z (eq. 2.13), as projection.npy."""
+    return ImageLayout(
+        D.shape[0],
+        D.shape[1],
+        "32FC1",
+        int(sys.byteorder == "big"),
+        D.shape[1] * 4,
+        np.ascontiguousarray(D, np.float32).tobytes(),
+    )
+
+
+def rgb_image(rgb: np.ndarray) -> ImageLayout:
+    return ImageLayout(rgb.shape[0], rgb.shape[1], "rgb8", 0, rgb.shape[1] * 3, np.ascontiguousarray(rgb).tobytes())
+
+
+@dataclass(frozen=True)
+class CompartmentStatus:
+    """One diagnostics entry: a compartment's counts, plus the node's common values."""
+
+    frame_id: str
+    warn: bool
+    message: str
+    values: list[tuple[str, str]]
+    frames_integrated: int
+
+
+class NodeCore:
+    """The queue, the integration thread and the services' logic of a scene_aggregator node.
+
+    log(level, text) with level one of "info", "warn", "error" is the client library's logger.
+    """
+
+    def __init__(self, settings: NodeSettings, log: Callable[[str, str], None]) -> None:
+        self.settings = settings
+        self.log = log
+        warm_up(settings.approach, settings.parameters)  # before any message can queue up
+        self.live = LiveAggregator(
+            list(settings.compartments),
+            settings.approach,
+            settings.parameters,
+            settings.live,
+            on_problem=lambda reason, message: log(
+                "warn", f"{NODE_NAME}: {message} ({reason}; logged once, counted in /diagnostics)"
+            ),
+            on_reset=lambda why: log("warn", f"{NODE_NAME}: models and tf history cleared: {why}"),
+        )
+        self.events: queue.Queue = queue.Queue(maxsize=settings.queue_size)
+        self.received: Counter = Counter()
+        self.dropped = 0
+        self.lost: Counter = Counter()  # messages the transport dropped before the node took them
+        self.latency_s: list[float] = []  # image received -> integrated, the newest ones
+        self._stop = threading.Event()
+        self.worker = threading.Thread(target=self._work, name="integration", daemon=True)
+        self.worker.start()
+
+    @property
+    def aggregator(self):
+        return self.live.aggregator
+
+    # --- input -------------------------------------------------------------------------------
+    def enqueue(self, kind: str, msg) -> None:
+        """kind: image, camera_info, tf or tf_static. Called from the client library's callbacks."""
+        self.received[kind] += 1
+        event = (kind, msg, time.monotonic())
+        if kind == "image":
+            try:
+                self.events.put_nowait(event)
+            except queue.Full:
+                self.dropped += 1
+                if self.dropped == 1:
+                    self.log(
+                        "warn",
+                        f"{NODE_NAME}: integration queue full ({self.settings.queue_size}): image dropped "
+                        f"({SkipReason.QUEUE_FULL}; logged once, counted in /diagnostics)",
+                    )
+        else:
+            self.events.put(event)  # tf and camera_info are small and must not be lost
+
+    def lost_messages(self, kind: str, count: int) -> None:
+        """The client library reports messages of a topic lost in transport (ROS 2's message_lost)."""
+        if count > 0:
+            if not self.lost[kind]:
+                self.log(
+                    "warn", f"{NODE_NAME}: {kind} messages lost before the node took them (counted in /diagnostics)"
+                )
+            self.lost[kind] += count
+
+    def _work(self) -> None:
+        live = self.live
+        while not self._stop.is_set():
+            try:
+                kind, msg, wall = self.events.get(timeout=0.05)
+            except queue.Empty:
+                self._poll()
+                continue
+            try:
+                if kind == "image":
+                    live.on_image(msg, wall)
+                elif kind == "camera_info":
+                    live.on_camera_info(msg)
+                else:
+                    live.on_tf(msg, static=kind == "tf_static")
+                self._poll()
+            except Exception as err:  # noqa: BLE001 - one bad message must not stop the node
+                self.log("error", f"{NODE_NAME}: {kind} message not used: {err}")
+
+    def _poll(self) -> None:
+        received = [wall for _, _, wall in self.live.pending]
+        handled = self.live.poll(time.monotonic())
+        if handled:
+            now = time.monotonic()
+            self.latency_s = (self.latency_s + [now - wall for wall in received[:handled]])[-1000:]
+
+    def shutdown(self) -> None:
+        self._stop.set()
+        self.worker.join(timeout=2.0)
+
+    # --- services ----------------------------------------------------------------------------
+    def compartment(self, frame_id: str) -> Compartment:
+        return self.aggregator.states[frame_id].compartment
+
+    def reset(self, frame_id: str) -> tuple[bool, str]:
+        """Empty one compartment's model, or every model for an empty frame id."""
+        try:
+            self.aggregator.reset(frame_id.lstrip("/") or None)
+        except ShelfscanError as err:
+            return False, str(err)
+        return True, ""
+
+    def manage(self, action: int, frame_id: str, size) -> tuple[bool, str, list[str]]:
+        """ADD a compartment of size [width, depth, height] m, or REMOVE one."""
+        agg = self.aggregator
+        try:
+            if action == ADD:
+                size = list(size)
+                if len(size) != 3 or min(size) <= 0:
+                    raise ShelfscanError(f"size: expected [width, depth, height] > 0 in metres, got {size}")
+                agg.add_compartment(Compartment(frame_id.lstrip("/"), *map(float, size)))
+            elif action == REMOVE:
+                agg.remove_compartment(frame_id.lstrip("/"))
+            else:
+                raise ShelfscanError(f"action: {action} is neither ADD ({ADD}) nor REMOVE ({REMOVE})")
+        except ShelfscanError as err:
+            return False, str(err), list(agg.states)
+        return True, "", list(agg.states)
+
+    # --- diagnostics -------------------------------------------------------------------------
+    def status(self) -> list[CompartmentStatus]:
+        """Per compartment: its counts and the node's (received, dropped, resets, problems, latency)."""
+        common = [("received_" + k, str(v)) for k, v in sorted(self.received.items())]
+        common += [
+            ("dropped_queue_full", str(self.dropped)),
+            ("resets", str(self.live.resets)),
+            ("last_reset", self.live.last_reset),
+            ("waiting", str(len(self.live.pending))),
+        ]
+        if self.latency_s:
+            latency_ms = np.asarray(self.latency_s) * 1e3
+            common += [
+                ("latency_ms_median", f"{np.median(latency_ms):.1f}"),
+                ("latency_ms_max", f"{latency_ms.max():.1f}"),
+            ]
+        common += [("lost_" + k, str(v)) for k, v in sorted(self.lost.items())]
+        common += [("problem_" + k, str(v)) for k, v in sorted(self.live.problems.items())]
+        out = []
+        for frame_id, state in list(self.aggregator.states.items()):
+            skipped = sum(state.skipped.values())
+            values = [("images_integrated", str(state.frames_integrated))]
+            values += [("skipped_" + k, str(v)) for k, v in sorted(state.skipped.items())]
+            out.append(
+                CompartmentStatus(
+                    frame_id,
+                    bool(skipped or self.dropped or self.lost),
+                    f"{state.frames_integrated} integrated, {skipped} skipped",
+                    values + common,
+                    state.frames_integrated,
+                )
+            )
+        return out

@@ -1,0 +1,159 @@
+"""A ROS 2 client of the scene_aggregator for the tests, run by the ROS 2 venv's Python in its own
+process (the test suite's venv has ROS 1, whose module names the ROS 2 wheels share).
+
+    python ros2_client.py wait-service NAME TIMEOUT_S
+    python ros2_client.py call FRAME OUT.npz             the projection and the reply's fields
+    python ros2_client.py hammer FRAME THREADS CALLS OUT.npz   calls from THREADS threads at once
+    python ros2_client.py reset FRAME
+    python ros2_client.py manage add|remove FRAME [W D H]
+    python ros2_client.py diagnostics TIMEOUT_S KEY...   the first /diagnostics holding every KEY
+    python ros2_client.py latched TOPIC image|cloud TIMEOUT_S   one message of a transient-local topic
+
+Replies are one JSON line on stdout.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+
+import numpy as np
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from shelfscan_msgs.srv import ManageCompartments, ReqAggSceneData, ResetCompartment
+
+NODE = "/scene_aggregator"
+
+
+def _call(node, srv_type, name, request, timeout_s=30.0):
+    client = node.create_client(srv_type, name)
+    if not client.wait_for_service(timeout_sec=timeout_s):
+        raise SystemExit(f"service {name} not available")
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    future = client.call_async(request)
+    executor.spin_until_future_complete(future, timeout_sec=timeout_s)
+    executor.remove_node(node)
+    if not future.done():
+        raise SystemExit(f"service {name}: no reply in {timeout_s} s")
+    return future.result()
+
+
+def _projection(reply) -> np.ndarray:
+    p = reply.projection
+    assert p.encoding == "32FC1" and not p.is_bigendian
+    return np.frombuffer(bytes(p.data), np.float32).reshape(p.height, p.width)
+
+
+def _fields(reply) -> dict:
+    return {
+        "success": reply.success,
+        "message": reply.message,
+        "images_integrated": reply.images_integrated,
+        "resets": reply.resets,
+        "voxel_size_m": reply.voxel_size_m,
+        "size": [reply.compartment_size_m.x, reply.compartment_size_m.y, reply.compartment_size_m.z],
+        "last_image_stamp_ns": reply.last_image_stamp.sec * 1_000_000_000 + reply.last_image_stamp.nanosec,
+        "frame_id": reply.projection.header.frame_id,
+    }
+
+
+def main(argv: list[str]) -> dict:
+    command, *args = argv
+    rclpy.init()
+    node = rclpy.create_node("shelfscan_test_client")
+    if command == "wait-service":
+        client = node.create_client(ReqAggSceneData, args[0])
+        return {"available": client.wait_for_service(timeout_sec=float(args[1]))}
+    if command == "call":
+        reply = _call(
+            node, ReqAggSceneData, "/req_agg_scene_data", ReqAggSceneData.Request(compartment_frame_id=args[0])
+        )
+        np.savez(args[1], projection=_projection(reply) if reply.success else np.zeros((0, 0), np.float32))
+        return _fields(reply)
+    if command == "hammer":
+        frame, threads, calls, out = args[0], int(args[1]), int(args[2]), args[3]
+        replies, errors = [], []
+
+        def client():
+            own = rclpy.create_node(f"shelfscan_test_client_{threading.get_ident()}")
+            for _ in range(calls):
+                try:
+                    reply = _call(
+                        own, ReqAggSceneData, "/req_agg_scene_data", ReqAggSceneData.Request(compartment_frame_id=frame)
+                    )
+                    replies.append((reply.success, reply.images_integrated, _projection(reply)))
+                except (Exception, SystemExit) as err:  # noqa: BLE001 - a failed call is what the test counts
+                    errors.append(repr(err))
+                time.sleep(0.02)
+            own.destroy_node()
+
+        workers = [threading.Thread(target=client) for _ in range(threads)]
+        for w in workers:
+            w.start()
+        for w in workers:
+            w.join()
+        np.savez(
+            out,
+            success=np.array([r[0] for r in replies]),
+            counts=np.array([r[1] for r in replies]),
+            projections=np.stack([r[2] for r in replies]) if replies else np.zeros((0, 0, 0), np.float32),
+        )
+        return {"replies": len(replies), "errors": errors}
+    if command == "reset":
+        reply = _call(
+            node, ResetCompartment, f"{NODE}/reset_compartment", ResetCompartment.Request(compartment_frame_id=args[0])
+        )
+        return {"success": reply.success, "message": reply.message}
+    if command == "manage":
+        action = {"add": ManageCompartments.Request.ADD, "remove": ManageCompartments.Request.REMOVE}[args[0]]
+        request = ManageCompartments.Request(action=action, frame_id=args[1], size=[float(v) for v in args[2:]])
+        reply = _call(node, ManageCompartments, f"{NODE}/manage_compartments", request)
+        return {"success": reply.success, "message": reply.message, "active": list(reply.active_compartments)}
+    if command == "diagnostics":
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        timeout_s, keys = float(args[0]), args[1:]
+        found = {}
+
+        def on_message(msg):
+            for status in msg.status:
+                values = {kv.key: kv.value for kv in status.values}
+                if all(k in values for k in keys) and not found:
+                    found.update(values, stamp_ns=msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+
+        node.create_subscription(DiagnosticArray, "/diagnostics", on_message, 10)
+        deadline = time.monotonic() + timeout_s
+        while not found and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        return found
+    if command == "latched":
+        from sensor_msgs.msg import Image, PointCloud2
+
+        topic, kind, timeout_s = args[0], args[1], float(args[2])
+        qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        got = []
+        node.create_subscription({"image": Image, "cloud": PointCloud2}[kind], topic, got.append, qos)
+        deadline = time.monotonic() + timeout_s
+        while not got and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        if not got:
+            return {}
+        msg = got[0]
+        out = {"frame_id": msg.header.frame_id, "height": msg.height, "width": msg.width}
+        if kind == "cloud":
+            out["fields"] = [f.name for f in msg.fields]
+            points = np.frombuffer(bytes(msg.data), np.float32).reshape(msg.width, len(msg.fields))
+            out["finite"] = bool(np.isfinite(points).all())
+            out["normals_unit"] = bool(
+                len(msg.fields) < 6 or np.allclose(np.linalg.norm(points[:, 3:6], axis=1), 1.0, atol=1e-3)
+            )
+        return out
+    raise SystemExit(f"unknown command {command}")
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(sys.argv[1:])))

@@ -1,0 +1,237 @@
+"""The ROS 2 scene_aggregator in a real ROS 2 graph: rclpy over Fast DDS from the ROS 2 venv (make
+ros2), on loopback, one ROS_DOMAIN_ID per test run, discovery on localhost only. Player, node and
+client are separate processes; the offline model they are compared with is computed here."""
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from ros_offline import FRAME, offline_prefixes, offline_state
+
+from shelfscan.config import AssistedParams, FusedParams
+from shelfscan.sim.datasets import DATASETS, simulate_recording
+
+from conftest import ROOT
+
+NAME = "realistic_left_2-boxes"
+VOXEL = 0.01
+VENV = ROOT / ".venv-ros2"
+PARAMS = {"assisted": AssistedParams(voxel_size_m=VOXEL), "fused": FusedParams(voxel_size_m=VOXEL)}
+
+if not (VENV / "bin" / "shelfscan").exists():
+    if os.environ.get("CI"):
+        raise RuntimeError("CI must have the ROS 2 venv (make ros2 builds it): .venv-ros2/bin/shelfscan not found")
+    pytest.skip("the ROS 2 venv is not built (make ros2)", allow_module_level=True)
+
+
+@pytest.fixture(scope="module")
+def ros2_env(tmp_path_factory):
+    return {
+        **{k: v for k, v in os.environ.items() if not k.startswith(("ROS_", "RMW_", "AMENT_"))},
+        "ROS_DOMAIN_ID": str(1 + os.getpid() % 100),
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+        "ROS_LOG_DIR": str(tmp_path_factory.mktemp("ros2_log")),
+        "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp",
+        "PYTHONUNBUFFERED": "1",
+    }
+
+
+def _stop(proc):
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def _client(env, *args, timeout=120) -> dict:
+    proc = subprocess.run(
+        [str(VENV / "bin" / "python"), str(ROOT / "tests" / "ros2_client.py"), *map(str, args)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _play(env, bag, *extra, wait=True):
+    proc = subprocess.Popen(
+        [str(VENV / "bin" / "shelfscan"), "play", str(bag), *extra],
+        env=env,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    if wait:
+        assert proc.wait(timeout=120) == 0, proc.stderr.read()
+        time.sleep(1.0)  # the last images wait for the tf past their stamp
+    return proc
+
+
+class Node:
+    def __init__(self, env, tmp_path, approach="assisted", extra=""):
+        params = tmp_path / "node.yaml"
+        params.write_text(
+            "scene_aggregator:\n  ros__parameters:\n"
+            f"    approach: {approach}\n    parameters: {{voxel_size_m: {VOXEL}}}\n"
+            f"    compartments:\n      {FRAME}: {{size: [1.4, 0.5, 0.36]}}\n{extra}"
+        )
+        self.log_path = tmp_path / "node.log"
+        self.log = open(self.log_path, "w")
+        self.proc = subprocess.Popen(
+            [str(VENV / "bin" / "shelfscan"), "node", "--ros-args", "--params-file", str(params)],
+            env=env,
+            start_new_session=True,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+        )
+        if not _client(env, "wait-service", "/req_agg_scene_data", 60)["available"]:
+            self.stop()
+            raise AssertionError(self.log_path.read_text())
+
+    def stop(self):
+        _stop(self.proc)
+        self.log.close()
+
+
+@pytest.fixture()
+def node(ros2_env, tmp_path):
+    started = Node(ros2_env, tmp_path)
+    yield started
+    started.stop()
+
+
+def _call(env, tmp_path, frame=FRAME):
+    out = tmp_path / f"call_{time.monotonic_ns()}.npz"
+    reply = _client(env, "call", frame, out)
+    return reply, np.load(out)["projection"]
+
+
+def _offline(smoke_dir, approach="assisted"):
+    return offline_state(smoke_dir / f"{NAME}.bag", smoke_dir / f"{NAME}.yaml", approach, PARAMS[approach])
+
+
+@pytest.mark.parametrize("approach", ["assisted", "fused"])
+def test_projection_after_playback_equals_offline_reconstruct(ros2_env, tmp_path, smoke_dir, approach):
+    node = Node(ros2_env, tmp_path, approach)
+    try:
+        _play(ros2_env, smoke_dir / f"{NAME}.bag", "--wait-subscribers", "1")
+        reply, D = _call(ros2_env, tmp_path)
+        missing, _ = _call(ros2_env, tmp_path, "no_such_compartment")
+    finally:
+        node.stop()
+    offline = _offline(smoke_dir, approach)
+    assert reply["success"] and reply["images_integrated"] == offline.frames_integrated == 49, reply
+    np.testing.assert_array_equal(D, offline.model.projection())  # 100 % of cells
+    assert reply["voxel_size_m"] == pytest.approx(VOXEL)
+    assert reply["size"] == pytest.approx([1.4, 0.5, 0.36]) and reply["frame_id"] == FRAME
+    assert reply["last_image_stamp_ns"] == offline.stamps_ns[-1]
+    assert not missing["success"] and "not active" in missing["message"]
+
+
+def test_200_calls_from_two_threads_during_playback_are_consistent(node, ros2_env, tmp_path, smoke_dir):
+    player = _play(ros2_env, smoke_dir / f"{NAME}.bag", "--wait-subscribers", "1", wait=False)
+    out = tmp_path / "hammer.npz"
+    summary = _client(ros2_env, "hammer", FRAME, 2, 100, out)
+    assert player.wait(timeout=120) == 0
+    assert summary == {"replies": 200, "errors": []}
+    replies = np.load(out)
+    assert replies["success"].all()
+    counts = set(replies["counts"].tolist())
+    assert len(counts) > 5, f"calls did not overlap the playback: {sorted(counts)}"
+    prefixes = offline_prefixes(
+        smoke_dir / f"{NAME}.bag", smoke_dir / f"{NAME}.yaml", "assisted", PARAMS["assisted"], counts
+    )
+    for count, D in zip(replies["counts"], replies["projections"], strict=True):
+        np.testing.assert_array_equal(D, prefixes[int(count)])
+
+
+def test_tf_static_published_before_the_node_starts_is_received(ros2_env, tmp_path, smoke_dir):
+    bag = smoke_dir / f"{NAME}.bag"
+    static = _play(ros2_env, bag, "--topics", "/tf_static", "--linger", "120", wait=False)
+    try:
+        time.sleep(2.0)  # published and held (transient-local) before the node exists
+        node = Node(ros2_env, tmp_path)
+        try:
+            _play(ros2_env, bag, "--topics", "/tf", "/camera_info", "/image_rect", "--wait-subscribers", "1")
+            reply, D = _call(ros2_env, tmp_path)
+        finally:
+            node.stop()
+    finally:
+        _stop(static)
+    assert reply["images_integrated"] == 49, node.log_path.read_text()[-2000:]
+    np.testing.assert_array_equal(D, _offline(smoke_dir).model.projection())
+
+
+def test_bag_played_twice_resets_and_reports(node, ros2_env, tmp_path, smoke_dir):
+    _play(ros2_env, smoke_dir / f"{NAME}.bag", "--wait-subscribers", "1")
+    _play(ros2_env, smoke_dir / f"{NAME}.bag", "--wait-subscribers", "1")  # a new player: discovery first
+    reply, D = _call(ros2_env, tmp_path)
+    assert reply["resets"] == 1 and reply["images_integrated"] == 49, reply
+    np.testing.assert_array_equal(D, _offline(smoke_dir).model.projection())
+
+
+def test_reset_and_manage_compartments(node, ros2_env, tmp_path, smoke_dir):
+    _play(ros2_env, smoke_dir / f"{NAME}.bag", "--rate", "4", "--wait-subscribers", "1")
+    added = _client(ros2_env, "manage", "add", "shelf_1", 2.0, 0.6, 2.0)
+    assert added["success"] and set(added["active"]) == {FRAME, "shelf_1"}
+    refused = _client(ros2_env, "manage", "add", "shelf_1", 1.0, 1.0)
+    assert not refused["success"] and "size" in refused["message"]
+    assert _call(ros2_env, tmp_path, "shelf_1")[0]["images_integrated"] == 0
+    assert _call(ros2_env, tmp_path)[0]["images_integrated"] > 0
+    assert _client(ros2_env, "reset", FRAME)["success"]
+    assert _call(ros2_env, tmp_path)[0]["images_integrated"] == 0
+    assert _client(ros2_env, "manage", "remove", "shelf_1")["active"] == [FRAME]
+
+
+def test_a_nan_tf_and_a_malformed_image_are_counted_and_the_node_goes_on(node, ros2_env, tmp_path, smoke_dir):
+    import bagedit
+
+    def edit(topic, n, msg):
+        if topic == "/tf" and n in (12, 13):
+            return bagedit.with_transform(msg, 0, translation=(float("nan"), 0.0, 0.0))
+        if topic == "/image_rect" and n == 7:
+            return bagedit.replace(msg, data=msg.data[:100])  # shorter than step x height
+        return msg
+
+    bad = bagedit.rewrite(smoke_dir / f"{NAME}.bag", tmp_path / "bad.bag", edit)
+    _play(ros2_env, bad, "--wait-subscribers", "1")
+    found = _client(ros2_env, "diagnostics", 30, "problem_bad_tf", "problem_broken_image")
+    assert found, "no /diagnostics with both problems counted"
+    assert node.proc.poll() is None  # still running
+    reply, _ = _call(ros2_env, tmp_path)
+    assert 40 <= reply["images_integrated"] <= 48  # the broken image, and any the refused tf left uncovered
+
+
+def test_sim_time_latched_outputs_and_a_ros2_bag(ros2_env, tmp_path, smoke_dir):
+    """use_sim_time follows the player's /clock; the projection image and the surface cloud reach a
+    subscriber that joins after playback; a ROS 2 (mcap) bag of the same recording plays alike."""
+    spec = DATASETS["smoke"]
+    simulate_recording(tmp_path / "ros2", spec, "realistic", "left", "2-boxes", fmt="ros2")
+    node = Node(ros2_env, tmp_path, "fused", extra="    use_sim_time: true\n    publish_rate_hz: 5.0\n")
+    try:
+        _play(ros2_env, tmp_path / "ros2" / NAME, "--wait-subscribers", "1")
+        diagnostics = _client(ros2_env, "diagnostics", 30, "images_integrated", "latency_ms_median")
+        reply, D = _call(ros2_env, tmp_path)
+        picture = _client(ros2_env, "latched", f"/scene_aggregator/projection/{FRAME}", "image", 30)
+        cloud = _client(ros2_env, "latched", f"/scene_aggregator/cloud/{FRAME}", "cloud", 30)
+    finally:
+        node.stop()
+    offline = _offline(smoke_dir, "fused")
+    assert reply["images_integrated"] == 49
+    np.testing.assert_array_equal(D, offline.model.projection())
+    # the node's clock is the bag's: its diagnostics carry a recorded stamp, not today's
+    assert offline.stamps_ns[0] - 5e9 <= diagnostics["stamp_ns"] <= offline.stamps_ns[-1] + 5e9
+    assert picture["frame_id"] == FRAME and (picture["height"], picture["width"]) == D.shape[::-1]  # front view
+    assert cloud["frame_id"] == FRAME and cloud["width"] > 100
+    assert cloud["fields"] == ["x", "y", "z", "normal_x", "normal_y", "normal_z"]
+    assert cloud["finite"] and cloud["normals_unit"]
