@@ -91,3 +91,32 @@ def test_ros2_parameters_that_clash_or_are_no_file_name_are_refused():
         from_ros2_parameters({"parameters.voxel_size_m": 0.01, "parameters": 3})
     with pytest.raises(ConfigError, match="config: expected a file name"):
         from_ros2_parameters({"config": 5})
+
+
+def test_the_example_settings_load(tmp_path):
+    """examples/node.yaml as a config file, examples/node_ros2.yaml as ROS 2 reads a params file
+    (nested mappings become dotted names)."""
+    import yaml
+
+    from shelfscan.compartment import load_compartments
+    from shelfscan.ros.settings import from_ros2_parameters, parse_settings
+
+    from conftest import ROOT
+
+    settings = load_settings(ROOT / "examples" / "node.yaml", None)
+    assert settings.approach == "fused" and settings.compartments[0].frame_id == "rack_a_c3"
+
+    def flatten(mapping, prefix=""):
+        out = {}
+        for key, value in mapping.items():
+            if isinstance(value, dict):
+                out.update(flatten(value, f"{prefix}{key}."))
+            else:
+                out[prefix + key] = value
+        return out
+
+    ros2 = yaml.safe_load((ROOT / "examples" / "node_ros2.yaml").read_text())["scene_aggregator"]["ros__parameters"]
+    _, nested = from_ros2_parameters(flatten(ros2))
+    from_ros2 = parse_settings(nested, "node_ros2.yaml")
+    assert from_ros2.compartments == settings.compartments and from_ros2.parameters == settings.parameters
+    assert load_compartments(ROOT / "examples" / "compartments.yaml")[0].frame_id == "shelf_1_c2"

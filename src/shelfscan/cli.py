@@ -138,10 +138,33 @@ def cmd_evaluate(args) -> int:
         "within_voxel_analytic_interior",
         "travel_estimated_m",
         "travel_true_m",
+        "box_recall",
+        "pick_success",
     ]
     if args.reference:
         columns.append("mismatch_reference")
     print_table(rows, columns)
+    return 0
+
+
+def cmd_detect(args) -> int:
+    from shelfscan.config import DetectParams
+    from shelfscan.run import detect_run
+
+    values = {}
+    if args.params:
+        values = load_yaml(args.params)
+    found = detect_run(args.run_dir, make_params(DetectParams, values, str(args.params or "detector parameters")))
+    rows = [
+        {"compartment": frame_id, "box": n, **face.to_json()}
+        for frame_id, faces in found.items()
+        for n, face in enumerate(faces)
+    ]
+    print_table(rows, ["compartment", "box", "x_min_m", "x_max_m", "z_min_m", "z_max_m", "distance_m", "confidence"])
+    print(
+        f"{sum(len(f) for f in found.values())} boxes in {len(found)} compartment(s); "
+        "boxes.json beside each projection.npy"
+    )
     return 0
 
 
@@ -322,6 +345,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recording", type=Path, required=True, help="the recording's NAME.yaml")
     p.add_argument("--reference", type=Path, help="a projection.npy to compare against (e.g. the ideal run's)")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser(
+        "detect", help="find the visible box front faces and pick points in a run's projections (boxes.json)"
+    )
+    p.add_argument("run_dir", type=Path, help="a reconstruct --out folder")
+    p.add_argument("--params", type=Path, help="YAML mapping of the detector's parameters (config.DetectParams)")
+    p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser("sweep", help="run a parameter grid over a dataset into a resumable SQLite store")
     p.add_argument("dataset_dir", type=Path)

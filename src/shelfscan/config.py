@@ -274,6 +274,34 @@ class ReplayOptions:
         check_ranges(self)
 
 
+@dataclass(frozen=True, kw_only=True)
+class DetectParams:
+    """The box detector on a compartment's front-side map (detection/boxes.py)."""
+
+    # neighbouring cells further apart in depth than this (and at least 2 voxels, the map's own
+    # quantisation) belong to different surfaces
+    depth_step_m: float = 0.01
+    # cells this close to the back panel (or beyond: nothing seen) are background
+    back_margin_m: float = 0.03
+    # cells this close to the front side that touch the map's border are boards or pillars
+    structure_depth_m: float = 0.005
+    min_face_m: float = 0.03  # a face narrower or lower than this is noise
+    min_fill: float = 0.5  # share of its bounding box a face's cells must cover
+    pick_tolerance_m: float = 0.010  # scoring: a pick point within this in x, z and depth is pickable
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "depth_step_m": "(0, 1]",
+        "back_margin_m": "[0, 1]",
+        "structure_depth_m": "[0, 1]",
+        "min_face_m": "(0, 10]",
+        "min_fill": "(0, 1]",
+        "pick_tolerance_m": "(0, 1]",
+    }
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+
+
 def make_params(cls, values: Any, where: str):
     """A parameter record from a mapping (YAML, ROS parameters, --set), naming any bad field."""
     if values is None:

@@ -13,12 +13,14 @@ import numpy as np
 
 from shelfscan import code_version
 from shelfscan.compartment import Compartment
-from shelfscan.config import ReplayOptions, check_ranges, params_to_dict
+from shelfscan.config import DetectParams, ReplayOptions, check_ranges, params_to_dict
+from shelfscan.detection.boxes import BoxFace, detect_boxes
 from shelfscan.errors import ConfigError, InputError
 from shelfscan.evaluation.evaluate import Truth, score
 from shelfscan.files import writable_folder
 from shelfscan.io import outputs, tum
 from shelfscan.io.tum_rgbd import is_tum_folder
+from shelfscan.recon.grid import VoxelGrid
 from shelfscan.replay import Checkpoint, RecordingCache, ReplayResult, replay, replay_tum, resume
 
 
@@ -220,3 +222,39 @@ def _summary(result: ReplayResult, state, D: np.ndarray | None, projection_s: fl
         "shared_prefix": result.shared,
         "per_frame": [{"stamp_ns": s, **d} for s, d in zip(state.stamps_ns, state.diagnostics)],
     }
+
+
+def detect_run(run_dir: Path | str, params: DetectParams = DetectParams()) -> dict[str, list[BoxFace]]:
+    """The reference box detector on each compartment folder of a `reconstruct --out` folder:
+    boxes.json beside its projection.npy. Returns the faces per compartment."""
+    from shelfscan.evaluation.evaluate import run_folders
+
+    found = {}
+    for folder in run_folders(Path(run_dir)):
+        summary = outputs.read_json(folder / "summary.json")
+        compartment_entry = summary.get("compartment")
+        if not compartment_entry:
+            continue  # a TUM folder's volume is no compartment
+        try:
+            compartment = Compartment(compartment_entry["frame_id"], *map(float, compartment_entry["size"]))
+            voxel_size_m = float(summary["parameters"]["voxel_size_m"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise InputError(f"{folder / 'summary.json'}: no compartment or voxel size ({err})") from None
+        try:
+            D = np.load(folder / "projection.npy")
+        except (OSError, ValueError) as err:
+            raise InputError(f"{folder / 'projection.npy'}: cannot read ({err})") from err
+        faces = detect_boxes(D, VoxelGrid.for_compartment(compartment, voxel_size_m), compartment, params)
+        outputs.write_json(
+            folder / "boxes.json",
+            {
+                "compartment": compartment.to_yaml_entry(),
+                "voxel_size_m": voxel_size_m,
+                "detector": params_to_dict(params),
+                "boxes": [face.to_json() for face in faces],
+            },
+        )
+        found[compartment.frame_id] = faces
+    if not found:
+        raise InputError(f"{run_dir}: no compartment's projection here")
+    return found

@@ -3,16 +3,19 @@ the sweep call) or from a run's folder (evaluate_run, what `shelfscan evaluate` 
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from shelfscan.config import DetectParams
+from shelfscan.detection.boxes import detect_boxes
 from shelfscan.errors import InputError
 from shelfscan.evaluation import metrics
+from shelfscan.evaluation.boxes import score_detection
 from shelfscan.files import load_yaml
 from shelfscan.io import outputs, tum
+from shelfscan.recon.grid import VoxelGrid
 from shelfscan.sim.datasets import scene_from_yaml
 from shelfscan.sim.scene import Scene, analytic_projection, edge_mask
 
@@ -91,11 +94,29 @@ def score(
         "travel_estimated_m": metrics.travel_length(poses),
         "travel_true_m": metrics.true_travel(stamps_ns, truth.gt_stamps_ns, truth.gt_poses),
     }
+    entry.update(box_scores(truth, D, voxel_size_m))
     if reference is not None:
         if reference.shape != D.shape:
             raise InputError(f"reference projection: shape {reference.shape} differs from the run's {D.shape}")
         entry["mismatch_reference"] = metrics.mismatch_ratio(D, reference)
     return entry
+
+
+def box_scores(truth: Truth, D: np.ndarray, voxel_size_m: float, params: DetectParams = DetectParams()) -> dict:
+    """The reference detector on the map, scored against the scene's visible faces: the sweep's
+    columns (box_precision, box_recall, pick_success, region_*) and the whole record ("boxes")."""
+    compartment = truth.scene.params.compartment
+    grid = VoxelGrid.for_compartment(compartment, voxel_size_m)
+    scores = score_detection(detect_boxes(D, grid, compartment, params), truth.scene, voxel_size_m, params)
+    faces, regions = scores["faces"], scores["regions"]
+    return {
+        "box_precision": faces["precision"],
+        "box_recall": faces["recall"],
+        "pick_success": faces["pick_success"],
+        "region_recall": regions["recall"],
+        "region_pick_success": regions["pick_success"],
+        "boxes": scores,
+    }
 
 
 def load_reference(path: Path | str | None) -> np.ndarray | None:
@@ -108,11 +129,7 @@ def load_reference(path: Path | str | None) -> np.ndarray | None:
 
 
 def _load_run(folder: Path) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
-    summary_path = folder / "summary.json"
-    try:
-        summary = json.loads(summary_path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise InputError(f"{summary_path}: cannot read the run summary ({err})") from err
+    summary = outputs.read_json(folder / "summary.json")
     try:
         D = np.load(folder / "projection.npy")
     except (OSError, ValueError) as err:

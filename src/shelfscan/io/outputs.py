@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from shelfscan.compartment import Compartment
+from shelfscan.errors import InputError
 
 
 def front_view(D: np.ndarray) -> np.ndarray:
@@ -103,6 +104,14 @@ def read_ply(path: Path | str) -> dict[str, np.ndarray]:
     names = [line.split()[-1] for line in lines if line.startswith("property float")]
     rows = np.frombuffer(data[end:], dtype=[(n, "<f4") for n in names], count=count)
     return {n: rows[n] for n in names}
+
+
+def read_json(path: Path | str) -> dict:
+    """A run's JSON file (summary.json, metrics.json); an unreadable one is one InputError."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise InputError(f"{path}: cannot read ({err})") from err
 
 
 def write_json(path: Path | str, payload: dict) -> None:

@@ -20,6 +20,12 @@ SCORES = (
     "travel_estimated_m",
     "travel_true_m",
     "frames_integrated",
+    # box detection on the map (evaluation/boxes.py): per face, and per region of touching faces
+    "box_precision",
+    "box_recall",
+    "pick_success",
+    "region_recall",
+    "region_pick_success",
 )
 METRICS = (
     *SCORES,
@@ -61,6 +67,11 @@ class Store:
             columns = ", ".join(f"{c} {types.get(c, 'TEXT')}" for c in BASE_COLUMNS[1:])
             metrics = ", ".join(f"{m} REAL" for m in METRICS)
             self.db.execute(f"CREATE TABLE IF NOT EXISTS runs (key TEXT PRIMARY KEY, {columns}, {metrics})")
+            # a store made before a score existed gains its column (empty for the runs it holds)
+            have = {row[1] for row in self.db.execute("PRAGMA table_info(runs)")}
+            for metric in METRICS:
+                if metric not in have and create:
+                    self.db.execute(f"ALTER TABLE runs ADD COLUMN {metric} REAL")
             self.db.commit()
         except (sqlite3.DatabaseError, OSError) as err:
             raise InputError(f"{self.path}: not a usable SQLite results store ({err})") from err

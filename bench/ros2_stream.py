@@ -1,0 +1,137 @@
+"""The ROS 2 node under a camera's stream: one thesis scan (640x480 depth at 30 Hz) played at recorded
+speed by `shelfscan play` into the ROS 2 node (Fused, 4 mm unless told), player and node in their
+own processes over Fast DDS on loopback, as on a robot.
+
+Prints and writes (bench/results/ros2-stream.md): images played, received, integrated, dropped by
+the queue and lost in transport, latency from receipt to integration (median, max), and the
+baseline measured in the same run: the same bag through offline `reconstruct` (its seconds per
+image against the stream's 33 ms).
+
+    python bench/ros2_stream.py [--approach fused] [--voxel 0.004] [--recording realistic_left_4-boxes]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from shelfscan.compartment import load_compartments
+from shelfscan.recon.approaches import approach
+from shelfscan.run import run_recording
+from shelfscan.sim.datasets import ensure_recordings
+
+ROOT = Path(__file__).resolve().parent.parent
+VENV = ROOT / ".venv-ros2" / "bin"
+OUT = ROOT / "bench" / "out" / "thesis"
+
+
+def _client(env, *args) -> dict:
+    proc = subprocess.run(
+        [str(VENV / "python"), str(ROOT / "tests" / "ros2_client.py"), *map(str, args)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    if proc.returncode:
+        raise SystemExit(proc.stderr[-2000:])
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--approach", default="fused")
+    parser.add_argument("--voxel", type=float, default=0.004)
+    parser.add_argument("--recording", default="realistic_left_4-boxes")
+    args = parser.parse_args()
+    if not (VENV / "shelfscan").exists():
+        raise SystemExit("the ROS 2 venv is missing: make ros2")
+    ensure_recordings(OUT, "thesis", [args.recording])
+    bag, recording_yaml = OUT / f"{args.recording}.bag", OUT / f"{args.recording}.yaml"
+    compartment = load_compartments(recording_yaml)[0]
+    params = approach(args.approach).params_type(voxel_size_m=args.voxel)
+
+    # baseline, same machine, same run: offline reconstruct of the bag
+    start = time.perf_counter()
+    offline = run_recording(bag, approach=args.approach, params=params, compartments=[compartment])
+    offline_s = time.perf_counter() - start
+    images = offline.summaries[compartment.frame_id]["frames"]["in_recording"]
+
+    env = {
+        **{k: v for k, v in os.environ.items() if not k.startswith(("ROS_", "RMW_"))},
+        "ROS_DOMAIN_ID": str(1 + os.getpid() % 100),
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+        "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp",
+    }
+    config = OUT / "bench_node.yaml"
+    config.write_text(
+        f"approach: {args.approach}\nparameters: {{voxel_size_m: {args.voxel}}}\n"
+        f"compartments: [{{frame_id: {compartment.frame_id}, size: [{compartment.width_m}, "
+        f"{compartment.depth_m}, {compartment.height_m}]}}]\n"
+    )
+    node = subprocess.Popen(
+        [str(VENV / "shelfscan"), "node", "--config", str(config)],
+        env=env,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        if not _client(env, "wait-service", "/req_agg_scene_data", 120)["available"]:
+            raise SystemExit("the node did not come up")
+        start = time.perf_counter()
+        player = subprocess.run(
+            [str(VENV / "shelfscan"), "play", str(bag), "--wait-subscribers", "1"],
+            env=env,
+            capture_output=True,
+            text=True,
+        )
+        play_s = time.perf_counter() - start
+        if player.returncode:
+            raise SystemExit(player.stderr[-2000:])
+        time.sleep(3.0)
+        status = _client(env, "diagnostics", 30, "images_integrated", "received_image")
+    finally:
+        os.killpg(node.pid, signal.SIGINT)
+        node.wait(timeout=20)
+    lost = sum(int(v) for k, v in status.items() if k.startswith("lost_"))
+    rows = [
+        ("images in the bag", images),
+        ("images received by the node", status.get("received_image")),
+        ("images integrated", status.get("images_integrated")),
+        ("dropped (queue full)", status.get("dropped_queue_full")),
+        ("lost in transport (all topics)", lost),
+        ("skipped", sum(int(v) for k, v in status.items() if k.startswith("skipped_"))),
+        ("latency receipt -> integrated, median ms", status.get("latency_ms_median")),
+        ("latency receipt -> integrated, max ms", status.get("latency_ms_max")),
+        ("playback wall s", f"{play_s:.1f}"),
+        ("baseline: offline reconstruct, ms per image", f"{offline_s / images * 1e3:.1f}"),
+        ("stream budget, ms per image (30 Hz)", "33.3"),
+    ]
+    machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    lines = [
+        f"# ROS 2 node under a 640x480 30 Hz stream: {args.approach}, {args.voxel * 1e3:g} mm, {args.recording}",
+        "",
+        f"Machine: {machine}. Command: `make bench-ros2` (bench/ros2_stream.py).",
+        "Player and node in separate processes, Fast DDS on loopback; the baseline ran in the same run.",
+        "",
+        "| quantity | value |",
+        "|---|---:|",
+        *[f"| {name} | {value} |" for name, value in rows],
+        "",
+    ]
+    text = "\n".join(lines)
+    print(text)
+    (ROOT / "bench" / "results" / "ros2-stream.md").write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
