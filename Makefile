@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 
 ROS2_VENV := .venv-ros2
 
-.PHONY: demo test lint fuzz ros2 bench-ros2 bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
+.PHONY: demo test lint fuzz ros2 bench-ros2 bench-detect bench-picking bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON_SYS) -m venv --system-site-packages $(VENV)
@@ -55,6 +55,14 @@ bench-peers: $(STAMP)
 # the ROS 2 node fed a 640x480 stream at 30 Hz (Fused, 4 mm): images received vs integrated, latency
 bench-ros2: $(STAMP) ros2
 	$(PY) bench/ros2_stream.py
+
+# box detection's ms per compartment map (budget 5 ms at 4 mm)
+bench-detect: $(STAMP)
+	$(PY) bench/detect.py
+
+# pick success per approach and voxel size on the thesis set and the detection arrangements
+bench-picking: $(STAMP)
+	$(PY) bench/picking.py
 
 # where a KinectFusion frame's time goes, kernel by kernel
 bench-kinfu: $(STAMP)

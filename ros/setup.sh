@@ -22,9 +22,13 @@ if [ -n "$missing" ]; then
 fi
 out=build/ros/python/shelfscan_msgs
 rm -rf "$out"
-mkdir -p "$out/srv"
-includes="-Ishelfscan_msgs:ros/shelfscan_msgs/srv -Isensor_msgs:/usr/share/sensor_msgs/msg
+mkdir -p "$out/srv" "$out/msg"
+includes="-Ishelfscan_msgs:ros/shelfscan_msgs/msg -Isensor_msgs:/usr/share/sensor_msgs/msg
           -Igeometry_msgs:/usr/share/geometry_msgs/msg -Istd_msgs:/usr/share/std_msgs/msg"
+for msg in ros/shelfscan_msgs/msg/*.msg; do
+  /usr/bin/python3 /usr/lib/genpy/genmsg_py.py -p shelfscan_msgs $includes -o "$out/msg" "$msg"
+done
+/usr/bin/python3 /usr/lib/genpy/genmsg_py.py --initpy -p shelfscan_msgs -o "$out/msg"
 for srv in ros/shelfscan_msgs/srv/*.srv; do
   /usr/bin/python3 /usr/lib/genpy/gensrv_py.py -p shelfscan_msgs $includes -o "$out/srv" "$srv"
 done

@@ -4,6 +4,7 @@ process (the test suite's venv has ROS 1, whose module names the ROS 2 wheels sh
     python ros2_client.py wait-service NAME TIMEOUT_S
     python ros2_client.py call FRAME OUT.npz             the projection and the reply's fields
     python ros2_client.py hammer FRAME THREADS CALLS OUT.npz   calls from THREADS threads at once
+    python ros2_client.py detect FRAME                   the boxes of ~/detect_boxes
     python ros2_client.py reset FRAME
     python ros2_client.py manage add|remove FRAME [W D H]
     python ros2_client.py diagnostics TIMEOUT_S KEY...   the first /diagnostics holding every KEY
@@ -23,7 +24,7 @@ import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from shelfscan_msgs.srv import ManageCompartments, ReqAggSceneData, ResetCompartment
+from shelfscan_msgs.srv import DetectBoxes, ManageCompartments, ReqAggSceneData, ResetCompartment
 
 NODE = "/scene_aggregator"
 
@@ -103,6 +104,27 @@ def main(argv: list[str]) -> dict:
             projections=np.stack([r[2] for r in replies]) if replies else np.zeros((0, 0, 0), np.float32),
         )
         return {"replies": len(replies), "errors": errors}
+    if command == "detect":
+        request = DetectBoxes.Request(compartment_frame_id=args[0])
+        reply = _call(node, DetectBoxes, f"{NODE}/detect_boxes", request)
+        boxes = [
+            {
+                "x_min_m": b.x_min_m,
+                "x_max_m": b.x_max_m,
+                "z_min_m": b.z_min_m,
+                "z_max_m": b.z_max_m,
+                "distance_m": b.distance_m,
+                "confidence": b.confidence,
+                "pick_point": [b.pick_point.x, b.pick_point.y, b.pick_point.z],
+            }
+            for b in reply.boxes
+        ]
+        return {
+            "success": reply.success,
+            "message": reply.message,
+            "images_integrated": reply.images_integrated,
+            "boxes": boxes,
+        }
     if command == "reset":
         reply = _call(
             node, ResetCompartment, f"{NODE}/reset_compartment", ResetCompartment.Request(compartment_frame_id=args[0])

@@ -34,3 +34,26 @@ def offline_prefixes(bag: Path, recording_yaml: Path, approach: str, params, cou
             if n in counts:
                 out[n] = agg.snapshot(FRAME).projection
     return out
+
+
+BOX_FIELDS = ("x_min_m", "x_max_m", "z_min_m", "z_max_m", "distance_m", "confidence")
+
+
+def box_numbers(box: dict) -> list[float]:
+    """A box as a flat list of numbers (pytest.approx compares no nested values)."""
+    return [box[k] for k in BOX_FIELDS] + list(box["pick_point"])
+
+
+def offline_boxes(state) -> list[dict]:
+    """The detector on an offline state's projection, as the node's ~detect_boxes reports it."""
+    from shelfscan.detection.boxes import detect_boxes
+    from shelfscan.recon.grid import VoxelGrid
+
+    compartment = state.compartment
+    grid = VoxelGrid.for_compartment(compartment, state.model.grid.voxel_size_m)
+    out = []
+    for face in detect_boxes(state.model.projection(), grid, compartment):
+        entry = {k: v for k, v in face.to_json().items() if k != "pick_point_m"}
+        x, z, d = face.pick_point
+        out.append({**entry, "pick_point": [x, compartment.depth_m / 2 - d, z]})
+    return out

@@ -32,7 +32,12 @@ def test_report_has_every_thesis_table_and_figure(report):
     page = report.read_text()
     for number in ("4.1", "4.2", "4.3", "4.4", "4.5", "4.6", "4.7", "4.8", "4.9"):
         assert f"Table {number}:" in page
-    assert page.count("<table>") == 10  # Tables 4.1-4.9 and the drift table
+    assert page.count("<table>") == 12  # Tables 4.1-4.9, the drift table, pick success and its ATE classes
+    pick = page[page.index("Box detection and pick success") :]
+    assert "pick success, faces [%]" in pick and "ATE &lt; 5 cm class predict" in pick
+    assert all(
+        f"<tr class='pick'><th>{a}</th><td>10 mm</td>" in pick for a in ("assisted", "kinfu")
+    )  # the grid's approaches
     for figure in (
         "fig4_1_mismatch.png",
         "fig4_4_ate_bands.png",
@@ -83,4 +88,4 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
     expected = int(re.search(r'data-images="(\d+)"', body.group(0)).group(1))
     loaded = re.search(r'data-images-loaded="(\d+)"', body.group(0))
     assert expected >= 5 and loaded and int(loaded.group(1)) == expected
-    assert proc.stdout.count("<table>") == 10
+    assert proc.stdout.count("<table>") == 12

@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from ros_offline import FRAME, offline_prefixes, offline_state
+from ros_offline import FRAME, box_numbers, offline_boxes, offline_prefixes, offline_state
 
 from shelfscan.config import AssistedParams, FusedParams
 from shelfscan.sim.datasets import DATASETS, simulate_recording
@@ -127,9 +127,16 @@ def test_projection_after_playback_equals_offline_reconstruct(ros2_env, tmp_path
         _play(ros2_env, smoke_dir / f"{NAME}.bag", "--wait-subscribers", "1")
         reply, D = _call(ros2_env, tmp_path)
         missing, _ = _call(ros2_env, tmp_path, "no_such_compartment")
+        boxes = _client(ros2_env, "detect", FRAME)
+        no_boxes = _client(ros2_env, "detect", "no_such_compartment")
     finally:
         node.stop()
     offline = _offline(smoke_dir, approach)
+    assert boxes["success"] and boxes["images_integrated"] == 49 and not no_boxes["success"]
+    expected = offline_boxes(offline)
+    assert len(boxes["boxes"]) == len(expected) >= 1
+    for got, want in zip(boxes["boxes"], expected, strict=True):
+        assert box_numbers(got) == pytest.approx(box_numbers(want), abs=1e-6)
     assert reply["success"] and reply["images_integrated"] == offline.frames_integrated == 49, reply
     np.testing.assert_array_equal(D, offline.model.projection())  # 100 % of cells
     assert reply["voxel_size_m"] == pytest.approx(VOXEL)

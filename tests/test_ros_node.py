@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_offline import offline_prefixes, offline_state
+from ros_offline import BOX_FIELDS, box_numbers, offline_boxes, offline_prefixes, offline_state
 
 from shelfscan.config import AssistedParams
 
@@ -158,6 +158,15 @@ def test_projection_after_playback_equals_offline_reconstruct(node, ros_env, smo
     )
     assert reply.last_image_stamp.to_nsec() == offline.stamps_ns[-1]
     assert not _call("no_such_compartment").success
+    detect = rospy.ServiceProxy("/scene_aggregator/detect_boxes", srv.DetectBoxes)
+    found = detect("shelf_1_c2")
+    assert found.success and found.images_integrated == 49 and not detect("no_such_compartment").success
+    expected = offline_boxes(offline)
+    assert len(found.boxes) == len(expected)
+    for got, want in zip(found.boxes, expected, strict=True):
+        p = got.pick_point
+        values = {k: getattr(got, k) for k in BOX_FIELDS} | {"pick_point": [p.x, p.y, p.z]}
+        assert box_numbers(values) == pytest.approx(box_numbers(want), abs=1e-6)
 
 
 def test_200_calls_from_two_threads_during_playback_are_consistent(node, ros_env, smoke_dir):

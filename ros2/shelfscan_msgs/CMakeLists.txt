@@ -7,7 +7,8 @@ find_package(builtin_interfaces REQUIRED)
 find_package(geometry_msgs REQUIRED)
 find_package(sensor_msgs REQUIRED)
 rosidl_generate_interfaces(${PROJECT_NAME}
-  "srv/ReqAggSceneData.srv" "srv/ResetCompartment.srv" "srv/ManageCompartments.srv"
+  "msg/BoxFace.msg"
+  "srv/ReqAggSceneData.srv" "srv/ResetCompartment.srv" "srv/ManageCompartments.srv" "srv/DetectBoxes.srv"
   DEPENDENCIES builtin_interfaces geometry_msgs sensor_msgs)
 ament_export_dependencies(rosidl_default_runtime)
 ament_package()

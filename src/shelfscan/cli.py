@@ -298,7 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="write the thesis's test scans (or the smoke set) as bags")
     p.add_argument("out_dir", type=Path)
-    p.add_argument("--dataset", choices=["thesis", "smoke"], default="thesis")
+    p.add_argument("--dataset", choices=["thesis", "smoke", "picking"], default="thesis")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--format", choices=["ros1", "ros2", "ros2-sqlite3"], default="ros1")
     p.add_argument("--only", nargs="+", metavar="NAME", help="write only these recordings")

@@ -19,9 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shelfscan.aggregator import Snapshot
 from shelfscan.compartment import Compartment
+from shelfscan.detection.boxes import BoxFace, detect_boxes
 from shelfscan.errors import ShelfscanError, SkipReason
 from shelfscan.live import LiveAggregator, warm_up
+from shelfscan.recon.grid import VoxelGrid
 from shelfscan.ros.settings import NodeSettings
 
 NODE_NAME = "scene_aggregator"
@@ -186,6 +189,19 @@ class NodeCore:
         except ShelfscanError as err:
             return False, str(err), list(agg.states)
         return True, "", list(agg.states)
+
+    def detect(self, frame_id: str) -> tuple[Snapshot, list[BoxFace]]:
+        """The box faces of one compartment's current map (a consistent snapshot)."""
+        frame_id = frame_id.lstrip("/")
+        snapshot = self.aggregator.snapshot(frame_id)
+        compartment = self.compartment(frame_id)
+        grid = VoxelGrid.for_compartment(compartment, self.aggregator.params.voxel_size_m)
+        return snapshot, detect_boxes(snapshot.projection, grid, compartment, self.settings.detect)
+
+    def pick_point_C(self, frame_id: str, face: BoxFace) -> tuple[float, float, float]:
+        """A face's pick point as a point of the compartment frame (y: the face's plane)."""
+        x, z, distance = face.pick_point
+        return x, self.compartment(frame_id).depth_m / 2 - distance, z
 
     # --- diagnostics -------------------------------------------------------------------------
     def status(self) -> list[CompartmentStatus]:

@@ -18,7 +18,7 @@ class SceneAggregatorNode:
         import rospy
         from diagnostic_msgs.msg import DiagnosticArray
         from sensor_msgs.msg import CameraInfo, Image
-        from shelfscan_msgs.srv import ManageCompartments, ReqAggSceneData, ResetCompartment
+        from shelfscan_msgs.srv import DetectBoxes, ManageCompartments, ReqAggSceneData, ResetCompartment
         from tf2_msgs.msg import TFMessage
 
         self.rospy = rospy
@@ -38,6 +38,7 @@ class SceneAggregatorNode:
         rospy.Service("req_agg_scene_data", ReqAggSceneData, self._serve_projection)
         rospy.Service("~reset_compartment", ResetCompartment, self._serve_reset)
         rospy.Service("~manage_compartments", ManageCompartments, self._serve_manage)
+        rospy.Service("~detect_boxes", DetectBoxes, self._serve_detect)
         if settings.publish_rate_hz > 0:
             rospy.Timer(rospy.Duration(1.0 / settings.publish_rate_hz), self._publish_status)
         rospy.loginfo(
@@ -87,6 +88,25 @@ class SceneAggregatorNode:
 
         success, message, active = self.core.manage(request.action, request.frame_id, request.size)
         return ManageCompartmentsResponse(success=success, message=message, active_compartments=active)
+
+    def _serve_detect(self, request):
+        from geometry_msgs.msg import Point
+        from shelfscan_msgs.msg import BoxFace
+        from shelfscan_msgs.srv import DetectBoxesResponse
+
+        frame_id = request.compartment_frame_id.lstrip("/")
+        try:
+            snapshot, faces = self.core.detect(frame_id)
+        except ShelfscanError as err:
+            return DetectBoxesResponse(success=False, message=str(err))
+        response = DetectBoxesResponse(success=True, message="", images_integrated=snapshot.frames_integrated)
+        if snapshot.last_stamp_ns is not None:
+            response.last_image_stamp = self.rospy.Time(nsecs=snapshot.last_stamp_ns)
+        for face in faces:
+            box = BoxFace(**{k: v for k, v in face.to_json().items() if k != "pick_point_m"})
+            box.pick_point = Point(*self.core.pick_point_C(frame_id, face))
+            response.boxes.append(box)
+        return response
 
     # --- output for people -------------------------------------------------------------------
     def _publish_picture(self, frame_id: str, D: np.ndarray, count: int) -> None:

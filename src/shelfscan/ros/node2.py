@@ -78,7 +78,7 @@ class SceneAggregatorNode2:
         from rclpy.event_handler import SubscriptionEventCallbacks
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import CameraInfo, Image, PointCloud2
-        from shelfscan_msgs.srv import ManageCompartments, ReqAggSceneData, ResetCompartment
+        from shelfscan_msgs.srv import DetectBoxes, ManageCompartments, ReqAggSceneData, ResetCompartment
         from tf2_msgs.msg import TFMessage
 
         self.node = node
@@ -117,6 +117,7 @@ class SceneAggregatorNode2:
         node.create_service(ReqAggSceneData, "req_agg_scene_data", self._serve_projection)
         node.create_service(ResetCompartment, "~/reset_compartment", self._serve_reset)
         node.create_service(ManageCompartments, "~/manage_compartments", self._serve_manage)
+        node.create_service(DetectBoxes, "~/detect_boxes", self._serve_detect)
         if settings.publish_rate_hz > 0:
             # a steady timer: diagnostics keep coming while a played bag's /clock stands still
             steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -156,6 +157,27 @@ class SceneAggregatorNode2:
         response.success, response.message, response.active_compartments = self.core.manage(
             request.action, request.frame_id, request.size
         )
+        return response
+
+    def _serve_detect(self, request, response):
+        from geometry_msgs.msg import Point
+        from shelfscan_msgs.msg import BoxFace
+
+        frame_id = request.compartment_frame_id.lstrip("/")
+        try:
+            snapshot, faces = self.core.detect(frame_id)
+        except ShelfscanError as err:
+            response.success, response.message = False, str(err)
+            return response
+        response.success, response.message = True, ""
+        response.images_integrated = snapshot.frames_integrated
+        if snapshot.last_stamp_ns is not None:
+            response.last_image_stamp = time_msg(snapshot.last_stamp_ns)
+        for face in faces:
+            x, y, z = self.core.pick_point_C(frame_id, face)
+            box = BoxFace(**{k: v for k, v in face.to_json().items() if k != "pick_point_m"})
+            box.pick_point = Point(x=x, y=y, z=z)
+            response.boxes.append(box)
         return response
 
     # --- output for people -------------------------------------------------------------------

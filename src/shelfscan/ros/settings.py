@@ -5,6 +5,7 @@ parameters: {voxel_size_m: 0.004, update: hits, min_hits: 3}   # the approach's 
 compartments: [{frame_id: shelf_1_c2, size: [1.4, 0.5, 0.36]}]  # the --compartments format
 topics: {image: /image_rect, camera_info: /camera_info, tf: /tf, tf_static: /tf_static}
 live: {wait_for_tf_s: 0.5, time_jump_s: 1.0}
+detect: {pick_tolerance_m: 0.01}                             # the box detector (config.DetectParams)
 queue_size: 1000          # images waiting for the integration thread; beyond it they are dropped
 publish_rate_hz: 1.0      # colour-mapped projection images and diagnostics
 
@@ -20,13 +21,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from shelfscan.compartment import Compartment, parse_compartments
-from shelfscan.config import Topics, make_params
+from shelfscan.config import DetectParams, Topics, make_params
 from shelfscan.errors import ConfigError
 from shelfscan.files import load_yaml
 from shelfscan.live import LiveParams
 from shelfscan.recon.approaches import approach as find_approach
 
-KEYS = {"approach", "parameters", "compartments", "topics", "live", "queue_size", "publish_rate_hz"}
+KEYS = {"approach", "parameters", "compartments", "topics", "live", "detect", "queue_size", "publish_rate_hz"}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -36,6 +37,7 @@ class NodeSettings:
     compartments: tuple[Compartment, ...] = ()
     topics: Topics = field(default_factory=Topics)
     live: LiveParams = field(default_factory=LiveParams)
+    detect: DetectParams = field(default_factory=DetectParams)  # the ~detect_boxes service's detector
     queue_size: int = 1000
     publish_rate_hz: float = 1.0
 
@@ -62,6 +64,7 @@ def parse_settings(data: Mapping, source: str) -> NodeSettings:
         compartments=compartments,
         topics=make_params(Topics, data.get("topics"), f"{source}: topics"),
         live=make_params(LiveParams, data.get("live"), f"{source}: live"),
+        detect=make_params(DetectParams, data.get("detect"), f"{source}: detect"),
         queue_size=int(data.get("queue_size", NodeSettings.queue_size)),
         publish_rate_hz=float(data.get("publish_rate_hz", NodeSettings.publish_rate_hz)),
     )

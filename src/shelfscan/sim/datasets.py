@@ -18,7 +18,7 @@ from shelfscan.config import Topics, params_to_dict
 from shelfscan.io import tum
 from shelfscan.io.bag_writer import RecordingWriter, bag_path
 from shelfscan.sim.robot import T_CAMERA_OPTICAL, RobotErrorParams, RobotParams, RobotRun
-from shelfscan.sim.scene import ARRANGEMENTS, Cuboid, Scene, SceneParams, build_scene
+from shelfscan.sim.scene import ARRANGEMENTS, PICKING_ARRANGEMENTS, Cuboid, Scene, SceneParams, build_scene
 from shelfscan.sim.sensor import DepthNoiseParams, SensorParams, apply_depth_noise, render_depth
 
 MODES = ("ideal", "realistic")
@@ -42,6 +42,10 @@ def recording_name(mode: str, direction: str, arrangement: str) -> str:
 DATASETS = {
     "thesis": DatasetSpec(
         "thesis", SensorParams(), tuple((m, d, a) for m in MODES for d in DIRECTIONS for a in ARRANGEMENTS)
+    ),
+    # the detection arrangements at the thesis's sensor, ideal and realistic, scanned to the left
+    "picking": DatasetSpec(
+        "picking", SensorParams(), tuple((m, "left", a) for m in MODES for a in PICKING_ARRANGEMENTS)
     ),
     # 160x120 at 10 Hz: 48 small frames a recording, made in about a second.
     "smoke": DatasetSpec(

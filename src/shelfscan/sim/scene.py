@@ -14,6 +14,10 @@ from shelfscan.compartment import Compartment
 from shelfscan.recon.grid import VoxelGrid, cell_index
 
 ARRANGEMENTS = ("empty", "1-box", "1-stack", "2-boxes", "2-stacks", "4-boxes", "4-stacks")
+# Beyond the thesis's seven, for box detection (README "Box detection"): boxes of different sizes
+# side by side, gaps narrower than a box, a box set back behind a smaller one's front (partly
+# hidden), and two boxes flush side by side (one region in the map).
+PICKING_ARRANGEMENTS = ("mixed-sizes", "narrow-gaps", "set-back", "flush-pair")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -71,9 +75,48 @@ def _box_slots(arrangement: str) -> tuple[int, int]:
     return int(count), (2 if kind.startswith("stack") else 1)
 
 
+def _box(xc: float, front_y: float, z0: float, size: tuple[float, float, float]) -> Cuboid:
+    w, d, h = size
+    return Cuboid((xc - w / 2, front_y - d, z0), (xc + w / 2, front_y, z0 + h), "box")
+
+
+def _picking_boxes(arrangement: str, params: SceneParams, rng: np.random.Generator) -> list[Cuboid]:
+    """The PICKING_ARRANGEMENTS: fixed layouts with seeded jitter of position and set-back."""
+    y_end, z_end = params.depth_m / 2, params.height_m / 2
+    lo_off, hi_off = params.box_front_offset_m
+    floor = -z_end
+    jitter = lambda: rng.uniform(-params.box_x_jitter_m, params.box_x_jitter_m)  # noqa: E731
+    front = lambda: y_end - rng.uniform(lo_off, hi_off)  # noqa: E731
+    if arrangement == "mixed-sizes":
+        sizes = [(0.30, 0.30, 0.20), (0.15, 0.25, 0.10), (0.25, 0.35, 0.30)]
+        centres = [-0.4, 0.0, 0.4]
+        return [_box(xc + jitter(), front(), floor, size) for xc, size in zip(centres, sizes, strict=True)]
+    if arrangement == "narrow-gaps":
+        w = params.box_size_m[0]
+        gaps = rng.uniform(0.02, 0.05, 3)  # narrower than a box
+        x = -(4 * w + gaps.sum()) / 2
+        boxes = []
+        for n in range(4):
+            boxes.append(_box(x + w / 2, front(), floor, params.box_size_m))
+            x += w + (gaps[n] if n < 3 else 0.0)
+        return boxes
+    if arrangement == "set-back":
+        # a small shallow box in front, a standard one behind it, half of it hidden
+        small = (0.16, 0.10, 0.08)
+        xc = -0.2 + jitter()
+        front_small = y_end - rng.uniform(0.01, 0.03)
+        behind = y_end - rng.uniform(0.14, 0.16)
+        return [_box(xc, front_small, floor, small), _box(xc + 0.1, behind, floor, params.box_size_m)]
+    if arrangement == "flush-pair":
+        w = params.box_size_m[0]
+        xc, y = 0.1 + jitter(), front()
+        return [_box(xc - w / 2, y, floor, params.box_size_m), _box(xc + w / 2, y, floor, params.box_size_m)]
+    raise ValueError(f"arrangement must be one of {ARRANGEMENTS + PICKING_ARRANGEMENTS}, got {arrangement!r}")
+
+
 def build_scene(arrangement: str, params: SceneParams, rng: np.random.Generator) -> Scene:
-    if arrangement not in ARRANGEMENTS:
-        raise ValueError(f"arrangement must be one of {ARRANGEMENTS}, got {arrangement!r}")
+    if arrangement not in ARRANGEMENTS + PICKING_ARRANGEMENTS:
+        raise ValueError(f"arrangement must be one of {ARRANGEMENTS + PICKING_ARRANGEMENTS}, got {arrangement!r}")
     x_end, y_end, z_end = params.width_m / 2, params.depth_m / 2, params.height_m / 2
     t, pw, nw = params.board_thickness_m, params.pillar_width_m, params.neighbour_width_m
     outer = x_end + pw + nw  # the shelf continues into the neighbouring compartments
@@ -86,7 +129,9 @@ def build_scene(arrangement: str, params: SceneParams, rng: np.random.Generator)
     ]
     bw, bd, bh = params.box_size_m
     lo_off, hi_off = params.box_front_offset_m
-    side_by_side, per_stack = _box_slots(arrangement)
+    if arrangement in PICKING_ARRANGEMENTS:
+        parts += _picking_boxes(arrangement, params, rng)
+    side_by_side, per_stack = _box_slots(arrangement) if arrangement in ARRANGEMENTS else (0, 0)
     for n in range(side_by_side):
         # "placed uniformly": slot centres split the width into equal parts
         xc = -x_end + (n + 0.5) * params.width_m / side_by_side
