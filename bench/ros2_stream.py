@@ -2,7 +2,7 @@
 speed by `shelfscan play` into the ROS 2 node (Fused, 4 mm unless told), player and node in their
 own processes over Fast DDS on loopback, as on a robot.
 
-Prints and writes (bench/results/ros2-stream.md): images played, received, integrated, dropped by
+Prints and writes (bench/results/ros2-stream-APPROACH-VOXEL.md): images played, received, integrated, dropped by
 the queue and lost in transport, latency from receipt to integration (median, max), and the
 baseline measured in the same run: the same bag through offline `reconstruct` (its seconds per
 image against the stream's 33 ms).
@@ -96,8 +96,19 @@ def main() -> int:
         play_s = time.perf_counter() - start
         if player.returncode:
             raise SystemExit(player.stderr[-2000:])
-        time.sleep(3.0)
-        status = _client(env, "diagnostics", 30, "images_integrated", "received_image")
+        # the node may be behind the stream: wait until it has handled every image it received
+        ended = time.perf_counter()
+        while True:
+            status = _client(env, "diagnostics", 30, "images_integrated", "received_image")
+            handled = int(status["images_integrated"]) + sum(
+                int(v) for k, v in status.items() if k.startswith(("skipped_", "dropped_"))
+            )
+            if (
+                int(status["waiting"]) == 0 and handled >= int(status["received_image"])
+            ) or time.perf_counter() > ended + 120:
+                break
+            time.sleep(0.5)
+        behind_s = time.perf_counter() - ended
     finally:
         os.killpg(node.pid, signal.SIGINT)
         node.wait(timeout=20)
@@ -109,9 +120,11 @@ def main() -> int:
         ("dropped (queue full)", status.get("dropped_queue_full")),
         ("lost in transport (all topics)", lost),
         ("skipped", sum(int(v) for k, v in status.items() if k.startswith("skipped_"))),
+        *[(f"skipped: {k[len('skipped_') :]}", v) for k, v in sorted(status.items()) if k.startswith("skipped_")],
         ("latency receipt -> integrated, median ms", status.get("latency_ms_median")),
         ("latency receipt -> integrated, max ms", status.get("latency_ms_max")),
-        ("playback wall s", f"{play_s:.1f}"),
+        ("playback wall s (with discovery and linger)", f"{play_s:.1f}"),
+        ("node done after the player, s (how far behind it ran)", f"{behind_s:.1f}"),
         ("baseline: offline reconstruct, ms per image", f"{offline_s / images * 1e3:.1f}"),
         ("stream budget, ms per image (30 Hz)", "33.3"),
     ]
@@ -129,7 +142,7 @@ def main() -> int:
     ]
     text = "\n".join(lines)
     print(text)
-    (ROOT / "bench" / "results" / "ros2-stream.md").write_text(text)
+    (ROOT / "bench" / "results" / f"ros2-stream-{args.approach}-{args.voxel * 1e3:g}mm.md").write_text(text)
     return 0
 
 

@@ -179,6 +179,15 @@ def test_tf_static_published_before_the_node_starts_is_received(ros2_env, tmp_pa
     np.testing.assert_array_equal(D, _offline(smoke_dir).model.projection())
 
 
+def test_a_best_effort_camera_is_received(node, ros2_env, tmp_path, smoke_dir):
+    """A best-effort publisher of images and camera_info (a camera driver's sensor-data QoS)."""
+    _play(ros2_env, smoke_dir / f"{NAME}.bag", "--best-effort", "--wait-subscribers", "1")
+    reply, D = _call(ros2_env, tmp_path)
+    assert reply["images_integrated"] == 49, node.log_path.read_text()[-2000:]
+    np.testing.assert_array_equal(D, _offline(smoke_dir).model.projection())
+    assert "/image_rect subscribed best-effort" in node.log_path.read_text()
+
+
 def test_bag_played_twice_resets_and_reports(node, ros2_env, tmp_path, smoke_dir):
     _play(ros2_env, smoke_dir / f"{NAME}.bag", "--wait-subscribers", "1")
     _play(ros2_env, smoke_dir / f"{NAME}.bag", "--wait-subscribers", "1")  # a new player: discovery first

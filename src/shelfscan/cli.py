@@ -238,6 +238,7 @@ def cmd_play(args) -> int:
         wait_subscribers=args.wait_subscribers,
         linger_s=args.linger,
         topics=tuple(args.topics or ()),
+        best_effort=args.best_effort,
     )
     played = play(args.bag, options, args.ros_args)
     print(f"played {played} messages of {args.bag}", file=sys.stderr)
@@ -391,6 +392,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=PlayOptions.rate, help="speed factor (default %(default)s)")
     p.add_argument("--topics", nargs="+", metavar="TOPIC", help="play only these topics (default: every topic)")
     p.add_argument("--no-clock", action="store_true", help="do not publish /clock")
+    p.add_argument(
+        "--best-effort", action="store_true", help="publish every topic but tf best-effort (as many camera drivers)"
+    )
     p.add_argument(
         "--wait-subscribers",
         type=int,

@@ -2,9 +2,10 @@
 integration thread over LiveAggregator, the services' logic, the diagnostics' values and the
 projection's image layout. Each node is a shell that turns these into its own messages.
 
-One worker thread applies every message in arrival order (tf, camera_info, images); the client
-library's callbacks only queue. Services take the aggregator's lock, so a reply is a consistent
-snapshot and images arriving meanwhile wait in the queue (or are dropped and counted when it is full).
+One worker thread applies every message in arrival order (tf, camera_info, images), all that are
+queued before it integrates; the client library's callbacks only queue. Services take the
+aggregator's lock, so a reply is a consistent snapshot; images arriving meanwhile wait (up to
+`queue_size` of them; beyond it the oldest are dropped and counted).
 """
 
 from __future__ import annotations
@@ -112,15 +113,18 @@ class NodeCore:
             try:
                 self.events.put_nowait(event)
             except queue.Full:
-                self.dropped += 1
-                if self.dropped == 1:
-                    self.log(
-                        "warn",
-                        f"{NODE_NAME}: integration queue full ({self.settings.queue_size}): image dropped "
-                        f"({SkipReason.QUEUE_FULL}; logged once, counted in /diagnostics)",
-                    )
+                self._count_dropped()
         else:
             self.events.put(event)  # tf and camera_info are small and must not be lost
+
+    def _count_dropped(self) -> None:
+        self.dropped += 1
+        if self.dropped == 1:
+            self.log(
+                "warn",
+                f"{NODE_NAME}: integration queue full ({self.settings.queue_size}): image dropped "
+                f"({SkipReason.QUEUE_FULL}; logged once, counted in /diagnostics)",
+            )
 
     def lost_messages(self, kind: str, count: int) -> None:
         """The client library reports messages of a topic lost in transport (ROS 2's message_lost)."""
@@ -132,23 +136,38 @@ class NodeCore:
             self.lost[kind] += count
 
     def _work(self) -> None:
-        live = self.live
+        """Apply every queued message (cheap: tf into the buffer, images onto the pending list),
+        then integrate what is ready: an image never waits for tf that has arrived but still
+        stands in the queue behind it (when integration falls behind, the tf it needs would)."""
         while not self._stop.is_set():
             try:
-                kind, msg, wall = self.events.get(timeout=0.05)
+                batch = [self.events.get(timeout=0.05)]
             except queue.Empty:
                 self._poll()
                 continue
-            try:
-                if kind == "image":
-                    live.on_image(msg, wall)
-                elif kind == "camera_info":
-                    live.on_camera_info(msg)
-                else:
-                    live.on_tf(msg, static=kind == "tf_static")
-                self._poll()
-            except Exception as err:  # noqa: BLE001 - one bad message must not stop the node
-                self.log("error", f"{NODE_NAME}: {kind} message not used: {err}")
+            while len(batch) < self.settings.queue_size:
+                try:
+                    batch.append(self.events.get_nowait())
+                except queue.Empty:
+                    break
+            for kind, msg, wall in batch:
+                self._apply(kind, msg, wall)
+            self._poll()
+
+    def _apply(self, kind: str, msg, wall: float) -> None:
+        live = self.live
+        try:
+            if kind == "image":
+                live.on_image(msg, wall)
+                if len(live.pending) > self.settings.queue_size:  # integration is behind: drop the oldest
+                    live.pending.popleft()
+                    self._count_dropped()
+            elif kind == "camera_info":
+                live.on_camera_info(msg)
+            else:
+                live.on_tf(msg, static=kind == "tf_static")
+        except Exception as err:  # noqa: BLE001 - one bad message must not stop the node
+            self.log("error", f"{NODE_NAME}: {kind} message not used: {err}")
 
     def _poll(self) -> None:
         received = [wall for _, _, wall in self.live.pending]

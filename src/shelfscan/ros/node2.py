@@ -1,8 +1,9 @@
 """scene_aggregator: the ROS 2 node, the ROS 1 node's behaviour and interface over rclpy, a thin
 shell over ros.core.NodeCore.
 
-QoS as ROS 2 users expect: depth images and camera_info best-effort (a best-effort subscription
-accepts reliable and best-effort publishers alike); /tf reliable; /tf_static reliable and
+QoS as ROS 2 users expect: depth images and camera_info with their publishers' reliability
+(reliable where all are, else best-effort, which accepts both; or as `sensor_reliability` says); /tf
+reliable; /tf_static reliable and
 transient-local (a static transform published before the node starts arrives); the projection
 images and surface clouds reliable and transient-local (a late rviz2 or Foxglove sees the last
 one, like a latched ROS 1 topic). Parameters are ROS 2 parameters (`--ros-args --params-file
@@ -86,7 +87,6 @@ class SceneAggregatorNode2:
         logger = node.get_logger()
         logs = {"info": logger.info, "warn": logger.warning, "error": logger.error}
         self.core = NodeCore(settings, lambda level, text: logs[level](text))
-        sensor = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
         # tf comes at 100 Hz and more, and rclpy's executor falls behind in bursts: a shallow reader
         # history drops samples of even a reliable topic (seen with depth 100)
         tf = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
@@ -96,20 +96,21 @@ class SceneAggregatorNode2:
         self.latched = QoSProfile(
             depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
         )
+        self.input_node = input_node
+        self._qos = (QoSProfile, ReliabilityPolicy, SubscriptionEventCallbacks)
         t = settings.topics
-        for topic, msg_type, kind, qos in (
-            (t.tf, TFMessage, "tf", tf),
-            (t.tf_static, TFMessage, "tf_static", tf_static),
-            (t.camera_info, CameraInfo, "camera_info", sensor),
-            (t.image, Image, "image", sensor),
-        ):
-            # messages DDS dropped before the node took them are counted too (lost_KIND)
-            events = SubscriptionEventCallbacks(
-                message_lost=lambda status, kind=kind: self.core.lost_messages(kind, status.total_count_change)
-            )
-            input_node.create_subscription(
-                msg_type, topic, lambda msg, kind=kind: self.core.enqueue(kind, msg), qos, event_callbacks=events
-            )
+        self._subscribe(t.tf, TFMessage, "tf", tf)
+        self._subscribe(t.tf_static, TFMessage, "tf_static", tf_static)
+        # depth images and camera_info: subscribed once a publisher shows, with its reliability
+        # (settings.sensor_reliability "auto", as rosbag2 records): reliable where every publisher
+        # is (a best-effort 640x480 stream lost half its images to fragments on loopback), else
+        # best-effort, which accepts both; a best-effort publisher joining later turns a reliable
+        # subscription best-effort
+        self._sensors = {"camera_info": (t.camera_info, CameraInfo), "image": (t.image, Image)}
+        self._sensor_subs: dict[str, tuple[object, bool]] = {}
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._adapt_sensor_qos()
+        input_node.create_timer(0.1, self._adapt_sensor_qos, clock=steady)
         self._Image, self._PointCloud2 = Image, PointCloud2
         self._pubs: dict[tuple[str, str], object] = {}
         self._published_counts: dict[str, int] = {}
@@ -120,12 +121,47 @@ class SceneAggregatorNode2:
         node.create_service(DetectBoxes, "~/detect_boxes", self._serve_detect)
         if settings.publish_rate_hz > 0:
             # a steady timer: diagnostics keep coming while a played bag's /clock stands still
-            steady = Clock(clock_type=ClockType.STEADY_TIME)
             node.create_timer(1.0 / settings.publish_rate_hz, self._publish_status, clock=steady)
         logger.info(
             f"{NODE_NAME}: {settings.approach} approach, {len(settings.compartments)} compartment(s): "
             f"{', '.join(c.frame_id for c in settings.compartments)}; parameters {params_to_dict(settings.parameters)}"
         )
+
+    def _subscribe(self, topic, msg_type, kind, qos):
+        # messages DDS dropped before the node took them are counted too (lost_KIND)
+        _, _, SubscriptionEventCallbacks = self._qos
+        events = SubscriptionEventCallbacks(
+            message_lost=lambda status: self.core.lost_messages(kind, status.total_count_change)
+        )
+        return self.input_node.create_subscription(
+            msg_type, topic, lambda msg: self.core.enqueue(kind, msg), qos, event_callbacks=events
+        )
+
+    def _adapt_sensor_qos(self) -> None:
+        QoSProfile, ReliabilityPolicy, _ = self._qos
+        choice = self.settings.sensor_reliability
+        for kind, (topic, msg_type) in self._sensors.items():
+            current = self._sensor_subs.get(kind)
+            if choice != "auto":
+                if current is None:
+                    reliable = choice == "reliable"
+                else:
+                    continue
+            else:
+                offered = [i.qos_profile.reliability for i in self.input_node.get_publishers_info_by_topic(topic)]
+                if not offered:
+                    continue
+                reliable = all(r == ReliabilityPolicy.RELIABLE for r in offered)
+                if current is not None and (current[1] == reliable or not current[1]):
+                    continue  # unchanged, or already best-effort (which takes every publisher)
+            if current is not None:
+                self.input_node.destroy_subscription(current[0])
+            policy = ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT
+            self._sensor_subs[kind] = (
+                self._subscribe(topic, msg_type, kind, QoSProfile(depth=100, reliability=policy)),
+                reliable,
+            )
+            self.node.get_logger().info(f"{NODE_NAME}: {topic} subscribed {'reliable' if reliable else 'best-effort'}")
 
     # --- services ----------------------------------------------------------------------------
     def _serve_projection(self, request, response):

@@ -49,6 +49,7 @@ class PlayOptions:
     wait_subscribers: int = 0
     linger_s: float = 0.5
     topics: tuple[str, ...] = ()
+    best_effort: bool = False  # publish everything but tf best-effort, as many camera drivers do
     wait_limit_s: ClassVar[float] = 30.0
 
     RANGES: ClassVar[dict[str, str]] = {"rate": "(0, 1000]", "wait_subscribers": "[0, 1000]", "linger_s": "[0, 86400]"}
@@ -139,9 +140,10 @@ def play(bag: Path | str, options: PlayOptions = PlayOptions(), ros_args: list[s
 
 def _publish(node, recording, types, options, Clock, QoSProfile, DurabilityPolicy, ReliabilityPolicy) -> int:
     reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    sensor = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT) if options.best_effort else reliable
     latched = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     pubs = {
-        topic: node.create_publisher(cls, topic, latched if topic.endswith("tf_static") else reliable)
+        topic: node.create_publisher(cls, topic, _qos(cls, topic, latched, reliable, sensor))
         for topic, cls in types.items()
     }
     clock = node.create_publisher(Clock, "/clock", 10) if options.clock else None
@@ -164,3 +166,9 @@ def _publish(node, recording, types, options, Clock, QoSProfile, DurabilityPolic
         count += 1
     time.sleep(options.linger_s)
     return count
+
+
+def _qos(cls, topic: str, latched, reliable, sensor):
+    if cls.__name__ == "TFMessage":
+        return latched if topic.endswith("tf_static") else reliable
+    return sensor

@@ -6,8 +6,9 @@ compartments: [{frame_id: shelf_1_c2, size: [1.4, 0.5, 0.36]}]  # the --compartm
 topics: {image: /image_rect, camera_info: /camera_info, tf: /tf, tf_static: /tf_static}
 live: {wait_for_tf_s: 0.5, time_jump_s: 1.0}
 detect: {pick_tolerance_m: 0.01}                             # the box detector (config.DetectParams)
-queue_size: 1000          # images waiting for the integration thread; beyond it they are dropped
+queue_size: 1000          # images waiting for integration; beyond it the oldest are dropped
 publish_rate_hz: 1.0      # colour-mapped projection images and diagnostics
+sensor_reliability: auto  # ROS 2 only: auto (the publishers'), reliable or best_effort
 
 ROS 2 parameters cannot hold a list of mappings, so there the compartments are keyed by frame:
 `compartments: {shelf_1_c2: {size: [1.4, 0.5, 0.36]}}` (see `from_ros2_parameters`); a `config`
@@ -27,7 +28,18 @@ from shelfscan.files import load_yaml
 from shelfscan.live import LiveParams
 from shelfscan.recon.approaches import approach as find_approach
 
-KEYS = {"approach", "parameters", "compartments", "topics", "live", "detect", "queue_size", "publish_rate_hz"}
+KEYS = {
+    "approach",
+    "parameters",
+    "compartments",
+    "topics",
+    "live",
+    "detect",
+    "queue_size",
+    "publish_rate_hz",
+    "sensor_reliability",
+}
+SENSOR_RELIABILITY = ("auto", "reliable", "best_effort")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -40,6 +52,7 @@ class NodeSettings:
     detect: DetectParams = field(default_factory=DetectParams)  # the ~detect_boxes service's detector
     queue_size: int = 1000
     publish_rate_hz: float = 1.0
+    sensor_reliability: str = "auto"  # ROS 2: depth and camera_info subscriptions (SENSOR_RELIABILITY)
 
 
 def merge(base: Mapping, override: Mapping) -> dict:
@@ -67,7 +80,13 @@ def parse_settings(data: Mapping, source: str) -> NodeSettings:
         detect=make_params(DetectParams, data.get("detect"), f"{source}: detect"),
         queue_size=int(data.get("queue_size", NodeSettings.queue_size)),
         publish_rate_hz=float(data.get("publish_rate_hz", NodeSettings.publish_rate_hz)),
+        sensor_reliability=str(data.get("sensor_reliability", NodeSettings.sensor_reliability)),
     )
+    if settings.sensor_reliability not in SENSOR_RELIABILITY:
+        raise ConfigError(
+            f"{source}: sensor_reliability must be one of {', '.join(SENSOR_RELIABILITY)}, "
+            f"got {settings.sensor_reliability!r}"
+        )
     if settings.queue_size < 1:
         raise ConfigError(f"{source}: queue_size must be >= 1")
     return settings
