@@ -179,3 +179,31 @@ def test_ideal_assisted_recording_precision_recall_and_pick_error_within_a_voxel
     scores = result.scores["shelf_1_c2"]["boxes"]["regions"]
     assert scores["precision"] == scores["recall"] == 1.0, scores
     assert max(scores[f"pick_error_{a}_mm_max"] for a in ("x", "z", "depth")) <= V * 1e3 + 1e-6, scores
+
+
+@pytest.mark.parametrize("arrangement", ["mixed-sizes", "narrow-gaps", "set-back", "flush-pair"])
+def test_the_detection_arrangements_simulate_and_score(tmp_path, arrangement):
+    """Each picking arrangement as a (small) recording: written, read back as truth, its boxes inside
+    the compartment and apart, and the analytic map's faces scored."""
+    import dataclasses
+
+    from shelfscan.evaluation.evaluate import Truth
+    from shelfscan.sim.datasets import DATASETS, simulate_recording
+
+    spec = dataclasses.replace(DATASETS["picking"], sensor=DATASETS["smoke"].sensor)
+    truth = Truth.load(simulate_recording(tmp_path, spec, "ideal", "left", arrangement))
+    boxes = truth.scene.boxes
+    x_end, y_end, z_end = truth.scene.params.compartment.half_extents_m
+    for n, box in enumerate(boxes):
+        assert -x_end <= box.lo[0] and box.hi[0] <= x_end and -y_end <= box.lo[1] and box.hi[1] <= y_end
+        assert -z_end <= box.lo[2] and box.hi[2] <= z_end
+        for other in boxes[n + 1 :]:  # solids never overlap
+            assert any(box.hi[a] <= other.lo[a] + 1e-9 or other.hi[a] <= box.lo[a] + 1e-9 for a in range(3))
+    faces = true_faces(truth.scene, V)
+    assert len(faces) == len(boxes)
+    regions = true_faces(truth.scene, V, merged=True)
+    assert len(regions) == (1 if arrangement == "flush-pair" else len(boxes))
+    compartment = truth.scene.params.compartment
+    grid = VoxelGrid.for_compartment(compartment, V)
+    scores = score_detection(detect_boxes(analytic_projection(truth.scene, V), grid, compartment), truth.scene, V)
+    assert scores["regions"]["recall"] == 1.0

@@ -47,7 +47,11 @@ class Cuboid:
     kind: str  # "box" (in the compartment), "structure" (boards, pillars, back), "neighbour"
 
     def to_yaml(self) -> dict:
-        return {"kind": self.kind, "min": [round(v, 6) for v in self.lo], "max": [round(v, 6) for v in self.hi]}
+        return {
+            "kind": self.kind,
+            "min": [round(float(v), 6) for v in self.lo],
+            "max": [round(float(v), 6) for v in self.hi],
+        }
 
 
 @dataclass(frozen=True)
