@@ -251,3 +251,16 @@ def test_sim_time_latched_outputs_and_a_ros2_bag(ros2_env, tmp_path, smoke_dir):
     assert cloud["frame_id"] == FRAME and cloud["width"] > 100
     assert cloud["fields"] == ["x", "y", "z", "normal_x", "normal_y", "normal_z"]
     assert cloud["finite"] and cloud["normals_unit"]
+
+
+def test_play_refuses_bad_input_in_one_line(ros2_env, tmp_path, smoke_dir):
+    exe = str(VENV / "bin" / "shelfscan")
+    cases = [
+        ([str(tmp_path / "missing.bag")], "no such bag"),
+        ([str(smoke_dir / f"{NAME}.bag"), "--topics", "/nope"], "no topic '/nope'"),
+        ([str(smoke_dir / f"{NAME}.bag"), "--rate", "0"], "rate: must be in"),
+    ]
+    for args, message in cases:
+        proc = subprocess.run([exe, "play", *args], env=ros2_env, capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+        assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr

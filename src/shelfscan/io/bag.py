@@ -143,10 +143,6 @@ class BagRecording:
         """(connection, record time ns, message) of these topics (every topic where none are given),
         in recorded order: what a player publishes."""
         wanted = set(topics)
-        unknown = wanted - {c.topic for c in self._reader.connections}
-        if unknown:
-            listing = ", ".join(sorted({c.topic for c in self._reader.connections}))
-            raise InputError(f"{self.path}: no topic '{sorted(unknown)[0]}'; the bag has: {listing}")
         yield from self._messages([c for c in self._reader.connections if not wanted or c.topic in wanted])
 
     def _refuse(self, reason: SkipReason, message: str) -> None:

@@ -2,11 +2,10 @@
 shell over ros.core.NodeCore.
 
 QoS as ROS 2 users expect: depth images and camera_info with their publishers' reliability
-(reliable where all are, else best-effort, which accepts both; or as `sensor_reliability` says); /tf
-reliable; /tf_static reliable and
-transient-local (a static transform published before the node starts arrives); the projection
-images and surface clouds reliable and transient-local (a late rviz2 or Foxglove sees the last
-one, like a latched ROS 1 topic). Parameters are ROS 2 parameters (`--ros-args --params-file
+(reliable where all are, else best-effort, which accepts both; or as `sensor_reliability` says);
+/tf reliable; /tf_static reliable and transient-local (a static transform published before the node
+starts arrives); the projection images and surface clouds reliable and transient-local (a late rviz2
+or Foxglove sees the last one, like a latched ROS 1 topic). Parameters are ROS 2 parameters (`--ros-args --params-file
 node.yaml`; settings.from_ros2_parameters); use_sim_time makes the node's clock follow /clock.
 """
 
@@ -48,7 +47,7 @@ def cloud_msg(points: np.ndarray, normals: np.ndarray | None):
 
     names = ["x", "y", "z"] + (["normal_x", "normal_y", "normal_z"] if normals is not None else [])
     columns = [points] + ([normals] if normals is not None else [])
-    data = np.ascontiguousarray(np.hstack(columns).astype(np.float32)) if len(points) else np.zeros((0, len(names)))
+    data = np.hstack(columns).astype(np.float32) if len(points) else np.zeros((0, len(names)), np.float32)
     return PointCloud2(
         height=1,
         width=len(points),
@@ -56,7 +55,7 @@ def cloud_msg(points: np.ndarray, normals: np.ndarray | None):
         is_bigendian=False,
         point_step=4 * len(names),
         row_step=4 * len(names) * len(points),
-        data=array.array("B", data.astype(np.float32).tobytes()),
+        data=array.array("B", np.ascontiguousarray(data).tobytes()),
         is_dense=True,
     )
 
@@ -142,18 +141,17 @@ class SceneAggregatorNode2:
         choice = self.settings.sensor_reliability
         for kind, (topic, msg_type) in self._sensors.items():
             current = self._sensor_subs.get(kind)
-            if choice != "auto":
-                if current is None:
-                    reliable = choice == "reliable"
-                else:
-                    continue
-            else:
+            if choice == "auto":
                 offered = [i.qos_profile.reliability for i in self.input_node.get_publishers_info_by_topic(topic)]
                 if not offered:
                     continue
                 reliable = all(r == ReliabilityPolicy.RELIABLE for r in offered)
-                if current is not None and (current[1] == reliable or not current[1]):
-                    continue  # unchanged, or already best-effort (which takes every publisher)
+                if current is not None and (reliable or not current[1]):
+                    continue  # still reliable as every publisher is, or best-effort (takes them all)
+            elif current is None:
+                reliable = choice == "reliable"
+            else:
+                continue
             if current is not None:
                 self.input_node.destroy_subscription(current[0])
             policy = ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT

@@ -111,13 +111,15 @@ def play(bag: Path | str, options: PlayOptions = PlayOptions(), ros_args: list[s
     """Publish the bag's messages; returns how many were published."""
     try:
         import rclpy
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-        from rosgraph_msgs.msg import Clock
     except ImportError as err:
         raise ShelfscanError(
             "rclpy is not importable: run the ROS 2 venv's shelfscan (make ros2; README 'ROS 2')"
         ) from err
     with BagRecording(bag, require_topics=False) as recording:
+        unknown = sorted(set(options.topics) - {c.topic for c in recording.connections})
+        if unknown:
+            listing = ", ".join(sorted({c.topic for c in recording.connections}))
+            raise InputError(f"{bag}: no topic '{unknown[0]}' (--topics); the bag has: {listing}")
         connections = [c for c in recording.connections if not options.topics or c.topic in options.topics]
         types = {}
         for c in connections:
@@ -130,15 +132,16 @@ def play(bag: Path | str, options: PlayOptions = PlayOptions(), ros_args: list[s
         rclpy.init(args=["shelfscan", *(ros_args or [])])
         node = rclpy.create_node("shelfscan_play")
         try:
-            return _publish(node, recording, types, options, Clock, QoSProfile, DurabilityPolicy, ReliabilityPolicy)
-        except KeyboardInterrupt:
-            return 0
+            return _publish(node, recording, types, options)
         finally:
             node.destroy_node()
             rclpy.try_shutdown()
 
 
-def _publish(node, recording, types, options, Clock, QoSProfile, DurabilityPolicy, ReliabilityPolicy) -> int:
+def _publish(node, recording, types: dict, options: PlayOptions) -> int:
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+
     reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
     sensor = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT) if options.best_effort else reliable
     latched = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
