@@ -207,3 +207,30 @@ def test_the_detection_arrangements_simulate_and_score(tmp_path, arrangement):
     grid = VoxelGrid.for_compartment(compartment, V)
     scores = score_detection(detect_boxes(analytic_projection(truth.scene, V), grid, compartment), truth.scene, V)
     assert scores["regions"]["recall"] == 1.0
+
+
+def test_largest_rectangle_equals_a_brute_force_search():
+    from shelfscan.detection.boxes import largest_rectangle
+
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        mask = rng.random((rng.integers(1, 9), rng.integers(1, 9))) < 0.7
+        best = 0
+        for i0 in range(mask.shape[0]):
+            for i1 in range(i0, mask.shape[0]):
+                for k0 in range(mask.shape[1]):
+                    for k1 in range(k0, mask.shape[1]):
+                        if mask[i0 : i1 + 1, k0 : k1 + 1].all():
+                            best = max(best, (i1 - i0 + 1) * (k1 - k0 + 1))
+        i0, i1, k0, k1 = largest_rectangle(mask)
+        area = (i1 - i0 + 1) * (k1 - k0 + 1) if i1 >= i0 else 0
+        assert area == best and (best == 0 or mask[i0 : i1 + 1, k0 : k1 + 1].all())
+
+
+def test_a_face_partly_hidden_by_a_box_in_front_is_its_largest_visible_rectangle():
+    # the rear face 0.0..0.2 x -0.18..-0.06 at 0.15; a small box in front covers its lower left corner
+    D = _map([(0.0, 0.2, -0.18, -0.06, 0.15), (-0.05, 0.08, -0.18, -0.10, 0.02)])
+    faces = sorted(detect_boxes(D, GRID, COMPARTMENT), key=lambda f: f.distance_m)
+    assert len(faces) == 2
+    _close(faces[0], -0.05, 0.08, -0.18 + V, -0.10, 0.02)
+    _close(faces[1], 0.08, 0.2, -0.18 + V, -0.06, 0.15)  # right of the small box, full height

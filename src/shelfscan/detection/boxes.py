@@ -9,8 +9,10 @@ documented, no learned model:
 3. Faces: the remaining cells, joined where 4-neighbours differ in depth by at most the depth step
    (`depth_step_m`, at least 2 voxels): a box's front face is near-planar and parallel to the front
    side, so its cells are one such component, and depth discontinuities separate faces.
-4. A component whose outline steps (its columns' or rows' extent changes by more than `min_face_m`:
-   two touching boxes of different sizes) is cut there into rectangles.
+4. A component whose outline steps (its columns' or rows' extent changes by more than `min_face_m`)
+   is either one face partly hidden by a box in front of it (the cells its rectangle leaves out are
+   mostly nearer): then its largest visible rectangle is the face, where a suction cup can reach;
+   or two touching boxes of different sizes: then it is cut there into rectangles.
 5. Each rectangle narrower or lower than `min_face_m`, or covering less than `min_fill` of its
    bounding box, is dropped; the others are faces: their x and z extent in the compartment frame,
    distance from the front side (the median of the cells), the pick point (the face's centre) and a
@@ -145,6 +147,38 @@ def _rectangles(mask: np.ndarray, jump: int, depth: int = 0) -> list[np.ndarray]
     return [mask]
 
 
+def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """(i0, i1, k0, k1), inclusive: the largest axis-aligned rectangle of True cells (the classic
+    histogram sweep, O(cells)); where a face is partly hidden, the part a suction cup can reach."""
+    n_x, n_z = mask.shape
+    heights = np.zeros(n_z, np.int64)
+    best, best_area = (0, -1, 0, -1), 0
+    for i in range(n_x):
+        heights = np.where(mask[i], heights + 1, 0)
+        stack: list[int] = []
+        for k in range(n_z + 1):
+            h = heights[k] if k < n_z else 0
+            while stack and heights[stack[-1]] >= h:
+                top = stack.pop()
+                left = stack[-1] + 1 if stack else 0
+                area = int(heights[top]) * (k - left)
+                if area > best_area:
+                    best_area, best = area, (i - int(heights[top]) + 1, i, left, k - 1)
+            stack.append(k)
+    return best
+
+
+def _hidden_by_nearer(component: np.ndarray, depths: np.ndarray, distance_m: float, step_m: float) -> bool:
+    """Is the part of its bounding box a component leaves out mostly nearer surface (a box in front:
+    one face partly hidden), rather than background or deeper faces (two faces of one depth)?"""
+    notch = ~component
+    if not notch.any():
+        return False
+    with np.errstate(invalid="ignore"):
+        nearer = np.isfinite(depths) & (depths < distance_m - step_m)
+    return bool(nearer[notch].mean() >= 0.5)
+
+
 def detect_boxes(
     D: np.ndarray, grid: VoxelGrid, compartment: Compartment, params: DetectParams = DetectParams()
 ) -> list[BoxFace]:
@@ -166,7 +200,13 @@ def detect_boxes(
         if window is None:
             continue
         component = labels[window] == n
-        for mask in _rectangles(component, jump=min_cells):
+        parts = _rectangles(component, jump=min_cells)
+        if len(parts) > 1 and _hidden_by_nearer(component, D[window], float(np.median(D[window][component])), step_m):
+            # one face, partly hidden by a box in front: its largest visible rectangle
+            i0, i1, k0, k1 = largest_rectangle(component)
+            parts = [np.zeros_like(component)]
+            parts[0][i0 : i1 + 1, k0 : k1 + 1] = True
+        for mask in parts:
             if not mask.any():
                 continue
             i_cells, k_cells = np.nonzero(mask)

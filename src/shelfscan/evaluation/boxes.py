@@ -3,8 +3,9 @@ from a simulated scene's cuboids, and how well a detector's faces match them.
 
 Truth: the compartment's front side is rasterised at 1 mm; each raster cell sees the solid whose
 front (largest y) is nearest among those whose x-z footprint holds it. A box's visible face is the
-bounding box of the cells it is seen in (a box partly hidden behind another's front: the part left
-visible), its pick point the centre of that, its distance from the front side exact. Visible parts
+bounding box of the cells it is seen in; a box partly hidden behind another's front (seen over less
+than 95 % of that rectangle): the largest rectangle of what is visible, where a suction cup can
+reach. Its pick point is that rectangle's centre, its distance from the front side exact. Visible parts
 smaller than `min_face_m` in x or z are no face.
 
 Faces that touch at the same depth cannot be told apart in the map, so scores come both ways:
@@ -25,11 +26,12 @@ import numpy as np
 from scipy import ndimage
 
 from shelfscan.config import DetectParams
-from shelfscan.detection.boxes import BoxFace, depth_step_m
+from shelfscan.detection.boxes import BoxFace, depth_step_m, largest_rectangle
 from shelfscan.sim.scene import Scene
 
 RASTER_M = 0.001
 IOU_MATCH = 0.5
+HIDDEN_FILL = 0.95  # a box face seen over less of its rectangle than this is partly hidden
 
 
 def _visible_labels(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
@@ -46,6 +48,12 @@ def _visible_labels(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, l
         best_y[nearer] = cuboid.hi[1]
         label[nearer] = boxes.index(cuboid) if cuboid.kind == "box" else -1
     return xs, zs, label, boxes
+
+
+def _fill(mask: np.ndarray) -> float:
+    """The share of its bounding box a mask covers."""
+    i_cells, k_cells = np.nonzero(mask)
+    return mask.sum() / ((np.ptp(i_cells) + 1) * (np.ptp(k_cells) + 1))
 
 
 def _face(mask: np.ndarray, xs: np.ndarray, zs: np.ndarray, distance_m: float) -> BoxFace:
@@ -90,6 +98,11 @@ def true_faces(
     faces = []
     for group in groups:
         mask = np.logical_or.reduce([masks[n] for n in group])
+        if len(group) == 1 and _fill(mask) < HIDDEN_FILL:
+            # partly hidden behind a box in front: its largest visible rectangle
+            i0, i1, k0, k1 = largest_rectangle(mask)
+            mask = np.zeros_like(mask)
+            mask[i0 : i1 + 1, k0 : k1 + 1] = True
         face = _face(mask, xs, zs, float(np.mean([distance[n] for n in group])))
         if min(face.x_max_m - face.x_min_m, face.z_max_m - face.z_min_m) >= params.min_face_m:
             faces.append(face)
