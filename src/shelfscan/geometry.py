@@ -89,3 +89,16 @@ class PinholeCamera:
         x_over_z, y_over_z = self.rays()
         d = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, np.nan).astype(np.float64)
         return np.stack([d * x_over_z[None, :], d * y_over_z[:, None], d], axis=-1)
+
+
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Unit normals of a triangle mesh's vertices: the area-weighted mean of their faces' normals
+    (right-handed winding); a vertex of no face gets (0, 0, 0)."""
+    v = np.asarray(vertices, np.float64)
+    t = np.asarray(triangles, np.int64).reshape(-1, 3)
+    face = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    normals = np.zeros_like(v)
+    for corner in range(3):
+        np.add.at(normals, t[:, corner], face)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)

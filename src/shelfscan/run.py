@@ -30,6 +30,7 @@ class OutputOptions:
 
     annotated_png: bool = True  # projection.png with axes, title and colour bar (else the bare image)
     cloud: bool = True  # cloud.ply (sweeps write none: extracting a fine model's surface is costly, nothing scores it)
+    mesh: bool = True  # mesh.ply (as cloud.ply: not in sweeps)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -175,6 +176,9 @@ def _write(folder: Path, state, stamps, poses, D, summary: dict, result: ReplayR
     if output.cloud:
         points, normals, scalars = state.model.cloud()
         outputs.write_ply(folder / "cloud.ply", points, normals=normals, scalars=scalars)
+    if output.mesh:
+        vertices, triangles, vertex_normals = state.model.mesh()
+        outputs.write_ply(folder / "mesh.ply", vertices, normals=vertex_normals, triangles=triangles)
     outputs.write_json(folder / "summary.json", summary)
 
 

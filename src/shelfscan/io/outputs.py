@@ -73,8 +73,10 @@ def write_ply(
     *,
     normals: np.ndarray | None = None,
     scalars: dict[str, np.ndarray] | None = None,
+    triangles: np.ndarray | None = None,
 ) -> None:
-    """Binary little-endian PLY with float32 x y z [nx ny nz] [named scalars]."""
+    """Binary little-endian PLY with float32 x y z [nx ny nz] [named scalars] per vertex, and faces
+    (vertex_indices, three int32 each) where triangles are given: a mesh."""
     points = np.asarray(points, np.float32).reshape(-1, 3)
     fields = [("x", "f4"), ("y", "f4"), ("z", "f4")]
     if normals is not None:
@@ -89,10 +91,19 @@ def write_ply(
     for name, values in scalars.items():
         rows[name] = values
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(points)}"]
-    header += [f"property float {n}" for n, _ in fields] + ["end_header"]
+    header += [f"property float {n}" for n, _ in fields]
+    faces = None
+    if triangles is not None:
+        triangles = np.asarray(triangles).reshape(-1, 3)
+        faces = np.empty(len(triangles), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+        faces["n"], faces["v"] = 3, triangles
+        header += [f"element face {len(triangles)}", "property list uchar int vertex_indices"]
+    header += ["end_header"]
     with open(path, "wb") as fh:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         fh.write(rows.tobytes())
+        if faces is not None:
+            fh.write(faces.tobytes())
 
 
 def read_ply(path: Path | str) -> dict[str, np.ndarray]:

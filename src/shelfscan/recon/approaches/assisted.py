@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from shelfscan import geometry
 from shelfscan.compartment import Compartment
 from shelfscan.config import AssistedParams, UpdateRule
 from shelfscan.io.images import DepthFrame
@@ -54,6 +55,24 @@ class AssistedModel:
         offset = np.array([g.i_min, g.j_min, g.k_min])
         centres = (idx + offset + 0.5) * g.voxel_size_m
         return centres, None, {"hits": self.counts[tuple(idx.T)].astype(np.float32)}
+
+    def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The surface of the occupied voxels (compartment frame): marching cubes at the half level
+        of the occupancy, a blocky surface on the voxels' faces' midpoints."""
+        from skimage.measure import marching_cubes
+
+        occupied = np.pad((self.counts >= self.min_hits).astype(np.float32), 1)
+        if not occupied.any():
+            return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3))
+        g = self.grid
+        v = g.voxel_size_m
+        # the occupancy rises into the solid: "ascent" winds the faces out of it (right-hand rule)
+        vertices, triangles, _, _ = marching_cubes(occupied, level=0.5, spacing=(v, v, v), gradient_direction="ascent")
+        # padded index n is voxel (i_min + n - 1), whose centre lies at (i + .5) v
+        vertices = vertices + (np.array([g.i_min, g.j_min, g.k_min]) - 1 + 0.5) * v
+        triangles = triangles.astype(np.int64)
+        # a binary volume's gradient vanishes at some vertices: normals from the faces instead
+        return vertices, triangles, geometry.vertex_normals(vertices, triangles)
 
     def T_C_M(self) -> np.ndarray:
         return np.eye(4)

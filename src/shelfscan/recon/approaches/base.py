@@ -58,6 +58,9 @@ class Model(Protocol):
     def cloud(self) -> tuple[np.ndarray, np.ndarray | None, dict]:
         """(points, normals or None, named per-point scalars), compartment frame."""
 
+    def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(vertices, triangles as vertex indices, unit vertex normals out of the surface), compartment frame."""
+
     def T_C_M(self) -> np.ndarray:
         """Where the model frame sits in the compartment: applied to every pose of the trajectory."""
 

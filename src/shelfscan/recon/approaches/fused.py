@@ -19,7 +19,13 @@ from shelfscan.errors import FrameSkipped, SkipReason
 from shelfscan.io.images import DepthFrame
 from shelfscan.recon.anchor import TfAnchor, structure_offset
 from shelfscan.recon.approaches.base import Tracked
-from shelfscan.recon.approaches.kinfu import FrameToModel, compartment_volume, tsdf_cloud, tsdf_projection
+from shelfscan.recon.approaches.kinfu import (
+    FrameToModel,
+    compartment_volume,
+    tsdf_cloud,
+    tsdf_mesh,
+    tsdf_projection,
+)
 from shelfscan.recon.grid import VoxelGrid
 from shelfscan.recon.tracking.prior import prior_information, track_with_prior, with_plane_motion
 
@@ -140,6 +146,9 @@ class FusedModel:
 
     def cloud(self) -> tuple[np.ndarray, np.ndarray | None, dict]:
         return tsdf_cloud(self.core, self.T_C_M())
+
+    def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return tsdf_mesh(self.core, self.T_C_M())
 
     def summary(self) -> dict:
         """Where the anchor put the model, and why."""

@@ -126,6 +126,11 @@ def tsdf_cloud(core: FrameToModel, T_C_M: np.ndarray) -> tuple[np.ndarray, np.nd
     return points @ T_C_M[:3, :3].T + T_C_M[:3, 3], normals @ T_C_M[:3, :3].T, {}
 
 
+def tsdf_mesh(core: FrameToModel, T_C_M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    vertices, triangles, normals = core.volume.surface_mesh()
+    return vertices @ T_C_M[:3, :3].T + T_C_M[:3, 3], triangles, normals @ T_C_M[:3, :3].T
+
+
 class KinfuModel:
     """One compartment (or a free volume: compartment None) reconstructed by KinectFusion."""
 
@@ -194,6 +199,9 @@ class KinfuModel:
 
     def cloud(self) -> tuple[np.ndarray, np.ndarray | None, dict]:
         return tsdf_cloud(self.core, self.T_C_M())
+
+    def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return tsdf_mesh(self.core, self.T_C_M())
 
     def summary(self) -> dict:
         return {}

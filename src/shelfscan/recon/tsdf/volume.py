@@ -13,7 +13,7 @@ from shelfscan.recon import memory
 from shelfscan.recon.tsdf import integrate as _integrate
 from shelfscan.recon.tsdf import raycast as _raycast
 from shelfscan.recon.tsdf import surface as _surface
-from shelfscan.recon.tsdf._sampling import BLOCK, UNSEEN
+from shelfscan.recon.tsdf._sampling import BLOCK, TSDF_SCALE, UNSEEN
 
 BYTES_PER_VOXEL = 3  # int16 TSDF + uint8 weight
 
@@ -162,6 +162,36 @@ class TsdfVolume:
             return depth, vertices + t, normals
         R = self.T_M_V[:3, :3].astype(np.float32)
         return depth, vertices @ R.T + t, normals @ R.T
+
+    def surface_mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(vertices, triangles, unit vertex normals), model frame M: marching cubes (scikit-image)
+        at the TSDF's zero level over the seen voxels, normals out of the surface (towards free
+        space, where the TSDF is positive)."""
+        from scipy import ndimage
+        from skimage.measure import marching_cubes
+
+        empty = (np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3)))
+        seen = self.tsdf != UNSEEN
+        if not seen.any():
+            return empty
+        # only the box of seen voxels, one voxel of margin
+        lo = np.maximum(np.argwhere(seen).min(axis=0) - 1, 0)
+        hi = np.minimum(np.argwhere(seen).max(axis=0) + 2, seen.shape)
+        window = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+        seen = seen[window]
+        values = np.where(seen, self.tsdf[window] / np.float32(TSDF_SCALE), np.float32(1.0)).astype(np.float32)
+        # a cube with an unseen corner has no surface: next to never-updated voxels there is none
+        mask = ndimage.binary_erosion(seen, structure=np.ones((3, 3, 3), bool), border_value=0)
+        if min(values.shape) < 2 or not mask.any() or values[mask].min() > 0 or values[mask].max() < 0:
+            return empty
+        v = self.voxel
+        vertices, triangles, normals, _ = marching_cubes(values, level=0.0, spacing=(v, v, v), mask=mask)
+        vertices = vertices + (lo + 0.5) * v  # voxel (i, j, k) has its centre at (i + .5) v in V
+        R, t = self.T_M_V[:3, :3], self.T_M_V[:3, 3]
+        # scikit-image's normals point down the gradient, into the solid (its faces are wound out)
+        normals = -normals @ R.T
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        return vertices @ R.T + t, triangles.astype(np.int64), normals
 
     def surface_points(self) -> tuple[np.ndarray, np.ndarray]:
         """Zero crossings (model frame M) with unit normals pointing out of the surface; extracted
