@@ -60,6 +60,17 @@ def test_simulate_reconstruct_evaluate(tmp_path):
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())["shelf_1_c2"]
     assert metrics["mismatch_reference"] == 0.0  # against itself
     assert metrics["within_voxel_analytic_interior"] > 0.99
+    import matplotlib.image
+
+    picture = matplotlib.image.imread(tmp_path / "run" / "shelf_1_c2" / "trajectory.png")
+    assert picture.shape[0] > 400 and picture.shape[1] > 600  # estimate, truth and per-axis error
+    # detect: boxes.json beside the projection, the boxes of the 2-boxes arrangement
+    proc = run_cli("detect", tmp_path / "run", check_rc=0)
+    boxes = json.loads((tmp_path / "run" / "shelf_1_c2" / "boxes.json").read_text())
+    assert len(boxes["boxes"]) == 2 and boxes["voxel_size_m"] == 0.01 and "2 boxes in 1 compartment" in proc.stdout
+    assert {"x_min_m", "x_max_m", "z_min_m", "z_max_m", "distance_m", "pick_point_m", "confidence"} <= set(
+        boxes["boxes"][0]
+    )
 
 
 def test_demo_prints_a_results_table(tmp_path):

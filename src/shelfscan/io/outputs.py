@@ -59,6 +59,39 @@ def save_projection_png(
     fig.savefig(path)
 
 
+def save_trajectory_png(
+    path: Path | str, stamps_ns: np.ndarray, positions: np.ndarray, true_positions: np.ndarray, *, title: str = ""
+) -> None:
+    """The estimated and the true trajectory (x-y from above and z over time), and the error per
+    axis over time, in mm: what `evaluate` draws beside metrics.json. positions, true_positions:
+    (N, 3) at the same stamps."""
+    from matplotlib.figure import Figure
+
+    t = (np.asarray(stamps_ns, np.int64) - int(stamps_ns[0])) / 1e9 if len(stamps_ns) else np.zeros(0)
+    fig = Figure(figsize=(11, 7), dpi=100)
+    top, side, error = fig.add_subplot(2, 2, 1), fig.add_subplot(2, 2, 2), fig.add_subplot(2, 1, 2)
+    top.plot(true_positions[:, 0], true_positions[:, 1], "k-", lw=2, alpha=0.5, label="truth")
+    top.plot(positions[:, 0], positions[:, 1], "C0.-", ms=3, lw=1, label="estimate")
+    top.set_xlabel("x [m]")
+    top.set_ylabel("y [m]")
+    top.set_title("from above (compartment frame)")
+    top.legend(loc="best", fontsize=8)
+    side.plot(t, true_positions[:, 2], "k-", lw=2, alpha=0.5, label="truth")
+    side.plot(t, positions[:, 2], "C0.-", ms=3, lw=1, label="estimate")
+    side.set_xlabel("time since the first image [s]")
+    side.set_ylabel("z [m]")
+    side.set_title("height over time")
+    for axis, name in enumerate("xyz"):
+        error.plot(t, (positions[:, axis] - true_positions[:, axis]) * 1e3, f"C{axis}-", label=f"{name} error")
+    error.axhline(0.0, color="k", lw=0.5)
+    error.set_xlabel("time since the first image [s]")
+    error.set_ylabel("estimate - truth [mm]")
+    error.legend(loc="best", fontsize=8)
+    fig.suptitle(title or "trajectory")
+    fig.tight_layout()
+    fig.savefig(path)
+
+
 def colour_image(D: np.ndarray, depth_m: float) -> np.ndarray:
     """rgb8 picture of a projection as the robot sees the shelf, in the PNGs' colours (the node's image topic)."""
     from matplotlib import colormaps
