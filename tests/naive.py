@@ -28,8 +28,20 @@ def project_first_hit(counts, min_hits, voxel):
     return D
 
 
-def render_depth(camera, T_W_S, lo, hi, max_range):
-    """Slab test of every pixel's ray against every box, vectorised; depth = ray parameter (z = 1)."""
+def render_depth(camera, T_W_S, lo, hi, max_range, yaw_rad=None):
+    """Slab test of every pixel's ray against every box, vectorised; depth = ray parameter (z = 1).
+    A box turned by yaw about its footprint's centre: the test runs on the ray turned back."""
+    if yaw_rad is not None and np.any(yaw_rad):
+        depths = []
+        for b in range(len(lo)):
+            c, s = np.cos(yaw_rad[b]), np.sin(yaw_rad[b])
+            centre = np.array([(lo[b, 0] + hi[b, 0]) / 2, (lo[b, 1] + hi[b, 1]) / 2, 0.0])
+            turn_back = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])
+            T = T_W_S.copy()
+            T[:3, :3] = turn_back @ T_W_S[:3, :3]
+            T[:3, 3] = turn_back @ (T_W_S[:3, 3] - centre) + centre
+            depths.append(render_depth(camera, T, lo[b : b + 1], hi[b : b + 1], max_range))
+        return np.fmin.reduce(depths)
     x_over_z, y_over_z = camera.rays()
     rays = np.stack(np.broadcast_arrays(x_over_z[None, :], y_over_z[:, None], 1.0), axis=-1)  # (H, W, 3)
     dirs = rays @ T_W_S[:3, :3].T

@@ -181,7 +181,7 @@ def test_ideal_assisted_recording_precision_recall_and_pick_error_within_a_voxel
     assert max(scores[f"pick_error_{a}_mm_max"] for a in ("x", "z", "depth")) <= V * 1e3 + 1e-6, scores
 
 
-@pytest.mark.parametrize("arrangement", ["mixed-sizes", "narrow-gaps", "set-back", "flush-pair"])
+@pytest.mark.parametrize("arrangement", ["mixed-sizes", "narrow-gaps", "set-back", "flush-pair", "rotated"])
 def test_the_detection_arrangements_simulate_and_score(tmp_path, arrangement):
     """Each picking arrangement as a (small) recording: written, read back as truth, its boxes inside
     the compartment and apart, and the analytic map's faces scored."""
@@ -194,11 +194,19 @@ def test_the_detection_arrangements_simulate_and_score(tmp_path, arrangement):
     truth = Truth.load(simulate_recording(tmp_path, spec, "ideal", "left", arrangement))
     boxes = truth.scene.boxes
     x_end, y_end, z_end = truth.scene.params.compartment.half_extents_m
+
+    def bounds(c):  # the scene-frame bounds (a turned box's footprint's)
+        return (c.x_range[0], c.y_range[0], c.lo[2]), (c.x_range[1], c.y_range[1], c.hi[2])
+
     for n, box in enumerate(boxes):
-        assert -x_end <= box.lo[0] and box.hi[0] <= x_end and -y_end <= box.lo[1] and box.hi[1] <= y_end
-        assert -z_end <= box.lo[2] and box.hi[2] <= z_end
-        for other in boxes[n + 1 :]:  # solids never overlap
-            assert any(box.hi[a] <= other.lo[a] + 1e-9 or other.hi[a] <= box.lo[a] + 1e-9 for a in range(3))
+        lo, hi = bounds(box)
+        assert -x_end <= lo[0] and hi[0] <= x_end and -y_end <= lo[1] and hi[1] <= y_end
+        assert -z_end <= lo[2] and hi[2] <= z_end
+        for other in boxes[n + 1 :]:  # solids never overlap (their bounds are apart)
+            o_lo, o_hi = bounds(other)
+            assert any(hi[a] <= o_lo[a] + 1e-9 or o_hi[a] <= lo[a] + 1e-9 for a in range(3))
+    if arrangement == "rotated":  # the turn survives the recording's YAML
+        assert all(2.0 <= abs(b.yaw_deg) <= 5.0 for b in boxes)
     faces = true_faces(truth.scene, V)
     assert len(faces) == len(boxes)
     regions = true_faces(truth.scene, V, merged=True)
@@ -207,6 +215,41 @@ def test_the_detection_arrangements_simulate_and_score(tmp_path, arrangement):
     grid = VoxelGrid.for_compartment(compartment, V)
     scores = score_detection(detect_boxes(analytic_projection(truth.scene, V), grid, compartment), truth.scene, V)
     assert scores["regions"]["recall"] == 1.0
+
+
+def test_the_analytic_map_of_turned_boxes_equals_their_sampled_solids():
+    """Eq. 2.13 on turned boxes, against points sampled densely through the solids."""
+    scene = build_scene("rotated", SceneParams(), np.random.default_rng(2))
+    v = 0.01
+    grid = VoxelGrid.for_compartment(scene.params.compartment, v)
+    D = analytic_projection(scene, v)
+    rng = np.random.default_rng(0)
+    for box in scene.boxes:
+        local = rng.uniform(box.lo, box.hi, (200_000, 3))
+        c, s = np.cos(np.radians(box.yaw_deg)), np.sin(np.radians(box.yaw_deg))
+        cx, cy = (box.lo[0] + box.hi[0]) / 2, (box.lo[1] + box.hi[1]) / 2
+        x = cx + c * (local[:, 0] - cx) - s * (local[:, 1] - cy)
+        y = cy + s * (local[:, 0] - cx) + c * (local[:, 1] - cy)
+        i = np.floor(x / v).astype(int) - grid.i_min
+        k = np.floor(local[:, 2] / v).astype(int) - grid.k_min
+        j = np.floor(y / v).astype(int)
+        best = np.full(grid.projection_shape, grid.j_min - 1)
+        np.maximum.at(best, (i, k), j)
+        # cells the box fills (not at its top or bottom rows, where a sample's z decides): the
+        # projection is at least as near as the box's sampled front there, and at most a voxel off
+        rows = (
+            (best >= grid.j_min)
+            & (np.arange(grid.projection_shape[1]) > k.min())[None]
+            & (np.arange(grid.projection_shape[1]) < k.max())[None]
+        )
+        sampled = v * (grid.j_max - best)
+        assert (D[rows] <= sampled[rows] + 1e-6).all()  # never behind a point of the solid
+        # and within a voxel of the densest samples: the columns behind the front face (at the
+        # turned box's side corners the solid is a thin wedge, sparsely sampled)
+        front_x = sorted(box.corners_xy()[2:, 0])
+        x0 = (np.arange(grid.projection_shape[0]) + grid.i_min) * v
+        under_face = ((x0 >= front_x[0]) & (x0 + v <= front_x[1]))[:, None] & rows
+        assert under_face.sum() > 100 and (sampled[under_face] - D[under_face] <= v + 1e-6).all()
 
 
 def test_largest_rectangle_equals_a_brute_force_search():

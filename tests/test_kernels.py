@@ -139,6 +139,16 @@ def test_renderer_matches_naive():
         np.testing.assert_allclose(depth, naive.render_depth(camera, T, lo, hi, 4.0), rtol=1e-12)
         seen = np.isfinite(depth)
         assert seen.mean() > 0.5 and (cos_incidence[seen] > 0).all() and (cos_incidence[seen] <= 1).all()
+    # boxes turned about their vertical axes (the detection arrangement "rotated")
+    turned = build_scene("rotated", SceneParams(), np.random.default_rng(1))
+    lo, hi, _ = turned.as_arrays()
+    assert np.count_nonzero(turned.yaw_rad()) == 3
+    for x in (-0.45, 0.0, 0.45):
+        T = T_C_S.copy()
+        T[:3, 3] = (x, 0.7, 0.0)
+        depth, _ = render_depth(camera, T, lo, hi, 4.0, turned.yaw_rad())
+        np.testing.assert_allclose(depth, naive.render_depth(camera, T, lo, hi, 4.0, turned.yaw_rad()), rtol=1e-9)
+    lo, hi, _ = scene.as_arrays()
     # an empty view: looking away from the shelf sees nothing within range
     away = T_C_S.copy()
     away[:3, :3] = -away[:3, :3] @ np.diag([1.0, -1, 1])

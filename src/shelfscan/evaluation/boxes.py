@@ -22,6 +22,8 @@ visible box would achieve.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from scipy import ndimage
 
@@ -43,10 +45,15 @@ def _visible_labels(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, l
     label = np.full((len(xs), len(zs)), -1, np.int64)
     boxes = scene.boxes
     for cuboid in scene.cuboids:
-        inside = np.outer((xs >= cuboid.lo[0]) & (xs <= cuboid.hi[0]), (zs >= cuboid.lo[2]) & (zs <= cuboid.hi[2]))
-        nearer = inside & (cuboid.hi[1] > best_y)
-        best_y[nearer] = cuboid.hi[1]
-        label[nearer] = boxes.index(cuboid) if cuboid.kind == "box" else -1
+        front = cuboid.front_y(xs)  # per raster column (a turned box's front varies along x)
+        inside = np.outer(np.isfinite(front), (zs >= cuboid.lo[2]) & (zs <= cuboid.hi[2]))
+        nearer = inside & (front[:, None] > best_y)
+        best_y = np.where(nearer, front[:, None], best_y)
+        # a box's face is where its front face is what is seen (not the sliver of a turned box's side)
+        on_face = np.isclose(cuboid.front_face_y(xs), front, rtol=0.0, atol=1e-9)[:, None]
+        label[nearer] = -1
+        if cuboid.kind == "box":
+            label[nearer & on_face] = boxes.index(cuboid)
     return xs, zs, label, boxes
 
 
@@ -75,7 +82,8 @@ def true_faces(
     step_m = depth_step_m(params, voxel_size_m)
     xs, zs, label, boxes = _visible_labels(scene)
     y_end = scene.params.compartment.half_extents_m[1]
-    distance = [y_end - b.hi[1] for b in boxes]
+    # distance from the front side at the face's centre (a turned box's front slopes)
+    distance = [y_end - float(b.front_y((b.lo[0] + b.hi[0]) / 2)) for b in boxes]
     masks = {n: label == n for n in range(len(boxes)) if (label == n).any()}
     groups = [[n] for n in masks]
     if merged:
@@ -104,6 +112,8 @@ def true_faces(
             mask = np.zeros_like(mask)
             mask[i0 : i1 + 1, k0 : k1 + 1] = True
         face = _face(mask, xs, zs, float(np.mean([distance[n] for n in group])))
+        if len(group) == 1 and boxes[group[0]].yaw_deg:  # the sloping front's distance at the pick point
+            face = dataclasses.replace(face, distance_m=y_end - float(boxes[group[0]].front_y(face.pick_point[0])))
         if min(face.x_max_m - face.x_min_m, face.z_max_m - face.z_min_m) >= params.min_face_m:
             faces.append(face)
     return faces

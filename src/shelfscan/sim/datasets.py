@@ -238,7 +238,7 @@ def _remove(path: Path) -> None:
 
 def _write_image(writer, run, scene, sensor, camera, noise, rng, lo, hi, rp, t_capture, stamp_ns):
     T_C_S = run.T_comp_optical_true(t_capture)
-    depth, cos_incidence = render_depth(camera, T_C_S, lo, hi, sensor.max_range_m)
+    depth, cos_incidence = render_depth(camera, T_C_S, lo, hi, sensor.max_range_m, scene.yaw_rad())
     if noise is not None:
         depth = apply_depth_noise(depth, cos_incidence, noise, rng)
     writer.write_depth(
@@ -278,7 +278,10 @@ def ensure_recordings(out_dir: Path | str, dataset: str, names: list[str] | None
 def scene_from_yaml(meta: dict):
     """Rebuild the analytic Scene from a recording's YAML (for evaluation)."""
     scene_meta = dict(meta["scene"])
-    cuboids = tuple(Cuboid(tuple(c["min"]), tuple(c["max"]), c["kind"]) for c in scene_meta.pop("cuboids"))
+    cuboids = tuple(
+        Cuboid(tuple(c["min"]), tuple(c["max"]), c["kind"], float(c.get("yaw_deg", 0.0)))
+        for c in scene_meta.pop("cuboids")
+    )
     names = {f.name for f in dataclasses.fields(SceneParams)}
     kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in scene_meta.items() if k in names}
     return Scene(SceneParams(**kwargs), meta["arrangement"], cuboids)

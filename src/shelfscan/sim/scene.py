@@ -16,8 +16,8 @@ from shelfscan.recon.grid import VoxelGrid, cell_index
 ARRANGEMENTS = ("empty", "1-box", "1-stack", "2-boxes", "2-stacks", "4-boxes", "4-stacks")
 # Beyond the thesis's seven, for box detection (README "Box detection"): boxes of different sizes
 # side by side, gaps narrower than a box, a box set back behind a smaller one's front (partly
-# hidden), and two boxes flush side by side (one region in the map).
-PICKING_ARRANGEMENTS = ("mixed-sizes", "narrow-gaps", "set-back", "flush-pair")
+# hidden), two boxes flush side by side (one region in the map), and boxes turned a few degrees.
+PICKING_ARRANGEMENTS = ("mixed-sizes", "narrow-gaps", "set-back", "flush-pair", "rotated")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -42,16 +42,73 @@ class SceneParams:
 
 @dataclass(frozen=True)
 class Cuboid:
+    """lo, hi: the bounds in the cuboid's own frame; yaw_deg: that frame turned about the vertical
+    axis through the centre of its x-y bounds (a box standing a little askew; 0 for the rest)."""
+
     lo: tuple[float, float, float]
     hi: tuple[float, float, float]
     kind: str  # "box" (in the compartment), "structure" (boards, pillars, back), "neighbour"
+    yaw_deg: float = 0.0
 
     def to_yaml(self) -> dict:
-        return {
+        entry = {
             "kind": self.kind,
             "min": [round(float(v), 6) for v in self.lo],
             "max": [round(float(v), 6) for v in self.hi],
         }
+        if self.yaw_deg:
+            entry["yaw_deg"] = round(float(self.yaw_deg), 6)
+        return entry
+
+    def corners_xy(self) -> np.ndarray:
+        """(4, 2): the footprint's corners in the scene's x-y, in order round it."""
+        cx, cy = (self.lo[0] + self.hi[0]) / 2, (self.lo[1] + self.hi[1]) / 2
+        a, b = (self.hi[0] - self.lo[0]) / 2, (self.hi[1] - self.lo[1]) / 2
+        c, s = np.cos(np.radians(self.yaw_deg)), np.sin(np.radians(self.yaw_deg))
+        local = np.array([(-a, -b), (a, -b), (a, b), (-a, b)])
+        return np.array([cx, cy]) + local @ np.array([[c, -s], [s, c]]).T
+
+    @property
+    def x_range(self) -> tuple[float, float]:
+        if not self.yaw_deg:
+            return self.lo[0], self.hi[0]
+        xs = self.corners_xy()[:, 0]
+        return float(xs.min()), float(xs.max())
+
+    @property
+    def y_range(self) -> tuple[float, float]:
+        if not self.yaw_deg:
+            return self.lo[1], self.hi[1]
+        ys = self.corners_xy()[:, 1]
+        return float(ys.min()), float(ys.max())
+
+    def front_face_y(self, x) -> np.ndarray:
+        """The y of the front face (its local +y side) on the line x; -inf off its x-range. The
+        front of a turned box also shows a sliver of its side, which is no front face."""
+        x = np.asarray(x, np.float64)
+        if not self.yaw_deg:
+            return np.where((x >= self.lo[0]) & (x <= self.hi[0]), self.hi[1], -np.inf)
+        p, q = self.corners_xy()[2], self.corners_xy()[3]
+        t = (x - p[0]) / (q[0] - p[0])
+        return np.where((t >= 0) & (t <= 1), p[1] + t * (q[1] - p[1]), -np.inf)
+
+    def front_y(self, x0, x1=None) -> np.ndarray:
+        """The largest y of the footprint over x in [x0, x1] (x1 None: on the line x = x0); -inf
+        where the footprint has no point there. Arrays of x broadcast."""
+        x0 = np.asarray(x0, np.float64)
+        x1 = x0 if x1 is None else np.asarray(x1, np.float64)
+        if not self.yaw_deg:
+            return np.where((x1 >= self.lo[0]) & (x0 <= self.hi[0]), self.hi[1], -np.inf)
+        corners = self.corners_xy()
+        best = np.full(np.broadcast(x0, x1).shape, -np.inf)
+        for n in range(4):
+            p, q = corners[n], corners[(n + 1) % 4]
+            best = np.where((p[0] >= x0) & (p[0] <= x1), np.maximum(best, p[1]), best)
+            if p[0] != q[0]:
+                for x in (x0, x1):  # where the edge crosses the slab's sides
+                    t = (x - p[0]) / (q[0] - p[0])
+                    best = np.where((t >= 0) & (t <= 1), np.maximum(best, p[1] + t * (q[1] - p[1])), best)
+        return best
 
 
 @dataclass(frozen=True)
@@ -63,6 +120,9 @@ class Scene:
     @property
     def boxes(self) -> list[Cuboid]:
         return [c for c in self.cuboids if c.kind == "box"]
+
+    def yaw_rad(self) -> np.ndarray:
+        return np.radians(np.array([c.yaw_deg for c in self.cuboids], np.float64))
 
     def as_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         lo = np.array([c.lo for c in self.cuboids], np.float64)
@@ -115,6 +175,14 @@ def _picking_boxes(arrangement: str, params: SceneParams, rng: np.random.Generat
         w = params.box_size_m[0]
         xc, y = 0.1 + jitter(), front()
         return [_box(xc - w / 2, y, floor, params.box_size_m), _box(xc + w / 2, y, floor, params.box_size_m)]
+    if arrangement == "rotated":
+        # three boxes turned 2-5 degrees either way about their vertical axes
+        boxes = []
+        for xc in (-0.45, 0.0, 0.45):
+            box = _box(xc + jitter(), y_end - rng.uniform(0.03, 0.12), floor, params.box_size_m)
+            yaw = rng.choice([-1.0, 1.0]) * rng.uniform(2.0, 5.0)
+            boxes.append(Cuboid(box.lo, box.hi, "box", yaw_deg=float(yaw)))
+        return boxes
     raise ValueError(f"arrangement must be one of {ARRANGEMENTS + PICKING_ARRANGEMENTS}, got {arrangement!r}")
 
 
@@ -165,13 +233,20 @@ def analytic_projection(scene: Scene, voxel_size_m: float) -> np.ndarray:
     n_x, n_y, n_z = grid.shape
     best_j = np.full((n_x, n_z), grid.j_min - 1, np.int64)
     for c in scene.cuboids:
-        i0, i1 = max(cell_index(c.lo[0], v), grid.i_min), min(cell_index(c.hi[0], v), grid.i_max)
+        (x_lo, x_hi), (y_lo, y_hi) = c.x_range, c.y_range
+        i0, i1 = max(cell_index(x_lo, v), grid.i_min), min(cell_index(x_hi, v), grid.i_max)
         k0, k1 = max(cell_index(c.lo[2], v), grid.k_min), min(cell_index(c.hi[2], v), grid.k_max)
-        j_front = min(cell_index(c.hi[1], v), grid.j_max)
-        if i0 > i1 or k0 > k1 or j_front < grid.j_min or cell_index(c.lo[1], v) > grid.j_max:
+        j_front = min(cell_index(y_hi, v), grid.j_max)
+        if i0 > i1 or k0 > k1 or j_front < grid.j_min or cell_index(y_lo, v) > grid.j_max:
             continue
         view = best_j[i0 - grid.i_min : i1 - grid.i_min + 1, k0 - grid.k_min : k1 - grid.k_min + 1]
-        np.maximum(view, j_front, out=view)
+        if c.yaw_deg:  # turned: the front is highest over each column's x-interval, column by column
+            i = np.arange(i0, i1 + 1)
+            front = c.front_y(i * v, (i + 1) * v * (1 - 1e-12))
+            j_column = [min(cell_index(y, v), grid.j_max) if np.isfinite(y) else grid.j_min - 1 for y in front]
+            np.maximum(view, np.asarray(j_column)[:, None], out=view)
+        else:
+            np.maximum(view, j_front, out=view)
     D = v * (grid.j_max - best_j)
     D[best_j < grid.j_min] = grid.fall_through_m  # no solid in the row
     return D.astype(np.float32)
@@ -188,10 +263,11 @@ def edge_mask(scene: Scene, voxel_size_m: float, margin_cells: int = 1) -> np.nd
     mask[: m + 1, :] = mask[-m - 1 :, :] = True
     mask[:, : m + 1] = mask[:, -m - 1 :] = True
     for c in scene.cuboids:
-        if cell_index(c.lo[1], v) > grid.j_max or cell_index(c.hi[1], v) < grid.j_min:
+        (x_lo, x_hi), (y_lo, y_hi) = c.x_range, c.y_range
+        if cell_index(y_lo, v) > grid.j_max or cell_index(y_hi, v) < grid.j_min:
             continue
         k0, k1 = cell_index(c.lo[2], v) - grid.k_min, cell_index(c.hi[2], v) - grid.k_min
-        i0, i1 = cell_index(c.lo[0], v) - grid.i_min, cell_index(c.hi[0], v) - grid.i_min
+        i0, i1 = cell_index(x_lo, v) - grid.i_min, cell_index(x_hi, v) - grid.i_min
         ks = slice(max(k0 - m, 0), max(min(k1 + m + 1, n_z), 0))
         is_ = slice(max(i0 - m, 0), max(min(i1 + m + 1, n_x), 0))
         for edge in (i0, i1):

@@ -51,7 +51,7 @@ class DepthNoiseParams:
 
 
 @njit(**NJIT_PARALLEL_OPTIONS)
-def _render(R, origin, x_over_z, y_over_z, lo, hi, max_range, depth, cos_incidence):
+def _render(R, origin, x_over_z, y_over_z, lo, hi, centre_xy, cos_yaw, sin_yaw, max_range, depth, cos_incidence):
     height = y_over_z.shape[0]
     width = x_over_z.shape[0]
     n = lo.shape[0]
@@ -62,17 +62,27 @@ def _render(R, origin, x_over_z, y_over_z, lo, hi, max_range, depth, cos_inciden
             d0 = R[0, 0] * cx_ + R[0, 1] * cy_ + R[0, 2]
             d1 = R[1, 0] * cx_ + R[1, 1] * cy_ + R[1, 2]
             d2 = R[2, 0] * cx_ + R[2, 1] * cy_ + R[2, 2]
-            dirs = (d0, d1, d2)
+            norm = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
             best = max_range
-            best_axis = -1
+            best_cos = -1.0
             for b in range(n):
+                if sin_yaw[b] != 0.0:
+                    # a box turned about its vertical axis: the ray in the box's own frame (the
+                    # scene turned back by the yaw about the box's centre); t is unchanged
+                    c, s_ = cos_yaw[b], sin_yaw[b]
+                    px, py = origin[0] - centre_xy[b, 0], origin[1] - centre_xy[b, 1]
+                    o = (c * px + s_ * py + centre_xy[b, 0], -s_ * px + c * py + centre_xy[b, 1], origin[2])
+                    dirs = (c * d0 + s_ * d1, -s_ * d0 + c * d1, d2)
+                else:
+                    o = (origin[0], origin[1], origin[2])
+                    dirs = (d0, d1, d2)
                 t_near = -np.inf
                 t_far = np.inf
                 axis_near = -1
                 hit = True
                 for a in range(3):
                     da = dirs[a]
-                    oa = origin[a]
+                    oa = o[a]
                     if da == 0.0:
                         if oa < lo[b, a] or oa > hi[b, a]:
                             hit = False
@@ -92,23 +102,31 @@ def _render(R, origin, x_over_z, y_over_z, lo, hi, max_range, depth, cos_inciden
                         break
                 if hit and t_near > 0.0 and t_near < best:
                     best = t_near
-                    best_axis = axis_near
-            if best_axis < 0:
+                    best_cos = abs(dirs[axis_near]) / norm
+            if best_cos < 0.0:
                 depth[v, u] = np.nan
                 cos_incidence[v, u] = 0.0
             else:
                 depth[v, u] = best
-                norm = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-                cos_incidence[v, u] = abs(dirs[best_axis]) / norm
+                cos_incidence[v, u] = best_cos
 
 
 def render_depth(
-    camera: PinholeCamera, T_W_S: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_range_m: float
+    camera: PinholeCamera,
+    T_W_S: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    max_range_m: float,
+    yaw_rad: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Exact depth (float64, NaN = nothing within range) and |cos| of the incidence angle per pixel."""
+    """Exact depth (float64, NaN = nothing within range) and |cos| of the incidence angle per pixel.
+    lo, hi: (n, 3) box bounds; yaw_rad: (n,) each box's turn about the vertical axis through the
+    centre of its x-y bounds (None: none turned)."""
     x_over_z, y_over_z = camera.rays()
     depth = np.empty((camera.height, camera.width), np.float64)
     cos_incidence = np.empty_like(depth)
+    yaw = np.zeros(len(lo)) if yaw_rad is None else np.asarray(yaw_rad, np.float64)
+    centre_xy = np.ascontiguousarray((np.asarray(lo)[:, :2] + np.asarray(hi)[:, :2]) / 2)
     _render(
         np.ascontiguousarray(T_W_S[:3, :3]),
         np.ascontiguousarray(T_W_S[:3, 3]),
@@ -116,6 +134,9 @@ def render_depth(
         y_over_z,
         lo,
         hi,
+        centre_xy,
+        np.cos(yaw),
+        np.where(yaw == 0.0, 0.0, np.sin(yaw)),
         float(max_range_m),
         depth,
         cos_incidence,
