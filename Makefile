@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 
 ROS2_VENV := .venv-ros2
 
-.PHONY: demo test lint fuzz ros2 bench-ros2 bench-detect bench-picking bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
+.PHONY: demo test lint fuzz ros2 bench-ros2 bench-detect bench-picking bench-pick-grid bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON_SYS) -m venv --system-site-packages $(VENV)
@@ -63,6 +63,10 @@ bench-detect: $(STAMP)
 # pick success per approach and voxel size on the thesis set and the detection arrangements
 bench-picking: $(STAMP)
 	$(PY) bench/picking.py
+
+# pick success over the 28 thesis scans: Fused, Assisted (hits, binary), KinectFusion at 4-5 mm (~30 min)
+bench-pick-grid: $(STAMP)
+	$(PY) bench/pick_grid.py
 
 # where a KinectFusion frame's time goes, kernel by kernel
 bench-kinfu: $(STAMP)
