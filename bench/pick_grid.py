@@ -3,7 +3,7 @@ bench/pick_grid.yaml (Assisted-binary, KinectFusion at 4 and 5 mm) swept into on
 tabulated by approach, voxel size and downsampling, and by the thesis's ATE < 5 cm class. Writes
 bench/results/pick-grid.md; `shelfscan report STORE --out DIR` shows the same beside the thesis.
 
-    python bench/pick_grid.py [--db STORE] [--work DIR] [--tabulate-only]
+    python bench/pick_grid.py [--db STORE] [--work DIR] [--tabulate-only | --rescore]
 """
 
 from __future__ import annotations
@@ -72,14 +72,47 @@ def tabulate(db: Path) -> str:
     return "\n".join(lines)
 
 
+def rescore(db: Path, data: Path) -> int:
+    """Run today's detector again on every run's stored projection (STORE.artefacts/KEY/FRAME/
+    projection.npy) and rewrite the store's detection columns: a detector change needs no new
+    reconstructions. Returns the runs rescored."""
+    import numpy as np
+
+    from shelfscan.evaluation.evaluate import Truth, box_scores
+
+    truths: dict[str, Truth] = {}
+    artefacts = db.with_suffix(".artefacts")
+    with sqlite3.connect(db) as con:
+        runs = con.execute("SELECT key, recording, params_json FROM runs WHERE status = 'ok'").fetchall()
+        for key, recording, params_json in runs:
+            truth = truths.setdefault(recording, Truth.load(data / f"{recording}.yaml"))
+            D = np.load(artefacts / key / truth.frame_id / "projection.npy")
+            scores = box_scores(truth, D, json.loads(params_json)["voxel_size_m"])
+            con.execute(
+                "UPDATE runs SET box_precision = ?, box_recall = ?, pick_success = ?, region_recall = ?, "
+                "region_pick_success = ? WHERE key = ?",
+                (
+                    *(scores[k] for k in ("box_precision", "box_recall", "pick_success", "region_recall")),
+                    scores["region_pick_success"],
+                    key,
+                ),
+            )
+    return len(runs)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "shelfscan-calibration")
     parser.add_argument("--db", type=Path, default=Path(tempfile.gettempdir()) / "shelfscan-pick-grid.sqlite")
     parser.add_argument("--tabulate-only", action="store_true", help="only tabulate an existing store")
+    parser.add_argument(
+        "--rescore", action="store_true", help="run the detector again on the store's projections, then tabulate"
+    )
     args = parser.parse_args()
     seconds = None
-    if not args.tabulate_only:
+    if args.rescore:
+        print(f"rescored {rescore(args.db, (args.work / 'thesis').resolve())} runs", file=sys.stderr)
+    elif not args.tabulate_only:
         data = (args.work / "thesis").resolve()
         ensure_recordings(data, "thesis")
         start = time.perf_counter()

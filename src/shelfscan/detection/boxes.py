@@ -13,7 +13,10 @@ documented, no learned model:
    is either one face partly hidden by a box in front of it (the cells its rectangle leaves out are
    mostly nearer): then its largest visible rectangle is the face, where a suction cup can reach;
    or two touching boxes of different sizes: then it is cut there into rectangles.
-5. Each rectangle narrower or lower than `min_face_m`, or covering less than `min_fill` of its
+5. A face whose rows step in depth by a voxel or more between two flat bands is cut at the step:
+   boxes stacked with fronts closer than the depth step (only along z: boxes stand upright, so no
+   box front changes depth from row to row; a turned box's front slopes along x).
+6. Each rectangle narrower or lower than `min_face_m`, or covering less than `min_fill` of its
    bounding box, is dropped; the others are faces: their x and z extent in the compartment frame,
    distance from the front side (the median of the cells), the pick point (the face's centre) and a
    confidence (fill x planarity: 1 - residual RMS of a plane fit over the depth step).
@@ -168,6 +171,66 @@ def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int]:
     return best
 
 
+def _split_at_row_step(mask: np.ndarray, depths: np.ndarray, min_cells: int, voxel_m: float) -> list[np.ndarray]:
+    """Cut a face where its rows step in depth by a voxel or more between two flat bands: boxes
+    stacked with fronts closer than the depth step. Only along z: boxes stand upright, so no box
+    front changes depth from row to row (a turned box's front slopes along x only)."""
+    rows = mask.T  # [k', i']
+    values = depths.T
+    counts = rows.sum(axis=1)
+    medians = np.array([np.median(values[k][rows[k]]) if counts[k] >= 3 else np.nan for k in range(len(rows))])
+    present = np.flatnonzero(np.isfinite(medians))
+    if len(present) < 2 * min_cells:
+        return [mask]
+    m = medians[present]
+    # the seam: the cut that fits two flat bands best (least absolute deviation from their depths)
+    costs = [
+        (np.abs(m[:c] - np.median(m[:c])).sum() + np.abs(m[c:] - np.median(m[c:])).sum(), c)
+        for c in range(min_cells, len(m) - min_cells + 1)
+    ]
+    _, c = min(costs)
+    low, high = np.median(m[:c]), np.median(m[c:])
+    # a step of a voxel or more between flat bands: nine rows in ten within half a voxel of theirs
+    off = np.concatenate([np.abs(m[:c] - low), np.abs(m[c:] - high)]) >= 0.5 * voxel_m
+    if abs(low - high) < 0.75 * voxel_m or off.mean() > 0.1:
+        return [mask]
+    cut = present[c]
+    below, above = np.zeros_like(mask), np.zeros_like(mask)
+    below[:, :cut], above[:, cut:] = mask[:, :cut], mask[:, cut:]
+    return _split_at_row_step(below, depths, min_cells, voxel_m) + _split_at_row_step(above, depths, min_cells, voxel_m)
+
+
+def merge_touching(faces: list[BoxFace], step_m: float, gap_m: float) -> list[BoxFace]:
+    """Faces whose rectangles touch (within gap_m) and whose distances differ by at most step_m,
+    merged into one: the regions of touching faces at one depth (how evaluation scores regions)."""
+    merged = list(faces)
+    n = 0
+    while n < len(merged):
+        for m in range(n + 1, len(merged)):
+            f, g = merged[n], merged[m]
+            touch = (
+                f.x_min_m <= g.x_max_m + gap_m
+                and g.x_min_m <= f.x_max_m + gap_m
+                and f.z_min_m <= g.z_max_m + gap_m
+                and g.z_min_m <= f.z_max_m + gap_m
+            )
+            if touch and abs(f.distance_m - g.distance_m) <= step_m:
+                weight = f.area_m2 / max(f.area_m2 + g.area_m2, 1e-12)
+                merged[n] = BoxFace(
+                    x_min_m=min(f.x_min_m, g.x_min_m),
+                    x_max_m=max(f.x_max_m, g.x_max_m),
+                    z_min_m=min(f.z_min_m, g.z_min_m),
+                    z_max_m=max(f.z_max_m, g.z_max_m),
+                    distance_m=weight * f.distance_m + (1 - weight) * g.distance_m,
+                    confidence=min(f.confidence, g.confidence),
+                )
+                del merged[m]
+                break
+        else:
+            n += 1
+    return merged
+
+
 def _hidden_by_nearer(component: np.ndarray, depths: np.ndarray, distance_m: float, step_m: float) -> bool:
     """Is the part of its bounding box a component leaves out mostly nearer surface (a box in front:
     one face partly hidden), rather than background or deeper faces (two faces of one depth)?"""
@@ -206,6 +269,7 @@ def detect_boxes(
             i0, i1, k0, k1 = largest_rectangle(component)
             parts = [np.zeros_like(component)]
             parts[0][i0 : i1 + 1, k0 : k1 + 1] = True
+        parts = [piece for part in parts for piece in _split_at_row_step(part, D[window], min_cells, v)]
         for mask in parts:
             if not mask.any():
                 continue

@@ -10,7 +10,7 @@ smaller than `min_face_m` in x or z are no face.
 
 Faces that touch at the same depth cannot be told apart in the map, so scores come both ways:
 per face (every box its own face) and per region (visible faces that touch, within the detector's
-depth step, merged into one).
+depth step, merged into one; the detected faces merged by the same rule).
 
 Scores: detections are matched one-to-one to truth faces at IoU >= 0.5 in the x-z plane, highest
 IoU first. precision = matched / detected (1 where nothing was detected), recall = matched / true
@@ -28,7 +28,7 @@ import numpy as np
 from scipy import ndimage
 
 from shelfscan.config import DetectParams
-from shelfscan.detection.boxes import BoxFace, depth_step_m, largest_rectangle
+from shelfscan.detection.boxes import BoxFace, depth_step_m, largest_rectangle, merge_touching
 from shelfscan.sim.scene import Scene
 
 RASTER_M = 0.001
@@ -162,7 +162,9 @@ def score_detection(
     detected: list[BoxFace], scene: Scene, voxel_size_m: float, params: DetectParams = DetectParams()
 ) -> dict:
     """Scores per face and per region (touching same-depth faces merged)."""
+    # regions: touching faces at one depth merged, on both sides by the same rule
+    regions = merge_touching(detected, depth_step_m(params, voxel_size_m), 1.5 * voxel_size_m)
     return {
         "faces": score_faces(detected, true_faces(scene, voxel_size_m, params), params),
-        "regions": score_faces(detected, true_faces(scene, voxel_size_m, params, merged=True), params),
+        "regions": score_faces(regions, true_faces(scene, voxel_size_m, params, merged=True), params),
     }
