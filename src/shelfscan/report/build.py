@@ -365,11 +365,13 @@ class Report:
             return "<p class='note'>This store has no detection scores (made before they existed).</p>"
         groups: dict[tuple, list[dict]] = {}
         for r in rows:
-            groups.setdefault((r["approach"], r["params"].get("voxel_size_m"), r.get("downsample") or 1), []).append(r)
+            # Assisted's update rule changes its maps: binary and hits are told apart
+            label = r["approach"] + (f" ({r['params']['update']})" if "update" in r["params"] else "")
+            groups.setdefault((label, r["params"].get("voxel_size_m"), r.get("downsample") or 1), []).append(r)
         order = {a: n for n, a in enumerate(self.approaches)}
         body = []
         for (approach, voxel, downsample), group in sorted(
-            groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][1] or 0, kv[0][2])
+            groups.items(), key=lambda kv: (order.get(kv[0][0].split(" ")[0], 99), kv[0][0], kv[0][1] or 0, kv[0][2])
         ):
             cells = [
                 f"<td>{_mean([r[k] for r in group]) * 100:.1f}</td>"
@@ -391,7 +393,7 @@ class Report:
             if members:
                 every = np.mean([r["pick_success"] >= 1.0 for r in members]) * 100
                 classes.append(
-                    f"<tr><th>{label}</th><td>{len(members)}</td>"
+                    f"<tr><th>{html.escape(label)}</th><td>{len(members)}</td>"
                     f"<td>{_mean([r['pick_success'] for r in members]) * 100:.1f}</td><td>{every:.1f}</td></tr>"
                 )
         return (
