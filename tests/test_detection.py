@@ -277,3 +277,33 @@ def test_a_face_partly_hidden_by_a_box_in_front_is_its_largest_visible_rectangle
     assert len(faces) == 2
     _close(faces[0], -0.05, 0.08, -0.18 + V, -0.10, 0.02)
     _close(faces[1], 0.08, 0.2, -0.18 + V, -0.06, 0.15)  # right of the small box, full height
+
+
+def test_row_medians_and_outline_runs_equal_plain_loops():
+    """The vectorised helpers against the loops they replace: NaN rows, empty rows, single lines."""
+    from shelfscan.detection.boxes import _runs, nan_medians
+
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        values = rng.normal(0.1, 0.01, (rng.integers(1, 7), rng.integers(1, 9)))
+        values[rng.random(values.shape) < 0.4] = np.nan
+        expected = [np.median(row[~np.isnan(row)]) if (~np.isnan(row)).any() else np.nan for row in values]
+        np.testing.assert_array_equal(nan_medians(values), expected)
+
+        n = int(rng.integers(1, 12))
+        present = rng.random(n) < 0.7
+        lo, hi = rng.integers(0, 6, n), rng.integers(6, 12, n)
+        runs, start = [], None  # the plain loop
+        for m in range(n):
+            if not present[m]:
+                if start is not None:
+                    runs.append((start, m - 1))
+                start = None
+            elif start is None:
+                start = m
+            elif abs(lo[m] - lo[m - 1]) > 2 or abs(hi[m] - hi[m - 1]) > 2:
+                runs.append((start, m - 1))
+                start = m
+        if start is not None:
+            runs.append((start, n - 1))
+        assert _runs(lo, hi, present, 2) == runs

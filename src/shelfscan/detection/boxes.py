@@ -111,22 +111,17 @@ def face_components(D: np.ndarray, candidates: np.ndarray, step_m: float) -> np.
 
 
 def _runs(extent_lo: np.ndarray, extent_hi: np.ndarray, present: np.ndarray, jump: int) -> list[tuple[int, int]]:
-    """Runs of consecutive present lines whose [lo, hi] extent changes by at most `jump` cells."""
-    runs, start = [], None
-    for n in range(len(present)):
-        if not present[n]:
-            if start is not None:
-                runs.append((start, n - 1))
-                start = None
-            continue
-        if start is None:
-            start = n
-        elif abs(extent_lo[n] - extent_lo[n - 1]) > jump or abs(extent_hi[n] - extent_hi[n - 1]) > jump:
-            runs.append((start, n - 1))
-            start = n
-    if start is not None:
-        runs.append((start, len(present) - 1))
-    return runs
+    """Runs (first, last) of consecutive present lines whose [lo, hi] extent changes by at most
+    `jump` cells from one line to the next."""
+    lines = np.flatnonzero(present)
+    if not len(lines):
+        return []
+    steps = np.zeros(len(present), bool)
+    steps[1:] = (np.abs(np.diff(extent_lo)) > jump) | (np.abs(np.diff(extent_hi)) > jump)
+    starts = np.ones(len(lines), bool)
+    starts[1:] = (np.diff(lines) > 1) | steps[lines[1:]]
+    ends = np.append(starts[1:], True)
+    return list(zip(lines[starts].tolist(), lines[ends].tolist()))
 
 
 def _rectangles(mask: np.ndarray, jump: int, depth: int = 0) -> list[np.ndarray]:
@@ -171,25 +166,40 @@ def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int]:
     return best
 
 
+def nan_medians(values: np.ndarray) -> np.ndarray:
+    """Each row's median over its non-NaN entries (NaN where it has none), as np.median of those
+    entries gives: one sort of the whole array (np.nanmedian goes through masked arrays, 10x slower)."""
+    ordered = np.sort(values, axis=1)  # NaN sorts last
+    n = np.count_nonzero(~np.isnan(values), axis=1)
+    lo = np.take_along_axis(ordered, np.maximum((n - 1) // 2, 0)[:, None], axis=1)[:, 0]
+    hi = np.take_along_axis(ordered, np.maximum(n // 2, 0)[:, None], axis=1)[:, 0]
+    out = (lo + hi) / 2
+    out[n == 0] = np.nan
+    return out
+
+
 def _split_at_row_step(mask: np.ndarray, depths: np.ndarray, min_cells: int, voxel_m: float) -> list[np.ndarray]:
     """Cut a face where its rows step in depth by a voxel or more between two flat bands: boxes
     stacked with fronts closer than the depth step. Only along z: boxes stand upright, so no box
     front changes depth from row to row (a turned box's front slopes along x only)."""
     rows = mask.T  # [k', i']
-    values = depths.T
-    counts = rows.sum(axis=1)
-    medians = np.array([np.median(values[k][rows[k]]) if counts[k] >= 3 else np.nan for k in range(len(rows))])
+    medians = nan_medians(np.where(rows, depths.T, np.nan))
+    medians[rows.sum(axis=1) < 3] = np.nan
     present = np.flatnonzero(np.isfinite(medians))
     if len(present) < 2 * min_cells:
         return [mask]
     m = medians[present]
-    # the seam: the cut that fits two flat bands best (least absolute deviation from their depths)
-    costs = [
-        (np.abs(m[:c] - np.median(m[:c])).sum() + np.abs(m[c:] - np.median(m[c:])).sum(), c)
-        for c in range(min_cells, len(m) - min_cells + 1)
-    ]
-    _, c = min(costs)
-    low, high = np.median(m[:c]), np.median(m[c:])
+    if m.max() - m.min() < 0.75 * voxel_m:  # no two bands can be a step apart (most faces: flat)
+        return [mask]
+    # the seam: the cut that fits two flat bands best (least absolute deviation from their depths),
+    # every cut at once: row c of `before` holds m[:cuts[c]], of `after` m[cuts[c]:], NaN elsewhere
+    cuts = np.arange(min_cells, len(m) - min_cells + 1)
+    before = np.where(np.arange(len(m))[None, :] < cuts[:, None], m[None, :], np.nan)
+    after = np.where(np.isnan(before), m[None, :], np.nan)
+    low_all, high_all = nan_medians(before), nan_medians(after)
+    costs = np.nansum(np.abs(before - low_all[:, None]), axis=1) + np.nansum(np.abs(after - high_all[:, None]), axis=1)
+    best = int(np.argmin(costs))  # the first of equal costs: the lowest cut
+    c, low, high = int(cuts[best]), low_all[best], high_all[best]
     # a step of a voxel or more between flat bands: nine rows in ten within half a voxel of theirs
     off = np.concatenate([np.abs(m[:c] - low), np.abs(m[c:] - high)]) >= 0.5 * voxel_m
     if abs(low - high) < 0.75 * voxel_m or off.mean() > 0.1:
