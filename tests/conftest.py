@@ -27,6 +27,14 @@ def thesis_pair(tmp_path_factory) -> Path:
     return out
 
 
+def message_lines(stderr: str) -> list[str]:
+    """stderr's lines less the progress lines a run longer than a few seconds writes to a log
+    (shelfscan.progress.PROGRESS_LINE): what the one-line-error promise is about."""
+    from shelfscan.progress import PROGRESS_LINE
+
+    return [line for line in stderr.strip().splitlines() if not PROGRESS_LINE.match(line)]
+
+
 def run_cli(*args, check_rc=None):
     """Run the installed console script as a user would."""
     exe = Path(sys.executable).with_name("shelfscan")

@@ -31,6 +31,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 import bagedit  # noqa: E402
 
+from conftest import message_lines  # noqa: E402
+
 NAME = "realistic_left_2-boxes"
 FORMATS = ("ros1", "ros2", "ros2-sqlite3")
 TIME_LIMIT_S = 60
@@ -250,7 +252,7 @@ def run_case(name: str, bag: Path, yaml_path: Path, approach: str, out: Path) ->
     except subprocess.TimeoutExpired:
         return Outcome(name, -1, time.perf_counter() - start, 0, f"ran over {TIME_LIMIT_S} s")
     seconds = time.perf_counter() - start
-    lines = proc.stderr.strip().splitlines()
+    lines = message_lines(proc.stderr)
     problem = None
     if proc.returncode < 0:
         problem = f"killed by signal {signal.Signals(-proc.returncode).name}"

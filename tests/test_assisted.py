@@ -28,6 +28,7 @@ WITHIN_VOXEL_SHARE = 0.995
 
 def _run(bag, yaml_path, out, **params):
     options = ReplayOptions(downsample=params.pop("downsample", 1))
+    params.setdefault("update", UpdateRule.BINARY)  # the thesis's Alg. 1, which its numbers describe
     result = replay(bag, load_compartments(yaml_path), "assisted", AssistedParams(**params), options)
     write_outputs(result, out, options)
     return result, evaluate_run(out, yaml_path)["shelf_1_c2"]

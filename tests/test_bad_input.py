@@ -20,7 +20,7 @@ import pytest
 from shelfscan.compartment import parse_compartments
 from shelfscan.sweep.store import Store
 
-from conftest import run_cli
+from conftest import message_lines, run_cli
 
 NAME = "realistic_left_2-boxes"
 NAN, INF = float("nan"), float("inf")
@@ -28,7 +28,7 @@ NAN, INF = float("nan"), float("inf")
 
 def _one_line_error(proc, *fragments):
     assert proc.returncode == 2, proc.stderr + proc.stdout
-    lines = proc.stderr.strip().splitlines()
+    lines = message_lines(proc.stderr)
     assert len(lines) == 1 and lines[0].startswith("shelfscan: error: ") and "Traceback" not in proc.stderr, proc.stderr
     for fragment in fragments:
         assert fragment in lines[0], lines[0]
@@ -177,6 +177,8 @@ def test_bad_configuration_files_and_options_are_one_line_errors(smoke_dir, tmp_
     partial.write_text("scene: {}\nlocalisation_estimates: {}\nground_truth: x.tum\n")
     run_cli(
         "reconstruct",
+        "--approach",
+        "assisted",
         smoke_dir / f"{NAME}.bag",
         "--compartments",
         smoke_dir / f"{NAME}.yaml",
@@ -208,6 +210,8 @@ def test_bad_configuration_files_and_options_are_one_line_errors(smoke_dir, tmp_
 def test_evaluate_refuses_another_recordings_run(smoke_dir, tmp_path):
     run_cli(
         "reconstruct",
+        "--approach",
+        "assisted",
         smoke_dir / "ideal_left_2-boxes.bag",
         "--compartments",
         smoke_dir / f"{NAME}.yaml",

@@ -14,14 +14,14 @@ from rosbags.rosbag1 import Writer
 from shelfscan.io import tum
 from shelfscan.io.bag import typestore_for
 
-from conftest import run_cli
+from conftest import message_lines, run_cli
 
 NAME = "ideal_left_2-boxes"
 
 
 def _assert_one_line_error(proc, *fragments):
     assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.strip().splitlines()
+    lines = message_lines(proc.stderr)
     assert len(lines) == 1, proc.stderr
     assert lines[0].startswith("shelfscan: error: ") and "Traceback" not in proc.stderr
     for fragment in fragments:
@@ -73,15 +73,24 @@ def test_simulate_reconstruct_evaluate(tmp_path):
     )
 
 
-def test_demo_prints_a_results_table(tmp_path):
+def test_demo_makes_every_output_and_scores_every_approach(tmp_path):
     proc = run_cli("demo", tmp_path / "demo", check_rc=0)
-    assert "realistic_right_empty" in proc.stdout and "ATE_true_mm" in proc.stdout
+    assert "warning" not in proc.stderr.lower(), proc.stderr
+    run = tmp_path / "demo" / "run" / "shelf_1_c2"
+    for name in ("projection.png", "mesh.ply", "cloud.ply", "trajectory.png", "boxes.json", "metrics.json"):
+        assert (run / name).stat().st_size > 0, name
+    table = proc.stdout[proc.stdout.index("mean scores over") :]
+    rows = {line.split("  ")[0].strip(): line for line in table.splitlines()[3:] if line.strip()}
+    assert set(rows) >= {"assisted (binary)", "assisted (hits)", "kinfu", "fused"}, table
+    assert (tmp_path / "demo" / "report" / "index.html").exists()
 
 
 def test_true_ate_equals_evo_ape(smoke_dir, tmp_path):
     name = "realistic_left_2-boxes"
     run_cli(
         "reconstruct",
+        "--approach",
+        "assisted",
         smoke_dir / f"{name}.bag",
         "--compartments",
         smoke_dir / f"{name}.yaml",
@@ -119,6 +128,8 @@ def test_reconstruct_tf_drift_option_raises_the_assisted_trajectory(smoke_dir, t
     for label, extra in (("plain", ()), ("drift", ("--tf-drift-z", "0.03"))):
         run_cli(
             "reconstruct",
+            "--approach",
+            "assisted",
             smoke_dir / f"{name}.bag",
             "--compartments",
             smoke_dir / f"{name}.yaml",
@@ -141,6 +152,8 @@ def test_reconstruct_tf_drift_option_raises_the_assisted_trajectory(smoke_dir, t
 
 
 def _reconstruct(bag, compartments, out, *extra):
+    if "--approach" not in extra:
+        extra = ("--approach", "assisted", *extra)
     return run_cli("reconstruct", bag, "--compartments", compartments, "--out", out, "--voxel-size", "0.01", *extra)
 
 
@@ -190,6 +203,8 @@ def test_malformed_compartments_file_names_the_field(smoke_dir, tmp_path):
 def test_grid_over_the_memory_limit_is_refused_before_allocating(smoke_dir, tmp_path):
     proc = run_cli(
         "reconstruct",
+        "--approach",
+        "assisted",
         smoke_dir / f"{NAME}.bag",
         "--compartments",
         smoke_dir / f"{NAME}.yaml",

@@ -22,7 +22,7 @@ from shelfscan.sim.datasets import scene_from_yaml
 from shelfscan.sim.scene import analytic_projection, edge_mask
 from shelfscan.tf import TfBuffer
 
-from conftest import run_cli
+from conftest import message_lines, run_cli
 
 # shared/ sits beside the checkout (as in CI); SHELFSCAN_SHARED points elsewhere
 TUM = (
@@ -225,7 +225,7 @@ def test_cli_kinfu_with_parameters(smoke_dir, tmp_path):
         tmp_path,
     )
     assert proc.returncode == 2 and "max_weight: expected a number, got 'lots'" in proc.stderr
-    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert "Traceback" not in proc.stderr and len(message_lines(proc.stderr)) == 1
 
 
 def test_replay_from_a_recording_cache_equals_streaming_it(smoke_dir):

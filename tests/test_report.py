@@ -1,5 +1,7 @@
 """The report page, rendered by a real headless Chromium: tables and images load."""
 
+import base64
+import html
 import os
 import re
 import shutil
@@ -37,7 +39,7 @@ def test_report_has_every_thesis_table_and_figure(report):
     assert "pick success, faces [%]" in pick and "ATE &lt; 5 cm class predict" in pick
     assert "<th>ATE &lt; 5 cm</th>" in pick  # the class row, escaped
     assert all(
-        f"<tr class='pick'><th>{a}</th><td>10 mm</td>" in pick for a in ("assisted (binary)", "kinfu")
+        f"<tr class='pick'><th>{a}</th><td>10 mm</td>" in pick for a in ("assisted (hits)", "kinfu")
     )  # the grid's approaches
     for figure in (
         "fig4_1_mismatch.png",
@@ -50,8 +52,16 @@ def test_report_has_every_thesis_table_and_figure(report):
         "fig4_7_assisted_drift.png",
         "fig4_7_kinfu_drift.png",
     ):
-        assert figure in page and (report.parent / figure).stat().st_size > 1000
+        # embedded: the page is one file
+        embedded = re.search(rf"<img src='data:image/png;base64,([A-Za-z0-9+/=]+)' alt='{figure}'>", page)
+        assert embedded and base64.b64decode(embedded.group(1)).startswith(b"\x89PNG"), figure
+    assert list(report.parent.iterdir()) == [report]
     assert "0.467" in page  # a published number of Table 4.1 (Empty, 2 mm, KinFu)
+    # the store's 10 mm runs fit no table over 2-5 mm: the thesis's columns alone, and why
+    assert "No run in this store fits this table (it takes realistic recordings at 2 mm, 3 mm" in page
+    # provenance: the code, the command, the machine
+    assert "by shelfscan 0.1.0+" in page and "<code>shelfscan report " in page and " cores, Python " in page
+    assert "a smoke test, not a verdict" in page  # 4 KinectFusion runs decide nothing
     assert "thesis 7.1 %" in page
     assert "Fig. 4.7: the thesis saw" in page and "20 mm/s" in page
     # the drift table comes from the runs: Assisted's error grows with the drift, KinectFusion's does not
@@ -90,3 +100,10 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
     loaded = re.search(r'data-images-loaded="(\d+)"', body.group(0))
     assert expected >= 5 and loaded and int(loaded.group(1)) == expected
     assert proc.stdout.count("<table>") == 12
+    # every column group has its header: in each two-row table head, the second row has one header
+    # per column the first row's groups span
+    for head1, head2 in re.findall(r"<table><tr><th rowspan=\"2\"></th>(.*?)</tr><tr>(.*?)</tr>", proc.stdout):
+        spans = sum(int(n) for n in re.findall(r'colspan="(\d+)"', head1))
+        assert spans == head2.count("<th>") and spans > 0
+    captions = re.findall(r"<figcaption>(.*?)</figcaption>", proc.stdout)
+    assert captions and all(len(html.unescape(c)) <= 80 for c in captions), captions

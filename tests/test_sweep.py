@@ -275,18 +275,25 @@ def test_runs_sharing_frames_equal_runs_alone(smoke_dir, tmp_path):
     assert '"shared_prefix"' in next((shared / group[2].key).glob("*/summary.json")).read_text()
 
 
-def test_progress_counts_runs_and_never_shows_a_negative_eta(smoke_dir):
-    """The bar's counts, and an ETA that ends at 0:00 (the expected costs, summed in queue order,
-    leave a rounding error below zero that once read -1:60)."""
+def test_progress_counts_runs_and_never_shows_a_negative_eta(smoke_dir, monkeypatch):
+    """The log's lines count runs and failures, with an ETA from the second run on, never negative
+    (the expected costs, summed in queue order, leave a rounding error below zero that once read
+    -1:60), none on the last line; no carriage return in a log."""
     import io
 
-    from shelfscan.sweep.runner import Progress, dataset_recordings, queue_groups
+    from shelfscan import progress
+    from shelfscan.sweep.runner import SweepProgress, dataset_recordings, queue_groups
 
+    monkeypatch.setattr(progress, "LOG_INTERVAL_S", 0.0)  # a line per run
     todo = expand(GRIDS["smoke"], dataset_recordings(smoke_dir))
     out = io.StringIO()
-    bar = Progress(todo, stream=out)
+    bar = SweepProgress(todo, stream=out)
     for n, spec in enumerate(spec for group in queue_groups(todo) for spec in group):
         bar.update({"key": spec.key, "status": "failed" if n == 3 else "ok"})
-    lines = out.getvalue().split("\r")[1:]
-    assert len(lines) == len(todo) and all("ETA -" not in line for line in lines)
-    assert lines[-1].startswith(f"[{'#' * 30}] {len(todo)}/{len(todo)} runs, 1 failed, ETA 0:00")
+    bar.close()
+    lines = out.getvalue().splitlines()
+    assert "\r" not in out.getvalue() and len(lines) == len(todo)
+    assert lines[0].startswith(f"sweep: 1/{len(todo)} runs") and lines[0].endswith("0 failed, ETA …")
+    assert all("ETA -" not in line and "ETA …" not in line for line in lines[1:])
+    assert all(line.endswith("ETA 00:00") or "ETA 00:0" not in line for line in lines[1:-1])
+    assert lines[-1].startswith(f"sweep: {len(todo)}/{len(todo)} runs") and lines[-1].endswith("1 failed")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import enum
+import functools
 import re
 import sys
 from pathlib import Path
@@ -14,10 +15,13 @@ from shelfscan.compartment import load_compartments
 from shelfscan.config import AssistedParams, ReplayOptions, Topics, UpdateRule, make_params, params_to_dict
 from shelfscan.errors import ConfigError, ShelfscanError
 from shelfscan.files import load_yaml, writable_file, writable_folder
+from shelfscan.progress import FrameProgress
 from shelfscan.recon.approaches import APPROACHES, approach
 from shelfscan.report.table import print_table
 from shelfscan.ros.play import PlayOptions
-from shelfscan.run import TumOptions
+from shelfscan.run import DEFAULT_APPROACH, TumOptions
+from shelfscan.sim.datasets import DATASETS
+from shelfscan.sweep.grid import GRIDS
 
 EXIT_INPUT = 2
 
@@ -85,25 +89,32 @@ def cmd_reconstruct(args) -> int:
     from shelfscan.io.tum_rgbd import is_tum_folder
     from shelfscan.run import run_recording
 
+    tum = is_tum_folder(args.bag)
+    args.approach = args.approach or DEFAULT_APPROACH["tum" if tum else "bag"]
     params = _approach_params(args)
     options = _replay_options(args)
     compartments = None
-    if not is_tum_folder(args.bag):
+    if not tum:
         if args.compartments is None:
             raise ConfigError("--compartments: required for a bag (only a TUM RGB-D folder does without)")
         compartments = load_compartments(args.compartments)
-    run = run_recording(
-        args.bag,
-        approach=args.approach,
-        params=params,
-        compartments=compartments,
-        options=options,
-        out_dir=args.out,
-        tum_options=TumOptions(
-            intrinsics=_intrinsics(args.intrinsics),
-            **({} if args.volume_size is None else {"volume_size_m": args.volume_size}),
-        ),
-    )
+    bar = FrameProgress(f"reconstruct ({args.approach})")
+    try:
+        run = run_recording(
+            args.bag,
+            approach=args.approach,
+            params=params,
+            compartments=compartments,
+            options=options,
+            out_dir=args.out,
+            tum_options=TumOptions(
+                intrinsics=_intrinsics(args.intrinsics),
+                **({} if args.volume_size is None else {"volume_size_m": args.volume_size}),
+            ),
+            on_frame=bar,
+        )
+    finally:
+        bar.close()
     rows = []
     for frame_id, s in run.summaries.items():
         frames = s["frames"]
@@ -288,37 +299,68 @@ def cmd_params(args) -> int:
     return 0
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's default in --help, where it has one and its help does not already say it."""
+
+    def _get_help_string(self, action) -> str:
+        text = action.help or ""
+        if action.default in (None, False, argparse.SUPPRESS) or "default" in text or "%(default)" in text:
+            return text
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="shelfscan", description=__doc__)
+    parser = argparse.ArgumentParser(prog="shelfscan", description=__doc__, formatter_class=_HelpFormatter)
     parser.add_argument("--version", action="version", version=f"shelfscan {code_version()}")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub.add_parser = functools.partial(sub.add_parser, formatter_class=_HelpFormatter)
 
     p = sub.add_parser("params", help="print an approach's parameters as YAML (defaults, units, ranges), for --params")
     p.add_argument("approach", choices=list(APPROACHES), help="the approach whose parameters to print")
     p.set_defaults(func=cmd_params)
 
-    p = sub.add_parser("simulate", help="write the thesis's test scans (or the smoke set) as bags")
-    p.add_argument("out_dir", type=Path)
-    p.add_argument("--dataset", choices=["thesis", "smoke", "picking"], default="thesis")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--format", choices=["ros1", "ros2", "ros2-sqlite3"], default="ros1")
+    p = sub.add_parser("simulate", help="write simulated test scans as bags, each with its truth in NAME.yaml")
+    p.add_argument("out_dir", type=Path, help="folder for NAME.bag and NAME.yaml of every recording")
+    p.add_argument(
+        "--dataset",
+        choices=list(DATASETS),
+        default="smoke",
+        help="smoke: 4 small scans in seconds; thesis: the thesis's 28 scans at 640x480 (~2.5 min, 2.5 GB); "
+        "picking: box arrangements for detection (default %(default)s)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise and the robot's errors")
+    p.add_argument(
+        "--format", choices=["ros1", "ros2", "ros2-sqlite3"], default="ros1", help="ROS 1 .bag, ROS 2 mcap or sqlite3"
+    )
     p.add_argument("--only", nargs="+", metavar="NAME", help="write only these recordings")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("reconstruct", help="replay a recording and build each compartment's projection")
     p.add_argument("bag", type=Path, help="ROS 1 .bag file, ROS 2 bag folder, or TUM RGB-D folder")
-    p.add_argument("--compartments", type=Path, help="YAML with a 'compartments:' list (bags)")
-    p.add_argument("--approach", default="assisted", choices=sorted(APPROACHES))
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument(
+        "--compartments", type=Path, help="YAML with a 'compartments:' list (bags; a simulated NAME.yaml has one)"
+    )
+    p.add_argument(
+        "--approach",
+        choices=sorted(APPROACHES),
+        help=f"default {DEFAULT_APPROACH['bag']} for bags (the most accurate: depth alignment with tf as prior), "
+        f"{DEFAULT_APPROACH['tum']} for TUM folders (no tf to follow); "
+        "assisted where no depth alignment is wanted",
+    )
+    p.add_argument("--out", type=Path, required=True, help="output folder, one subfolder per compartment")
     p.add_argument("--voxel-size", type=float, help=f"metres (default {AssistedParams().voxel_size_m})")
-    p.add_argument("--downsample", type=int, help="keep every N-th image (default 1)")
+    p.add_argument("--downsample", type=int, help=f"keep every N-th image (default {ReplayOptions().downsample})")
     p.add_argument(
         "--tf-drift-z",
         type=float,
         metavar="M_PER_S",
         help="experiments (thesis Fig. 4.7): raise every tf pose by this rate x time since the first image",
     )
-    p.add_argument("--update", choices=[u.value for u in UpdateRule], help="assisted: Alg. 1 update (default binary)")
+    p.add_argument(
+        "--update",
+        choices=[u.value for u in UpdateRule],
+        help=f"assisted: Alg. 1's update (default {AssistedParams().update.value}; binary is the thesis's f = 1)",
+    )
     p.add_argument(
         "--min-hits",
         type=int,
@@ -342,8 +384,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_reconstruct)
 
     p = sub.add_parser("evaluate", help="score a run against a simulated recording's truth")
-    p.add_argument("run_dir", type=Path)
-    p.add_argument("--recording", type=Path, required=True, help="the recording's NAME.yaml")
+    p.add_argument("run_dir", type=Path, help="a reconstruct --out folder")
+    p.add_argument("--recording", type=Path, required=True, help="the recording's NAME.yaml (written by simulate)")
     p.add_argument("--reference", type=Path, help="a projection.npy to compare against (e.g. the ideal run's)")
     p.set_defaults(func=cmd_evaluate)
 
@@ -355,9 +397,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser("sweep", help="run a parameter grid over a dataset into a resumable SQLite store")
-    p.add_argument("dataset_dir", type=Path)
+    p.add_argument("dataset_dir", type=Path, help="a simulate folder (NAME.bag + NAME.yaml)")
     p.add_argument("--db", type=Path, required=True, help="results.sqlite (artefacts go beside it)")
-    p.add_argument("--grid", default="thesis", help="thesis, smoke, or a grid YAML file")
+    p.add_argument(
+        "--grid",
+        required=True,
+        help=f"a built-in grid ({', '.join(GRIDS)}; thesis is the thesis's 2240 runs, smoke a small one) "
+        "or a grid YAML file (its format: shelfscan.sweep.grid)",
+    )
     p.add_argument("--workers", type=int, help="local processes (default: one per core)")
     p.add_argument("--scheduler", help="join a Dask cluster: tcp://HOST:PORT")
     p.add_argument("--dask-local", type=int, metavar="N", help="start a Dask LocalCluster of N workers")
@@ -366,7 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("report", help="an HTML page of a sweep store beside the thesis's chapter 4")
     p.add_argument("db", type=Path, help="results.sqlite of `shelfscan sweep`")
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="folder for index.html")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser(
@@ -412,8 +459,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_play)
 
-    p = sub.add_parser("demo", help="simulate the smoke set, reconstruct and score it")
-    p.add_argument("out_dir", type=Path, nargs="?", default=Path("demo_out"))
+    p = sub.add_parser(
+        "demo",
+        help="simulate the smoke set, reconstruct one scan with every output, sweep the three approaches "
+        "over the set, print their scores and write the report",
+    )
+    p.add_argument("out_dir", type=Path, nargs="?", default=Path("demo_out"), help="output folder")
     p.set_defaults(func=cmd_demo)
     return parser
 

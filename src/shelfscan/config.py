@@ -59,7 +59,9 @@ class Topics:
 @dataclass(frozen=True, kw_only=True)
 class AssistedParams:
     voxel_size_m: float = 0.004
-    update: UpdateRule = UpdateRule.BINARY
+    # hits: a voxel needs min_hits points, which keeps single noisy returns out (the thesis's f = 1,
+    # BINARY, is what the thesis grids and the mismatch reference run)
+    update: UpdateRule = UpdateRule.HITS
     min_hits: int = 3  # only for UpdateRule.HITS
     # Refuse a voxel grid above this size before allocating it (uint16 hit counts per voxel).
     max_grid_bytes: int = 2 * 1024**3

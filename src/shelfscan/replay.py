@@ -170,9 +170,11 @@ def replay(
     options: ReplayOptions = ReplayOptions(),
     cache: RecordingCache | None = None,
     share_with: tuple = (),
+    on_frame=None,
 ) -> ReplayResult:
     """Replay a recording through a SceneAggregator. cache: keep the recording in memory for the
-    next replay of it (same result; the sweep's workers pass one).
+    next replay of it (same result; the sweep's workers pass one). on_frame(frames read, frames
+    expected): called before the first frame and after each (progress.FrameProgress).
 
     share_with: parameters of runs that differ from this one in the approach's bounded_params only
     (can_share): result.checkpoints holds one Checkpoint for each, from which resume() finishes that
@@ -195,6 +197,7 @@ def replay(
             options,
             share_with=share_with,
             start=start,
+            on_frame=on_frame,
         )
     else:
         with BagRecording(path, options.topics) as bag:
@@ -209,6 +212,7 @@ def replay(
                 approach,
                 params,
                 options,
+                on_frame=on_frame,
             )
     result.read_s = time.perf_counter() - start
     return result
@@ -246,6 +250,7 @@ def _replay(
     share_with: tuple = (),
     start: float = 0.0,
     images: str | None = "topic",
+    on_frame=None,
 ) -> ReplayResult:
     """images: how a fatal frame error names where the images come from ("topic": the bag's image
     topic; None: the error names its file itself)."""
@@ -262,8 +267,11 @@ def _replay(
         messages_rejected_examples=dict(recording.rejected_examples),
     )
     sharing = _PrefixSharing(aggregator, share_with, recording, path, options, start) if share_with else None
+    expected = len(range(0, recording.image_count, options.downsample))
+    if on_frame is not None:
+        on_frame(0, expected)
     try:
-        for item in frames:
+        for n, item in enumerate(frames, 1):
             if isinstance(item, FrameError):
                 if aggregator.frames_integrated == 0 and item.reason in FATAL_IF_FIRST:
                     where = f"{path}: {options.topics.image}: " if images == "topic" else ""
@@ -275,10 +283,11 @@ def _replay(
                 aggregator.process(item)
             if sharing:
                 sharing.position += 1
+            if on_frame is not None:
+                on_frame(n, expected)
     except InputError as err:
         result.error = err
     result.error = result.error or recording.damage
-    expected = len(range(0, recording.image_count, options.downsample))
     if result.error is None and aggregator.frames_seen < expected:
         # the index promised more images than the data held: damage the reader passed over in silence
         result.error = InputError(
@@ -300,6 +309,7 @@ def replay_tum(
     volume_size_m: float,
     intrinsics=None,
     options: ReplayOptions = ReplayOptions(),
+    on_frame=None,
 ) -> ReplayResult:
     """KinectFusion on a TUM RGB-D folder through a SceneAggregator: one model (TUM_REGION), a cube
     of `volume_size_m` in front of the first camera, starting from the first ground-truth pose
@@ -335,6 +345,7 @@ def replay_tum(
         options,
         aggregator=aggregator,
         images=None,
+        on_frame=on_frame,
     )
     result.source = source
     result.read_s = time.perf_counter() - start

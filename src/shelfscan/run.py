@@ -23,6 +23,10 @@ from shelfscan.io.tum_rgbd import is_tum_folder
 from shelfscan.recon.grid import VoxelGrid
 from shelfscan.replay import Checkpoint, RecordingCache, ReplayResult, replay, replay_tum, resume
 
+# reconstruct's approach where none is named: Fused for bags (the most accurate where tf gives a
+# prior: bench/results/fused-thesis.md), KinectFusion for TUM folders (they have no tf to follow)
+DEFAULT_APPROACH = {"bag": "fused", "tum": "kinfu"}
+
 
 @dataclass(frozen=True, kw_only=True)
 class OutputOptions:
@@ -73,12 +77,13 @@ def run_recording(
     cache: RecordingCache | None = None,
     share_with: tuple = (),
     checkpoint: Checkpoint | None = None,
+    on_frame=None,
 ) -> RunResult:
     """Replay a bag (with its compartments) or a TUM RGB-D folder, write the outputs to out_dir
     (None: nothing written) and score each compartment against truth (a simulated recording's
     NAME.yaml; None: no scores). cache, share_with: as replay's; checkpoint: finish that run
-    instead (recording and compartments are the checkpoint's). A recording damaged part-way still
-    writes what it read; its error is RunResult.error."""
+    instead (recording and compartments are the checkpoint's). on_frame: as replay's. A recording
+    damaged part-way still writes what it read; its error is RunResult.error."""
     if out_dir is not None:
         writable_folder(out_dir, "--out")  # before any work: nothing computed is lost to it
     if truth is not None and not isinstance(truth, Truth):
@@ -93,11 +98,14 @@ def run_recording(
             volume_size_m=tum_options.volume_size_m,
             intrinsics=tum_options.intrinsics,
             options=options,
+            on_frame=on_frame,
         )
     else:
         if not compartments:
             raise ConfigError("--compartments: required for a bag (only a TUM RGB-D folder does without)")
-        result = replay(recording, compartments, approach, params, options, cache=cache, share_with=share_with)
+        result = replay(
+            recording, compartments, approach, params, options, cache=cache, share_with=share_with, on_frame=on_frame
+        )
     if result.error is None and result.aggregator.frames_integrated == 0:
         result.error = nothing_integrated(result)
     run = RunResult(result)

@@ -39,7 +39,7 @@ def save_projection_png(
     from matplotlib.figure import Figure  # no pyplot: no process-wide backend or figure list
 
     x_end, y_end, z_end = compartment.half_extents_m
-    fig = Figure(figsize=(8, 8 * compartment.height_m / compartment.width_m + 1.2), dpi=100)
+    fig = Figure(figsize=(8, 8 * compartment.height_m / compartment.width_m + 1.8), dpi=100, layout="constrained")
     ax = fig.subplots()
     image = ax.imshow(
         front_view(D),
@@ -53,9 +53,8 @@ def save_projection_png(
     ax.set_xlabel("x in the compartment frame [m] (robot's left → right)")
     ax.set_ylabel("z [m]")
     ax.set_title(title or f"{compartment.frame_id}: distance from the front side, as the robot sees it")
-    bar = fig.colorbar(image, ax=ax, orientation="horizontal", pad=0.2, fraction=0.08)
+    bar = fig.colorbar(image, ax=ax, orientation="horizontal", pad=0.02, fraction=0.08, aspect=40)
     bar.set_label("distance from the front side to the first surface [m]")
-    fig.tight_layout()
     fig.savefig(path)
 
 
@@ -68,7 +67,7 @@ def save_trajectory_png(
     from matplotlib.figure import Figure
 
     t = (np.asarray(stamps_ns, np.int64) - int(stamps_ns[0])) / 1e9 if len(stamps_ns) else np.zeros(0)
-    fig = Figure(figsize=(11, 7), dpi=100)
+    fig = Figure(figsize=(11, 7), dpi=100, layout="constrained")
     top, side, error = fig.add_subplot(2, 2, 1), fig.add_subplot(2, 2, 2), fig.add_subplot(2, 1, 2)
     top.plot(true_positions[:, 0], true_positions[:, 1], "k-", lw=2, alpha=0.5, label="truth")
     top.plot(positions[:, 0], positions[:, 1], "C0.-", ms=3, lw=1, label="estimate")
@@ -88,7 +87,6 @@ def save_trajectory_png(
     error.set_ylabel("estimate - truth [mm]")
     error.legend(loc="best", fontsize=8)
     fig.suptitle(title or "trajectory")
-    fig.tight_layout()
     fig.savefig(path)
 
 

@@ -1,4 +1,4 @@
-"""`shelfscan report`: a self-contained HTML page (with PNG figures) of a sweep store, beside the thesis.
+"""`shelfscan report`: one self-contained HTML page (its figures embedded) of a sweep store, beside the thesis.
 
 Tables 4.1-4.9 with the thesis's rows and columns, ours next to its published numbers, plus a
 column for every further approach in the store; Fig. 4.1, 4.2/4.3, 4.4 and 4.6 redrawn from our
@@ -8,15 +8,22 @@ disagree with the thesis's conclusions.
 
 from __future__ import annotations
 
+import base64
+import datetime
 import html
+import io
 import json
-import shutil
+import os
+import platform
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
+from shelfscan import code_version
+from shelfscan.compartment import Compartment
 from shelfscan.errors import InputError
+from shelfscan.io.outputs import save_projection_png
 from shelfscan.recon.approaches import APPROACHES
 from shelfscan.sweep.runner import REFERENCE_APPROACH
 from shelfscan.sweep.store import Store
@@ -48,6 +55,24 @@ def _fmt(value, metric: str) -> str:
     return f"{100 * value:.1f}%" if metric == "mismatch" else f"{value:.3f}"
 
 
+SMALL_SAMPLE_RUNS = 100  # fewer runs of an approach than this: the summary says its verdicts are a smoke test's
+
+
+def run_caption(row: dict) -> str:
+    """A run in a few words: recording, voxel size, downsampling, and what else tells its approach's
+    runs apart (Assisted's update rule, KinectFusion's ICP iterations)."""
+    params = row["params"]
+    parts = [row["recording"]]
+    if params.get("voxel_size_m"):
+        parts.append(f"{params['voxel_size_m'] * 1e3:g} mm")
+    parts.append(f"1 in {row.get('downsample') or 1}")
+    if "update" in params:
+        parts.append(str(params["update"]))
+    if row["approach"] == "kinfu" and params.get("icp_iterations"):
+        parts.append("ICP " + "-".join(map(str, params["icp_iterations"])))
+    return ", ".join(parts)
+
+
 def _mean(values):
     values = [v for v in values if v is not None and np.isfinite(v)]
     return float(np.mean(values)) if values else None
@@ -66,6 +91,8 @@ class Report:
                 ok.append(row)
         if not ok:
             raise InputError(f"{db}: holds no successful runs to report")
+        self.runs_ok = len(ok)
+        self.code_versions = sorted({r.get("code_version") or "?" for r in ok})
         # the thesis's tables and figures use undisturbed tf; Fig. 4.7 takes every run of a
         # (recording, approach, parameters) group that was also run with drift
         self.rows = [r for r in ok if r["tf_drift_z_m_per_s"] == 0.0] or ok
@@ -100,43 +127,76 @@ class Report:
         }[axis]
         # the mismatch is against the reference approach's ideal projection: it has no column of its own
         approaches = self.approaches if metric == "ate" else [a for a in self.approaches if a != REFERENCE_APPROACH]
-        head1 = "".join(f'<th colspan="{len(thesis_cols) + len(approaches)}">{label(v)}</th>' for v in values)
-        sub = "".join(f"<th>thesis {c}</th>" for c in thesis_cols) + "".join(f"<th>ours {a}</th>" for a in approaches)
-        body = []
-        for thesis_row, arrangement in [*ARRANGEMENT_ROWS.items(), ("Average", None)]:
-            cells = []
-            for n, value in enumerate(values):
-                published = t["rows"][thesis_row][n * len(thesis_cols) : (n + 1) * len(thesis_cols)]
-                cells += [f"<td class='thesis'>{_fmt(v, metric)}</td>" for v in published]
-                for approach in approaches:
-                    if arrangement is None:
-                        ours = _mean(
-                            [self._ours(approach, data, a, axis, value, metric) for a in ARRANGEMENT_ROWS.values()]
-                        )
-                    else:
-                        ours = self._ours(approach, data, arrangement, axis, value, metric)
-                    cells.append(f"<td>{_fmt(ours, metric)}</td>")
-            body.append(f"<tr><th>{thesis_row}</th>{''.join(cells)}</tr>")
+        rows = [*ARRANGEMENT_ROWS.items(), ("Average", None)]
+        ours = {
+            (thesis_row, n, approach): (
+                _mean([self._ours(approach, data, a, axis, value, metric) for a in ARRANGEMENT_ROWS.values()])
+                if arrangement is None
+                else self._ours(approach, data, arrangement, axis, value, metric)
+            )
+            for thesis_row, arrangement in rows
+            for n, value in enumerate(values)
+            for approach in approaches
+        }
         what = (
             "ATE (thesis definition), m" if metric == "ate" else "pixel mismatch against the ideal Assisted projection"
         )
+        note = f"{what}; our {data} recordings."
+        if all(v is None for v in ours.values()):
+            # nothing of ours fits (no run of this data, axis or approach): the thesis's columns alone
+            note += (
+                f" No run in this store fits this table (it takes {data} recordings at "
+                f"{', '.join(label(v) for v in values)}); the thesis's numbers only."
+            )
+            approaches = []
+        head1 = "".join(f'<th colspan="{len(thesis_cols) + len(approaches)}">{label(v)}</th>' for v in values)
+        sub = "".join(f"<th>thesis {c}</th>" for c in thesis_cols) + "".join(f"<th>ours {a}</th>" for a in approaches)
+        body = []
+        for thesis_row, _ in rows:
+            cells = []
+            for n, _value in enumerate(values):
+                published = t["rows"][thesis_row][n * len(thesis_cols) : (n + 1) * len(thesis_cols)]
+                cells += [f"<td class='thesis'>{_fmt(v, metric)}</td>" for v in published]
+                cells += [f"<td>{_fmt(ours[thesis_row, n, a], metric)}</td>" for a in approaches]
+            body.append(f"<tr><th>{thesis_row}</th>{''.join(cells)}</tr>")
         return (
             f"<h3>Table {number}: {html.escape(t['caption'])}</h3>"
-            f"<p class='note'>{what}; our {data} recordings.</p>"
-            f"<table><tr><th rowspan='2'></th>{head1}</tr><tr>{sub}</tr>{''.join(body)}</table>"
+            f"<p class='note'>{note}</p>"
+            f"<table><tr><th rowspan='2'></th>{head1}</tr><tr>{sub * len(values)}</tr>{''.join(body)}</table>"
         )
 
     # --- figures --------------------------------------------------------------------------
+    def _embed(self, name: str, png: bytes) -> str:
+        """An <img> holding the PNG itself: the page is one file, to mail or attach to a ticket."""
+        self.images.append(name)
+        return f"<img src='data:image/png;base64,{base64.b64encode(png).decode()}' alt='{name}'>"
+
     def _figure(self, name: str, draw) -> str:
         from matplotlib.figure import Figure  # no pyplot: no process-wide backend or figure list
+        from matplotlib.ticker import MaxNLocator
 
-        fig = Figure(figsize=(7, 3.6), dpi=100)
+        fig = Figure(figsize=(7, 3.6), dpi=100, layout="constrained")
         ax = fig.subplots()
         draw(ax)
-        fig.tight_layout()
-        fig.savefig(self.out / name)
-        self.images.append(name)
-        return f"<img src='{name}' alt='{name}'>"
+        if ax.get_ylabel() == "runs":
+            ax.yaxis.set_major_locator(MaxNLocator(integer=True))  # counts of runs are whole
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png")
+        return self._embed(name, buffer.getvalue())
+
+    def _projection_figure(self, name: str, row: dict, title: str) -> str | None:
+        """A run's projection with axes and colour bar, drawn from its projection.npy (a sweep keeps
+        bare pictures only)."""
+        source = self.store.artefacts / row["key"]
+        arrays = sorted(source.glob("*/projection.npy"))
+        if not arrays:
+            return None
+        summary = json.loads((arrays[0].parent / "summary.json").read_text())
+        width, depth, height = summary["compartment"]["size"]
+        compartment = Compartment(summary["compartment"]["frame_id"], width, depth, height)
+        buffer = io.BytesIO()
+        save_projection_png(buffer, np.load(arrays[0]), compartment, title=title)
+        return self._embed(name, buffer.getvalue())
 
     def fig_mismatch(self) -> str:
         def draw(ax):
@@ -152,7 +212,8 @@ class Report:
                     ax.hist(
                         np.array(values) * 100,
                         bins=20,
-                        alpha=0.6,
+                        histtype="step",  # outlines: no approach's bars hide another's
+                        linewidth=1.8,
                         label=f"{approach} (mean {100 * np.mean(values):.1f}%)",
                     )
             ax.axvline(
@@ -198,11 +259,16 @@ class Report:
 
     def fig_ate_histograms(self) -> str:
         def draw(ax):
-            bins = np.logspace(-4, 0.5, 30)
+            every = [r["ate_thesis_m"] for r in self.rows if r["ate_thesis_m"] is not None]
+            floor = 1e-5  # an ATE of 0 (ideal data) is drawn in the lowest bin
+            positive = [a for a in every if a > floor] or [1e-3]
+            bins = np.logspace(np.log10(min(positive)) - 0.1, np.log10(max(positive)) + 0.1, 30)
             for approach in self.approaches:
-                ate = [r["ate_thesis_m"] for r in self.rows if r["approach"] == approach and r["ate_thesis_m"]]
+                ate = [
+                    r["ate_thesis_m"] for r in self.rows if r["approach"] == approach and r["ate_thesis_m"] is not None
+                ]
                 if ate:
-                    ax.hist(ate, bins=bins, alpha=0.6, label=approach)
+                    ax.hist(np.clip(ate, bins[0], bins[-1]), bins=bins, histtype="step", linewidth=1.8, label=approach)
             ax.set_xscale("log")
             ax.set_xlabel("ATE (thesis definition) [m]")
             ax.set_ylabel("runs")
@@ -218,18 +284,13 @@ class Report:
                 continue
             scored.sort(key=lambda r: r["mismatch_reference"])
             for which, row in (("best", scored[0]), ("worst", scored[-1])):
-                source = self.store.artefacts / row["key"]
-                pictures = sorted(source.glob("*/projection.png"))
-                if not pictures:
-                    continue
                 name = f"fig4_{'2' if which == 'best' else '3'}_{approach}_{which}.png"
-                shutil.copyfile(pictures[0], self.out / name)
-                self.images.append(name)
-                parts.append(
-                    f"<figure><img src='{name}' alt='{name}'><figcaption>{approach}, {which}: "
-                    f"{html.escape(row['recording'])}, {html.escape(row['params_json'][:80])}…, "
-                    f"mismatch {100 * row['mismatch_reference']:.1f}%</figcaption></figure>"
-                )
+                image = self._projection_figure(name, row, f"{approach}, {which}: {row['recording']}")
+                if image:
+                    parts.append(
+                        f"<figure>{image}<figcaption>{html.escape(run_caption(row))}, mismatch "
+                        f"{100 * row['mismatch_reference']:.1f}%</figcaption></figure>"
+                    )
         return "".join(parts) or "<p>No projections with a reference in this store.</p>"
 
     def _drift_curve(self, approach: str, field: str):
@@ -245,15 +306,16 @@ class Report:
         """Fig. 4.7: error against the rate of an artificial upward drift injected into tf."""
         if not self.drift_rows:
             return (
-                "<p>This store has no runs with an artificial tf drift; run "
-                "<code>shelfscan sweep DATASET --grid drift</code> (or add a <code>tf_drift_z_m_per_s</code> "
-                "axis to a grid) to draw Fig. 4.7.</p>"
+                "<p>This store has no runs with an artificial tf drift. To draw Fig. 4.7, add an axis such as "
+                "<code>tf_drift_z_m_per_s: [0.0, 0.02]</code> to the grid, or run the built-in "
+                "<code>--grid drift</code> on the thesis data set (<code>shelfscan simulate DIR --dataset "
+                "thesis</code>; it names three of its recordings).</p>"
             )
         approaches = [a for a in self.approaches if any(r["approach"] == a for r in self.drift_rows)]
         parts = []
         for field, label, name in (
             ("ate_true_m", "true ATE [mm]", "fig4_7_drift_ate.png"),
-            ("mismatch_analytic", "pixel mismatch against the analytic projection [%]", "fig4_7_drift_mismatch.png"),
+            ("mismatch_analytic", "mismatch vs analytic [%]", "fig4_7_drift_mismatch.png"),
         ):
             scale = 1e3 if field == "ate_true_m" else 100.0
 
@@ -284,14 +346,13 @@ class Report:
             row = next(
                 (r for r in self.drift_rows if r["approach"] == approach and r["tf_drift_z_m_per_s"] == worst), None
             )
-            pictures = sorted((self.store.artefacts / row["key"]).glob("*/projection.png")) if row else []
-            if pictures:
-                name = f"fig4_7_{approach}_drift.png"
-                shutil.copyfile(pictures[0], self.out / name)
-                self.images.append(name)
+            image = row and self._projection_figure(
+                f"fig4_7_{approach}_drift.png", row, f"{approach}, {1e3 * worst:g} mm/s drift: {row['recording']}"
+            )
+            if image:
                 parts.append(
-                    f"<figure><img src='{name}' alt='{name}'><figcaption>{approach} at {1e3 * worst:g} mm/s "
-                    f"drift: {html.escape(row['recording'])}</figcaption></figure>"
+                    f"<figure>{image}<figcaption>{html.escape(approach)} at {1e3 * worst:g} mm/s drift: "
+                    f"{html.escape(row['recording'])}</figcaption></figure>"
                 )
         return "".join(parts)
 
@@ -320,9 +381,16 @@ class Report:
         if "assisted" in by and "kinfu" in by:
             ratio = np.median(by["kinfu"]) / max(np.median(by["assisted"]), 1e-9)
             agree = "agrees" if ratio >= 10 else "disagrees"
+            runs = min(len(by["kinfu"]), len(by["assisted"]))
+            caveat = (
+                f" (from only {len(by['kinfu'])} KinectFusion and {len(by['assisted'])} Assisted runs: a smoke "
+                "test, not a verdict; the thesis's grid has 1792 and 448)"
+                if runs < SMALL_SAMPLE_RUNS
+                else ""
+            )
             points.append(
                 f"The thesis found the Assisted ATE below KinectFusion's by one to two orders of magnitude; "
-                f"here the median KinectFusion ATE is {ratio:.1f}× the Assisted one — this {agree}."
+                f"here the median KinectFusion ATE is {ratio:.1f}× the Assisted one — this {agree}{caveat}."
             )
         if "kinfu" in by:
             bands = self._bands("kinfu")
@@ -424,6 +492,15 @@ class Report:
             self.pick_success(),
         ]
         counts = ", ".join(f"{sum(r['approach'] == a for r in self.rows)} {a}" for a in self.approaches)
+        drifted = sum(r["tf_drift_z_m_per_s"] != 0.0 for r in self.drift_rows)
+        drift_words = f", {drifted} with an artificial tf drift for Fig. 4.7" if drifted else ""
+        made = (
+            f"Made {datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z} by shelfscan {code_version()} "
+            f"(<code>shelfscan report {html.escape(str(self.store.path))} --out {html.escape(str(self.out))}</code>) "
+            f"on {html.escape(platform.node())} ({platform.machine()}, {os.cpu_count()} cores, Python "
+            f"{platform.python_version()}); the runs were made by "
+            f"{html.escape(', '.join(self.code_versions))}."
+        )
         page = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>shelfscan report</title>
 <style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto}}
@@ -432,8 +509,10 @@ td,th{{border:1px solid #ccc;padding:2px 5px;text-align:right}} td.thesis{{color
 .note{{color:#555;font-size:12px}}
 img{{max-width:100%}} figure{{display:inline-block;width:48%;margin:0}}</style></head>
 <body data-images="{len(self.images)}"><h1>shelfscan results beside the thesis's chapter 4</h1>
-<p>{len(self.rows)} successful runs ({counts}) from <code>{html.escape(str(self.store.path))}</code>.
+<p>{self.runs_ok} successful runs in <code>{html.escape(str(self.store.path))}</code>: {len(self.rows)} with
+undisturbed tf ({counts}) for the tables and Fig. 4.1–4.6{drift_words}.
 Grey columns are the thesis's published numbers; ours beside them.</p>
+<p class="note">{made}</p>
 {"".join(sections)}
 <script>window.addEventListener('load', () => {{
   const imgs = [...document.images];

@@ -37,7 +37,7 @@ GRIDS: dict[str, dict] = {
         "downsample": AXIS_VALUES["downsample"],
         "recordings": "all",
         "approaches": {
-            "assisted": {"voxel_size_m": VOXELS},
+            "assisted": {"voxel_size_m": VOXELS, "update": ["binary"]},  # the thesis's Alg. 1 (f = 1)
             "kinfu": {
                 "voxel_size_m": VOXELS,
                 "icp_iterations": AXIS_VALUES["iterations"],
@@ -52,7 +52,7 @@ GRIDS: dict[str, dict] = {
         "tf_drift_z_m_per_s": [0.0, 0.005, 0.01, 0.02, 0.04],
         "recordings": ["realistic_left_empty", "realistic_left_2-boxes", "realistic_right_4-stacks"],
         "approaches": {
-            "assisted": {"voxel_size_m": [0.004]},
+            "assisted": {"voxel_size_m": [0.004], "update": ["binary"]},
             "kinfu": {"voxel_size_m": [0.004]},
             "fused": {"voxel_size_m": [0.004]},
         },
@@ -71,7 +71,7 @@ GRIDS: dict[str, dict] = {
         "downsample": [1, 2],
         "recordings": "all",
         "approaches": {
-            "assisted": {"voxel_size_m": [0.01]},
+            "assisted": {"voxel_size_m": [0.01], "update": ["binary"]},
             "kinfu": {"voxel_size_m": [0.01], "icp_iterations": [[5, 3, 2], [10, 6, 4]]},
         },
     },

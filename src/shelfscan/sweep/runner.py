@@ -12,7 +12,6 @@ import collections
 import functools
 import os
 import resource
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -25,6 +24,7 @@ import numpy as np
 from shelfscan import code_version
 from shelfscan.errors import ConfigError
 from shelfscan.files import load_yaml
+from shelfscan.progress import Progress
 from shelfscan.sweep.grid import RunSpec, expand, load_grid
 from shelfscan.sweep.store import SCORES, Store
 from shelfscan.sweep.worker import init_pool_worker, init_worker
@@ -51,7 +51,7 @@ def reference_projection(dataset: Path, meta: dict, voxel: float, cache: Path) -
     arrangement and direction at the same voxel size; computed once, shared through the cache.
     None when the dataset has no such ideal recording."""
     from shelfscan.compartment import load_compartments
-    from shelfscan.config import AssistedParams
+    from shelfscan.config import AssistedParams, UpdateRule
     from shelfscan.run import run_recording
 
     name = f"ideal_{meta['direction']}_{meta['arrangement']}"
@@ -62,7 +62,7 @@ def reference_projection(dataset: Path, meta: dict, voxel: float, cache: Path) -
         run = run_recording(
             dataset / f"{name}.bag",
             approach=REFERENCE_APPROACH,
-            params=AssistedParams(voxel_size_m=voxel),
+            params=AssistedParams(voxel_size_m=voxel, update=UpdateRule.BINARY),  # the thesis's reference
             compartments=load_compartments(dataset / f"{name}.yaml"),
         )
         D = next(iter(run.projections.values()))
@@ -210,32 +210,38 @@ def expected_cost_s(spec: RunSpec) -> float:
     return run_s + run_s_mm2 / voxel_mm**2 + frames * (frame_s + frame_s_mm2 / voxel_mm**2)
 
 
-class Progress:
+class SweepProgress:
     """Runs done / failed and an ETA that weighs each run by its expected cost (a mean over runs
-    would read minutes when the long runs, started first, are still going)."""
+    would read minutes when the long runs, started first, are still going), measured from the first
+    run's end: the time before it holds the workers' start and numba's compiling, which no later run
+    pays again (counted in, the first ETA read ten times the truth)."""
 
-    def __init__(self, todo: list[RunSpec], stream=sys.stderr) -> None:
-        self.total, self.done, self.failed, self.start, self.stream = len(todo), 0, 0, time.monotonic(), stream
+    def __init__(self, todo: list[RunSpec], stream=None) -> None:
+        self.failed = 0
         self._cost = {spec.key: expected_cost_s(spec) for spec in todo}
         self._cost_total = sum(self._cost.values())
         self._cost_done = 0.0
+        self._first: tuple[float, float] | None = None  # (elapsed s, cost done) when the first run ended
+        self.bar = Progress(
+            len(todo), "runs", "sweep", stream=stream, eta=self._eta, postfix=lambda: f"{self.failed} failed"
+        )
+
+    def _eta(self, done: int, elapsed: float) -> float | None:
+        if self._first is None or self._cost_done <= self._first[1]:
+            return None
+        rate = (elapsed - self._first[0]) / (self._cost_done - self._first[1])
+        # (never below zero: the costs summed in another order leave a rounding error at the end)
+        return max(0.0, rate * (self._cost_total - self._cost_done))
 
     def update(self, row: dict) -> None:
-        self.done += 1
         self.failed += row["status"] != "ok"
         self._cost_done += self._cost.get(row["key"], 0.0)
-        elapsed = time.monotonic() - self.start
-        # (never below zero: the costs summed in another order leave a rounding error at the end)
-        eta = max(0.0, elapsed / max(self._cost_done, 1e-9) * (self._cost_total - self._cost_done))
-        width = 30
-        bar = "#" * int(width * self.done / max(self.total, 1))
-        self.stream.write(
-            f"\r[{bar:<{width}}] {self.done}/{self.total} runs, {self.failed} failed, "
-            f"ETA {int(eta // 60)}:{int(eta % 60):02d} "
-        )
-        if self.done == self.total:
-            self.stream.write("\n")
-        self.stream.flush()
+        if self._first is None:
+            self._first = (time.monotonic() - self.bar.start, self._cost_done)
+        self.bar.update()
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def run_sweep(
@@ -318,7 +324,14 @@ def execute(
     dask_local workers, or the Dask scheduler at `scheduler`; the client alone writes the store.
     Returns how many failed."""
     groups = queue_groups(todo)
-    bar = Progress(todo) if progress and todo else None
+    bar = SweepProgress(todo) if progress and todo else None
+    try:
+        return _execute(todo, groups, dataset, store, bar, workers=workers, scheduler=scheduler, dask_local=dask_local)
+    finally:
+        bar and bar.close()
+
+
+def _execute(todo, groups, dataset, store, bar, *, workers, scheduler, dask_local) -> int:
     failed = 0
 
     def record(row: dict) -> None:
