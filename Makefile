@@ -17,6 +17,12 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# the optional extras the tests use: viz (rerun-sdk, for --rerun)
+VIZ_STAMP := $(VENV)/.installed-viz
+$(VIZ_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e '.[test,viz]'
+	touch $(VIZ_STAMP)
+
 demo: $(STAMP)
 	$(VENV)/bin/shelfscan demo demo_out
 
@@ -34,7 +40,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests bench tools
 	$(VENV)/bin/ruff format --check src tests bench tools
 
-test: $(STAMP) ros ros2 lint
+test: $(STAMP) $(VIZ_STAMP) ros ros2 lint
 	bash tools/system-deps.sh
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 

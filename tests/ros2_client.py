@@ -3,7 +3,7 @@ process (the test suite's venv has ROS 1, whose module names the ROS 2 wheels sh
 
     python ros2_client.py wait-service NAME TIMEOUT_S
     python ros2_client.py call FRAME OUT.npz             the projection and the reply's fields
-    python ros2_client.py hammer FRAME THREADS CALLS OUT.npz   calls from THREADS threads at once
+    python ros2_client.py hammer FRAME THREADS CALLS OUT.npz   calls from THREADS threads once an image is in
     python ros2_client.py detect FRAME                   the boxes of ~/detect_boxes
     python ros2_client.py reset FRAME
     python ros2_client.py manage add|remove FRAME [W D H]
@@ -92,6 +92,14 @@ def main(argv: list[str]) -> dict:
                 time.sleep(0.02)
             own.destroy_node()
 
+        # the calls start with the playback's first integrated image, so that they overlap it even
+        # where the player takes seconds to start (a loaded machine)
+        request = ReqAggSceneData.Request(compartment_frame_id=frame)
+        deadline = time.monotonic() + 60.0
+        while _call(node, ReqAggSceneData, "/req_agg_scene_data", request).images_integrated == 0:
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
         workers = [threading.Thread(target=client) for _ in range(threads)]
         for w in workers:
             w.start()

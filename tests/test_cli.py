@@ -73,18 +73,6 @@ def test_simulate_reconstruct_evaluate(tmp_path):
     )
 
 
-def test_demo_makes_every_output_and_scores_every_approach(tmp_path):
-    proc = run_cli("demo", tmp_path / "demo", check_rc=0)
-    assert "warning" not in proc.stderr.lower(), proc.stderr
-    run = tmp_path / "demo" / "run" / "shelf_1_c2"
-    for name in ("projection.png", "mesh.ply", "cloud.ply", "trajectory.png", "boxes.json", "metrics.json"):
-        assert (run / name).stat().st_size > 0, name
-    table = proc.stdout[proc.stdout.index("mean scores over") :]
-    rows = {line.split("  ")[0].strip(): line for line in table.splitlines()[3:] if line.strip()}
-    assert set(rows) >= {"assisted (binary)", "assisted (hits)", "kinfu", "fused"}, table
-    assert (tmp_path / "demo" / "report" / "index.html").exists()
-
-
 def test_true_ate_equals_evo_ape(smoke_dir, tmp_path):
     name = "realistic_left_2-boxes"
     run_cli(

@@ -86,6 +86,7 @@ def _intrinsics(text: str | None) -> tuple[float, float, float, float] | None:
 
 
 def cmd_reconstruct(args) -> int:
+    from shelfscan.evaluation.evaluate import Truth
     from shelfscan.io.tum_rgbd import is_tum_folder
     from shelfscan.run import run_recording
 
@@ -98,7 +99,13 @@ def cmd_reconstruct(args) -> int:
         if args.compartments is None:
             raise ConfigError("--compartments: required for a bag (only a TUM RGB-D folder does without)")
         compartments = load_compartments(args.compartments)
+    truth = Truth.load(args.truth) if args.truth else None
     bar = FrameProgress(f"reconstruct ({args.approach})")
+    observers = [bar]
+    if args.rerun:
+        from shelfscan.viz import RerunLog
+
+        observers.append(RerunLog(args.rerun, truth))
     try:
         run = run_recording(
             args.bag,
@@ -111,10 +118,13 @@ def cmd_reconstruct(args) -> int:
                 intrinsics=_intrinsics(args.intrinsics),
                 **({} if args.volume_size is None else {"volume_size_m": args.volume_size}),
             ),
-            on_frame=bar,
+            truth=truth,
+            observe=lambda *seen: [observer(*seen) for observer in observers],
         )
     finally:
         bar.close()
+    if args.rerun:
+        observers[-1].finish(run.replay.aggregator, run.projections)
     rows = []
     for frame_id, s in run.summaries.items():
         frames = s["frames"]
@@ -129,7 +139,12 @@ def cmd_reconstruct(args) -> int:
             }
         )
     print_table(rows, ["compartment", "integrated", "read", "skipped", "why", "ms/frame"])
-    print(f"outputs in {args.out}")
+    for frame_id, m in run.scores.items():
+        print(
+            f"{frame_id}: true ATE {1e3 * m['ate_true_m']:.1f} mm, mismatch {100 * m['mismatch_analytic']:.1f} %, "
+            f"pick success {100 * m['pick_success']:.0f} % (metrics.json)"
+        )
+    print(f"outputs in {args.out}" + (f"; Rerun recording {args.rerun} (rerun {args.rerun})" if args.rerun else ""))
     if run.error is not None:
         raise run.error  # outputs above hold everything read before the damage
     return 0
@@ -379,6 +394,19 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"TUM folders: edge of the cubic volume, m (default {TumOptions().volume_size_m})",
     )
     p.add_argument("--intrinsics", help="TUM folders: fx,fy,cx,cy (default: the benchmark's 525,525,319.5,239.5)")
+    p.add_argument(
+        "--truth",
+        type=Path,
+        metavar="NAME.yaml",
+        help="a simulated recording's description: score the run (metrics.json, as evaluate) and log its true poses",
+    )
+    p.add_argument(
+        "--rerun",
+        type=Path,
+        metavar="FILE.rrd",
+        help="write a Rerun recording (depth under the estimated camera, trajectory, box, mesh, projection; "
+        "view with `rerun FILE.rrd`; needs the viz extra)",
+    )
     for f in dataclasses.fields(Topics):
         p.add_argument(f"--topic-{f.name.replace('_', '-')}", dest=f"topic_{f.name}", help=f"default {f.default}")
     p.set_defaults(func=cmd_reconstruct)

@@ -44,7 +44,7 @@ def _one_scan(data: Path, out: Path) -> None:
             params=params,
             compartments=load_compartments(yaml_path),
             out_dir=out,
-            on_frame=bar,
+            observe=bar,
         )
     finally:
         bar.close()

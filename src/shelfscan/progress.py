@@ -109,14 +109,14 @@ class Progress:
 
 
 class FrameProgress:
-    """replay's on_frame callback as a Progress bar of the frames read: made at the first call, when
+    """replay's observe callback as a Progress bar of the frames read: made at the first call, when
     the number of frames the recording holds is known."""
 
     def __init__(self, desc: str = "reconstruct", stream=None) -> None:
         self.desc, self.stream = desc, stream
         self.bar: Progress | None = None
 
-    def __call__(self, done: int, total: int) -> None:
+    def __call__(self, done: int, total: int, *_frame_and_aggregator) -> None:
         if self.bar is None:
             self.bar = Progress(total, "frames", self.desc, stream=self.stream, note_first=True)
         if done > self.bar.done:

@@ -170,11 +170,12 @@ def replay(
     options: ReplayOptions = ReplayOptions(),
     cache: RecordingCache | None = None,
     share_with: tuple = (),
-    on_frame=None,
+    observe=None,
 ) -> ReplayResult:
     """Replay a recording through a SceneAggregator. cache: keep the recording in memory for the
-    next replay of it (same result; the sweep's workers pass one). on_frame(frames read, frames
-    expected): called before the first frame and after each (progress.FrameProgress).
+    next replay of it (same result; the sweep's workers pass one). observe(frames read, frames
+    expected, the DepthFrame just processed or None, the aggregator): called before the first frame
+    and after each (progress.FrameProgress, viz.RerunLog).
 
     share_with: parameters of runs that differ from this one in the approach's bounded_params only
     (can_share): result.checkpoints holds one Checkpoint for each, from which resume() finishes that
@@ -197,7 +198,7 @@ def replay(
             options,
             share_with=share_with,
             start=start,
-            on_frame=on_frame,
+            observe=observe,
         )
     else:
         with BagRecording(path, options.topics) as bag:
@@ -212,7 +213,7 @@ def replay(
                 approach,
                 params,
                 options,
-                on_frame=on_frame,
+                observe=observe,
             )
     result.read_s = time.perf_counter() - start
     return result
@@ -250,7 +251,7 @@ def _replay(
     share_with: tuple = (),
     start: float = 0.0,
     images: str | None = "topic",
-    on_frame=None,
+    observe=None,
 ) -> ReplayResult:
     """images: how a fatal frame error names where the images come from ("topic": the bag's image
     topic; None: the error names its file itself)."""
@@ -268,8 +269,8 @@ def _replay(
     )
     sharing = _PrefixSharing(aggregator, share_with, recording, path, options, start) if share_with else None
     expected = len(range(0, recording.image_count, options.downsample))
-    if on_frame is not None:
-        on_frame(0, expected)
+    if observe is not None:
+        observe(0, expected, None, aggregator)
     try:
         for n, item in enumerate(frames, 1):
             if isinstance(item, FrameError):
@@ -283,8 +284,8 @@ def _replay(
                 aggregator.process(item)
             if sharing:
                 sharing.position += 1
-            if on_frame is not None:
-                on_frame(n, expected)
+            if observe is not None:
+                observe(n, expected, None if isinstance(item, FrameError) else item, aggregator)
     except InputError as err:
         result.error = err
     result.error = result.error or recording.damage
@@ -309,7 +310,7 @@ def replay_tum(
     volume_size_m: float,
     intrinsics=None,
     options: ReplayOptions = ReplayOptions(),
-    on_frame=None,
+    observe=None,
 ) -> ReplayResult:
     """KinectFusion on a TUM RGB-D folder through a SceneAggregator: one model (TUM_REGION), a cube
     of `volume_size_m` in front of the first camera, starting from the first ground-truth pose
@@ -345,7 +346,7 @@ def replay_tum(
         options,
         aggregator=aggregator,
         images=None,
-        on_frame=on_frame,
+        observe=observe,
     )
     result.source = source
     result.read_s = time.perf_counter() - start

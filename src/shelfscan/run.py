@@ -77,12 +77,12 @@ def run_recording(
     cache: RecordingCache | None = None,
     share_with: tuple = (),
     checkpoint: Checkpoint | None = None,
-    on_frame=None,
+    observe=None,
 ) -> RunResult:
     """Replay a bag (with its compartments) or a TUM RGB-D folder, write the outputs to out_dir
     (None: nothing written) and score each compartment against truth (a simulated recording's
     NAME.yaml; None: no scores). cache, share_with: as replay's; checkpoint: finish that run
-    instead (recording and compartments are the checkpoint's). on_frame: as replay's. A recording
+    instead (recording and compartments are the checkpoint's). observe: as replay's. A recording
     damaged part-way still writes what it read; its error is RunResult.error."""
     if out_dir is not None:
         writable_folder(out_dir, "--out")  # before any work: nothing computed is lost to it
@@ -98,13 +98,13 @@ def run_recording(
             volume_size_m=tum_options.volume_size_m,
             intrinsics=tum_options.intrinsics,
             options=options,
-            on_frame=on_frame,
+            observe=observe,
         )
     else:
         if not compartments:
             raise ConfigError("--compartments: required for a bag (only a TUM RGB-D folder does without)")
         result = replay(
-            recording, compartments, approach, params, options, cache=cache, share_with=share_with, on_frame=on_frame
+            recording, compartments, approach, params, options, cache=cache, share_with=share_with, observe=observe
         )
     if result.error is None and result.aggregator.frames_integrated == 0:
         result.error = nothing_integrated(result)
