@@ -82,7 +82,7 @@ bench-kinfu: $(STAMP)
 bench-sweep: $(STAMP)
 	$(PY) bench/sweep.py
 
-# the sample, then the whole thesis grid on 2 workers (~55 min here)
+# the sample, then the whole thesis grid on 2 workers (39 min here: bench/results/sweep-full.md)
 bench-sweep-full: $(STAMP)
 	$(PY) bench/sweep.py --full
 
