@@ -142,6 +142,68 @@ def test_tracking_failure_is_counted_and_the_run_goes_on(smoke_dir):
     assert frames[10].stamp_ns not in state.stamps_ns
 
 
+def _occluded(frames, lo=20, hi=28):
+    """The frames with those from lo to hi blinded by a surface 0.3 m in front of the camera (a
+    person walking past) while the robot moves on (3 cm a frame on the smoke set)."""
+    return [
+        DepthFrame(np.full_like(f.depth_m, 0.3), f.camera, f.stamp_ns, f.frame_id) if lo <= n < hi else f
+        for n, f in enumerate(frames)
+    ]
+
+
+class _FirstPoseOnly:
+    """A pose source with no pose for any later frame (a TUM folder's)."""
+
+    per_frame = False
+
+    def __init__(self, tf) -> None:
+        self.tf = tf
+
+    def lookup(self, *args):
+        return self.tf.lookup(*args)
+
+
+def test_recovery_after_an_occlusion_starts_from_tf_and_takes_only_verified_poses(smoke_dir):
+    from shelfscan.io import tum
+
+    name = "realistic_left_2-boxes"
+    compartments, tf, frames = _smoke_frames(smoke_dir, name)
+    truth_stamps, truth = tum.read_tum(smoke_dir / f"{name}.gt.tum")
+    error, states = {}, {}
+    for recover in (False, True):
+        agg = SceneAggregator(compartments, "kinfu", KinfuParams(voxel_size_m=0.01, recover=recover), tf)
+        for frame in _occluded(frames):
+            agg.process(frame)
+        state = states[recover] = agg.states["shelf_1_c2"]
+        stamps, poses = state.trajectory()
+        true = truth[np.searchsorted(truth_stamps, stamps)]
+        error[recover] = np.linalg.norm(poses[:, :3, 3] - true[:, :3, 3], axis=1)
+    # plain tracking resumed after the loss, 10+ cm off (the shelf cannot fix x); the recovery
+    # started from tf's pose: every integrated pose within 2 cm of the truth
+    assert error[False].max() > 0.10 and error[True].max() < 0.02, (error[False].max(), error[True].max())
+    state = states[True]
+    assert state.frames_integrated == len(frames) - 8 and sum(state.skipped.values()) == 8
+    assert state.model.summary() == {"recovered": 1, "longest_loss_frames": 8}
+    recovery = [d["recovery"] for d in state.diagnostics if "recovery" in d]
+    assert recovery == [{"frames_lost": 8, "start": "tf"}]
+    # however long the loss, the widened search stays within the parameters' ranges
+    from shelfscan.errors import TrackingLost
+    from shelfscan.recon.tracking.icp import recover_kinfu
+
+    core = state.model.core
+    try:
+        recover_kinfu(core.levels(core.depth(frames[30]), frames[30]), core.model, None, 100_000, state.model.params)
+    except TrackingLost:
+        pass
+    # without a pose for later frames (a TUM folder) the search starts from the last good pose
+    agg = SceneAggregator(compartments, "kinfu", KinfuParams(voxel_size_m=0.01), _FirstPoseOnly(tf))
+    for frame in _occluded(frames, 20, 21):
+        agg.process(frame)
+    state = agg.states["shelf_1_c2"]
+    assert [d["recovery"]["start"] for d in state.diagnostics if "recovery" in d] == ["last pose"]
+    assert state.model.summary()["recovered"] == 1
+
+
 def test_kinfu_needs_tf_for_the_first_frame_only(smoke_dir):
     compartments, tf, frames = _smoke_frames(smoke_dir)
     agg = SceneAggregator(compartments, "kinfu", KinfuParams(voxel_size_m=0.01), tf)

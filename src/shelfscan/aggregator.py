@@ -14,7 +14,7 @@ from typing import Protocol
 import numpy as np
 
 from shelfscan.compartment import Compartment
-from shelfscan.errors import ConfigError, FrameSkipped, SkipReason
+from shelfscan.errors import ConfigError, FrameSkipped, LookupFailed, SkipReason
 from shelfscan.io.images import DepthFrame
 from shelfscan.recon.approaches import approach as find_approach
 from shelfscan.recon.approaches.base import Model, Tracked
@@ -130,7 +130,7 @@ class SceneAggregator:
                     T_C_S = (
                         self.poses.lookup(frame_id, frame.frame_id, frame.stamp_ns)
                         if state.model.requires_pose_hint
-                        else None
+                        else self._optional_pose(state.model, frame_id, frame)
                     )
                     tracked = state.model.track(frame, T_C_S)
                     tracked.track_s = time.perf_counter() - start
@@ -138,6 +138,16 @@ class SceneAggregator:
                 except FrameSkipped as err:
                     results[frame_id] = err
         return results
+
+    def _optional_pose(self, model, frame_id: str, frame: DepthFrame) -> np.ndarray | None:
+        """tf's pose for a model that can use one (a lost KinectFusion's recovery start), where the pose
+        source has one per frame and the lookup succeeds; else None."""
+        if not getattr(model, "wants_pose_hint", False) or not getattr(self.poses, "per_frame", True):
+            return None
+        try:
+            return self.poses.lookup(frame_id, frame.frame_id, frame.stamp_ns)
+        except LookupFailed:
+            return None
 
     def commit(self, frame: DepthFrame, tracked: dict[str, Tracked | FrameSkipped]) -> list[FrameSkipped]:
         """Step two of process: integrate the frame at the poses track found."""
@@ -148,6 +158,8 @@ class SceneAggregator:
                 if isinstance(result, FrameSkipped):
                     state.skip(result.reason, str(result))
                     failures.append(result)
+                    if hasattr(state.model, "skipped"):  # models that keep count of their losses
+                        state.model.skipped(result)
                     continue
                 start = time.perf_counter()
                 diagnostics = state.model.commit(frame, result)

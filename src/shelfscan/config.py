@@ -24,6 +24,11 @@ def check_ranges(record) -> None:
                 raise ConfigError(f"{name}: must be in {interval}, got {value!r}")
 
 
+def range_max(record, name: str) -> float:
+    """The upper end of a parameter's range (RANGES)."""
+    return float(type(record).RANGES[name][1:-1].split(",")[1])
+
+
 def in_interval(value, interval: str) -> bool:
     lo_text, hi_text = interval[1:-1].split(",")
     lo, hi = float(lo_text), float(hi_text)
@@ -174,7 +179,25 @@ class TsdfParams:
 
 @dataclass(frozen=True, kw_only=True)
 class KinfuParams(TsdfParams):
-    """KinectFusion (Newcombe et al. 2011)."""
+    """KinectFusion (Newcombe et al. 2011), with recovery after lost frames (tracking.icp.recover_kinfu)."""
+
+    # After a lost frame the next ones are tracked again with a widened search, from tf's pose where
+    # the recording has tf, else from the last good pose; a pose is integrated only once verified.
+    recover: bool = True
+    recovery_iteration_factor: int = 3  # each level's ICP iterations x this
+    recovery_distance_threshold_m: float = 0.3
+    recovery_angle_threshold_deg: float = 45.0
+    # verification: this share of the finest level's pixels with a normal must correspond (tracking
+    # itself needs min_inlier_fraction), and ordinary tracking from the pose found must stay put
+    recovery_min_inlier_fraction: float = 0.25
+
+    RANGES: ClassVar[dict[str, str]] = {
+        **TsdfParams.RANGES,
+        "recovery_iteration_factor": "[1, 100]",
+        "recovery_distance_threshold_m": "(0, 10]",
+        "recovery_angle_threshold_deg": "(0, 180]",
+        "recovery_min_inlier_fraction": "[0, 1]",
+    }
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -356,6 +356,8 @@ def replay_tum(
 class _FirstPose:
     """A TUM folder's pose source: the first ground-truth pose, the only one KinectFusion reads."""
 
+    per_frame = False  # no pose for any later frame (a lost model recovers without)
+
     def __init__(self, T_W_S0: np.ndarray) -> None:
         self.T_W_S0 = T_W_S0
 

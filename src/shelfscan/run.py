@@ -16,7 +16,7 @@ from shelfscan.compartment import Compartment
 from shelfscan.config import DetectParams, ReplayOptions, check_ranges, params_to_dict
 from shelfscan.detection.boxes import BoxFace, detect_boxes
 from shelfscan.errors import ConfigError, InputError
-from shelfscan.evaluation.evaluate import Truth, score
+from shelfscan.evaluation.evaluate import Truth, plot_trajectory, score
 from shelfscan.files import writable_folder
 from shelfscan.io import outputs, tum
 from shelfscan.io.tum_rgbd import is_tum_folder
@@ -35,6 +35,7 @@ class OutputOptions:
     annotated_png: bool = True  # projection.png with axes, title and colour bar (else the bare image)
     cloud: bool = True  # cloud.ply (sweeps write none: extracting a fine model's surface is costly, nothing scores it)
     mesh: bool = True  # mesh.ply (as cloud.ply: not in sweeps)
+    trajectory_png: bool = True  # trajectory.png where the run is scored (not in sweeps: a figure a run)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -119,6 +120,8 @@ def run_recording(
             if out_dir is not None:
                 folder = Path(out_dir) / truth.frame_id
                 outputs.write_json(folder / "metrics.json", entry)
+                if output.trajectory_png:
+                    plot_trajectory(folder / "trajectory.png", truth, stamps, poses, entry)
                 outputs.write_json(Path(out_dir) / "metrics.json", run.scores)
     return run
 

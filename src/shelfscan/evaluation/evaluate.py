@@ -138,7 +138,7 @@ def _load_run(folder: Path) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
     return summary, D, stamps, poses
 
 
-def _plot_trajectory(path: Path, truth: Truth, stamps: np.ndarray, poses: np.ndarray, entry: dict) -> None:
+def plot_trajectory(path: Path, truth: Truth, stamps: np.ndarray, poses: np.ndarray, entry: dict) -> None:
     """trajectory.png: the estimate against the truth at the estimate's stamps (those the truth has)."""
     i, j = tum.associate(stamps, truth.gt_stamps_ns)
     if not len(i):
@@ -190,7 +190,7 @@ def evaluate_run(run_dir: Path | str, recording_yaml: Path | str, reference: Pat
         )
         results[truth.frame_id] = entry
         outputs.write_json(folder / "metrics.json", entry)
-        _plot_trajectory(folder / "trajectory.png", truth, stamps, poses, entry)
+        plot_trajectory(folder / "trajectory.png", truth, stamps, poses, entry)
     if not results:
         raise InputError(f"{run_dir}: no compartment '{truth.frame_id}' of {truth.path.name} in this run")
     outputs.write_json(run_dir / "metrics.json", results)

@@ -42,6 +42,7 @@ GRIDS: dict[str, dict] = {
                 "voxel_size_m": VOXELS,
                 "icp_iterations": AXIS_VALUES["iterations"],
                 "raycast_step_factor": [0.25],
+                "recover": [False],  # the thesis's KinectFusion: tf for the first pose only, no recovery from it
             },
         },
     },
@@ -53,7 +54,7 @@ GRIDS: dict[str, dict] = {
         "recordings": ["realistic_left_empty", "realistic_left_2-boxes", "realistic_right_4-stacks"],
         "approaches": {
             "assisted": {"voxel_size_m": [0.004], "update": ["binary"]},
-            "kinfu": {"voxel_size_m": [0.004]},
+            "kinfu": {"voxel_size_m": [0.004], "recover": [False]},  # Fig. 4.7's KinectFusion never reads tf again
             "fused": {"voxel_size_m": [0.004]},
         },
     },

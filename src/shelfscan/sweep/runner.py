@@ -164,7 +164,7 @@ def _run(
             out_dir=artefacts / spec.key,
             truth=dataset / f"{spec.recording}.yaml",
             reference=None if reference is None else np.load(reference),
-            output=OutputOptions(annotated_png=False, cloud=False, mesh=False),
+            output=OutputOptions(annotated_png=False, cloud=False, mesh=False, trajectory_png=False),
             cache=_recordings(),
             share_with=share_with(compartments, params) if share_with else (),
             checkpoint=checkpoint,

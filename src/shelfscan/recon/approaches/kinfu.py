@@ -1,5 +1,6 @@
 """The KinectFusion approach (Newcombe et al., ISMAR 2011): frame-to-model tracking and TSDF
-integration; tf gives the first pose only (§2.2.2). Its model frame M is the compartment frame."""
+integration; tf gives the first pose only (§2.2.2), and after lost frames the start of the recovery
+search where the recording has tf. Its model frame M is the compartment frame."""
 
 from __future__ import annotations
 
@@ -12,13 +13,13 @@ import numpy as np
 from shelfscan import geometry
 from shelfscan.compartment import Compartment
 from shelfscan.config import KinfuParams, ProjectionMethod
-from shelfscan.errors import FrameSkipped, SkipReason
+from shelfscan.errors import FrameSkipped, SkipReason, TrackingLost
 from shelfscan.geometry import PinholeCamera
 from shelfscan.io.images import DepthFrame
 from shelfscan.recon.approaches.base import Tracked
 from shelfscan.recon.grid import VoxelGrid
 from shelfscan.recon.projection import direct_projection, project_points
-from shelfscan.recon.tracking.icp import ModelView, track_kinfu
+from shelfscan.recon.tracking.icp import ModelView, recover_kinfu, track_kinfu
 from shelfscan.recon.tracking.preprocess import FrameBuffers, prepare_levels, strided_camera
 from shelfscan.recon.tsdf.volume import TsdfVolume
 
@@ -146,13 +147,25 @@ class KinfuModel:
         if volume is None:
             volume = compartment_volume(compartment, params)
         self.core = FrameToModel(volume, params)
+        self._losses()
+
+    def _losses(self) -> None:
+        self.frames_lost = 0  # lost in a row, up to the last frame
+        self.recovered = 0  # frames that ended a loss
+        self.longest_loss = 0
 
     @property
     def requires_pose_hint(self) -> bool:
         return not self.core.initialised  # tf gives the first pose only (§2.2.2)
 
+    @property
+    def wants_pose_hint(self) -> bool:
+        """A lost model takes tf's pose, where there is one, as the start of its recovery search."""
+        return self.core.initialised and self.frames_lost > 0 and self.params.recover
+
     def reset(self) -> None:
         self.core.reset()
+        self._losses()
 
     def track(self, frame: DepthFrame, T_C_S_hint: np.ndarray | None) -> Tracked:
         core = self.core
@@ -163,12 +176,25 @@ class KinfuModel:
         levels = core.levels(depth, frame)
         timings = {"preprocess_ms": _ms_since(start)}
         start = time.perf_counter()
-        T, stats = track_kinfu(levels, core.model, self.params)  # TrackingLost: nothing changed
+        # TrackingLost: nothing changed (skipped() counts the loss)
+        if self.frames_lost and self.params.recover:
+            T, stats = recover_kinfu(levels, core.model, T_C_S_hint, self.frames_lost, self.params)
+        else:
+            T, stats = track_kinfu(levels, core.model, self.params)
         timings["track_ms"] = _ms_since(start)
         return Tracked(T, stats, timings, depth)
 
     def commit(self, frame: DepthFrame, tracked: Tracked) -> dict:
+        if self.frames_lost:
+            self.recovered += 1
+            self.frames_lost = 0
         return self.core.commit(frame, tracked)
+
+    def skipped(self, reason: FrameSkipped) -> None:
+        """The aggregator's word that a frame was not taken: a tracking loss starts or goes on."""
+        if isinstance(reason, TrackingLost) and self.core.initialised:
+            self.frames_lost += 1
+            self.longest_loss = max(self.longest_loss, self.frames_lost)
 
     def same_path(self, stats: dict | None, params: KinfuParams) -> bool:
         """Whether a run under params (differing from this one's in bounded_params only) would have
@@ -177,6 +203,8 @@ class KinfuModel:
         (None, or without the levels' counts) never are."""
         caps = params.icp_iterations
         if stats is None or "capped" not in stats or len(caps) != len(self.params.icp_iterations):
+            return False
+        if self.frames_lost:  # a recovery's search runs other caps: never shared
             return False
         levels = reversed(range(len(caps)))  # the statistics run coarse to fine
         return all(
@@ -204,4 +232,4 @@ class KinfuModel:
         return tsdf_mesh(self.core, self.T_C_M())
 
     def summary(self) -> dict:
-        return {}
+        return {"recovered": self.recovered, "longest_loss_frames": self.longest_loss}

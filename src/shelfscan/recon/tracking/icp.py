@@ -8,6 +8,7 @@ the frame being tracked, R the sensor at the reference pose the model was raycas
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -17,6 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from shelfscan import geometry
 from shelfscan._numba import NJIT_FAST_OPTIONS, NJIT_PARALLEL_OPTIONS, NJIT_REDUCTION_OPTIONS
+from shelfscan.config import range_max
 from shelfscan.errors import SkipReason, TrackingLost
 from shelfscan.geometry import PinholeCamera
 from shelfscan.recon import _checks
@@ -400,6 +402,47 @@ class KinfuSolver:
                 )
             return None
         return np.linalg.solve(A, b)
+
+
+def recover_kinfu(levels, model: ModelView, T_hint: np.ndarray | None, frames_lost: int, params):
+    """Tracking after `frames_lost` lost frames: ICP with a widened search (each level's iterations
+    x recovery_iteration_factor, the recovery distance and angle thresholds), from tf's pose where
+    the recording gives one (T_hint), else from the last good pose (the model's). The pose is taken
+    only once verified: recovery_min_inlier_fraction of the pixels correspond, the step from the start
+    is plausible (from tf's pose: one frame's max_jump; from the last good pose: max_jump for each
+    frame lost and this one), and ordinary tracking from it moves less than a tenth of max_jump (it
+    converged, not stalled). Returns that ordinary tracking's pose and statistics, with a "recovery"
+    entry; TrackingLost otherwise."""
+    start = model.T_M_R if T_hint is None else np.asarray(T_hint, float)
+    scale = 1 if T_hint is not None else frames_lost + 1
+    wide = dataclasses.replace(  # within the parameters' ranges however long the loss
+        params,
+        icp_iterations=tuple(
+            min(n * params.recovery_iteration_factor, int(range_max(params, "icp_iterations")))
+            for n in params.icp_iterations
+        ),
+        icp_distance_threshold_m=params.recovery_distance_threshold_m,
+        icp_angle_threshold_deg=params.recovery_angle_threshold_deg,
+        min_inlier_fraction=params.recovery_min_inlier_fraction,
+        max_jump_m=min(params.max_jump_m * scale, range_max(params, "max_jump_m")),
+        max_jump_deg=min(params.max_jump_deg * scale, range_max(params, "max_jump_deg")),
+    )
+    T, stats = track(levels, model, start.copy(), KinfuSolver(params.min_eigenvalue_ratio), wide)
+    check_step(levels, stats, start, T, wide, need_inliers=True, what="recovery jumped")
+    solver = KinfuSolver(params.min_eigenvalue_ratio)
+    T_settled, settled = track(levels, model, T.copy(), solver, params)
+    step = geometry.inverse(T) @ T_settled
+    moved = float(np.linalg.norm(step[:3, 3]))
+    turned = float(np.degrees(Rotation.from_matrix(step[:3, :3]).magnitude()))
+    if moved > params.max_jump_m / 10 or turned > params.max_jump_deg / 10:
+        raise TrackingLost(
+            f"recovery did not settle: ordinary tracking moved {moved:.3f} m / {turned:.1f} deg from its pose",
+            reason=SkipReason.TRACKING_JUMP,
+            stats=stats,
+        )
+    settled["eigenvalues"] = [float(e) for e in solver.eigenvalues]
+    settled["recovery"] = {"frames_lost": frames_lost, "start": "tf" if T_hint is not None else "last pose"}
+    return T_settled, settled
 
 
 def track_kinfu(levels, model: ModelView, params) -> tuple[np.ndarray, dict]:
