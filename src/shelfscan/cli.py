@@ -20,7 +20,7 @@ from shelfscan.recon.approaches import APPROACHES, approach
 from shelfscan.report.table import print_table
 from shelfscan.ros.play import PlayOptions
 from shelfscan.run import DEFAULT_APPROACH, TumOptions
-from shelfscan.sim.datasets import DATASETS
+from shelfscan.sim.datasets import DATASETS, HANDHELD
 from shelfscan.sweep.grid import GRIDS
 
 EXIT_INPUT = 2
@@ -338,10 +338,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out_dir", type=Path, help="folder for NAME.bag and NAME.yaml of every recording")
     p.add_argument(
         "--dataset",
-        choices=list(DATASETS),
+        choices=[*DATASETS, HANDHELD],
         default="smoke",
         help="smoke: 4 small scans in seconds; thesis: the thesis's 28 scans at 640x480 (~2.5 min, 2.5 GB); "
-        "picking: box arrangements for detection (default %(default)s)",
+        "picking: box arrangements for detection; handheld: a room seen by a handheld camera turning +-60 deg, "
+        "a TUM RGB-D folder with ground truth (default %(default)s)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise and the robot's errors")
     p.add_argument(
@@ -391,7 +392,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--volume-size",
         type=float,
-        help=f"TUM folders: edge of the cubic volume, m (default {TumOptions().volume_size_m})",
+        help="TUM folders: a cube of this edge (m) in front of the first camera, which the scene may leave "
+        "(default: no bound; the volume grows wherever the camera looks, up to max_grid_bytes)",
     )
     p.add_argument("--intrinsics", help="TUM folders: fx,fy,cx,cy (default: the benchmark's 525,525,319.5,239.5)")
     p.add_argument(

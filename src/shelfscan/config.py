@@ -100,7 +100,9 @@ class TsdfParams:
     bilateral_kernel_size: int = 7
     bilateral_sigma_depth_m: float = 0.04
     bilateral_sigma_spatial_px: float = 4.5
-    depth_truncation_m: float = 0.0  # drop depth beyond this; 0 keeps all
+    # drop depth beyond this (0 keeps all): a Kinect-class camera's returns beyond 3 m are mostly noise
+    # at 1 cm voxels (as Open3D's pipeline's depth_max); a shelf scan never sees that far
+    depth_truncation_m: float = 3.0
     volume_margin_m: float = 0.10  # around the compartment, so boards, back panel and pillars are modelled
     # Also update the seen blocks a ray crosses in front of its surface, as a dense volume (OpenCV's)
     # updates every voxel in view; without it a spurious surface (flying pixels) in a block no later

@@ -307,14 +307,16 @@ def replay_tum(
     approach: str,
     params,
     *,
-    volume_size_m: float,
+    volume_size_m: float | None,
     intrinsics=None,
     options: ReplayOptions = ReplayOptions(),
     observe=None,
 ) -> ReplayResult:
-    """KinectFusion on a TUM RGB-D folder through a SceneAggregator: one model (TUM_REGION), a cube
-    of `volume_size_m` in front of the first camera, starting from the first ground-truth pose
-    (identity without ground truth); poses in the ground truth's frame."""
+    """KinectFusion on a TUM RGB-D folder through a SceneAggregator: one model (TUM_REGION), starting
+    from the first ground-truth pose (identity without ground truth); poses in the ground truth's
+    frame. Its volume: a cube of `volume_size_m` in front of the first camera, or (None) one that
+    starts as a cube of UNBOUNDED_START_M there and grows wherever the camera looks, up to
+    max_grid_bytes."""
     if not find_approach(approach).first_pose_only:
         usable = ", ".join(name for name, entry in APPROACHES.items() if entry.first_pose_only)
         raise ConfigError(
@@ -325,9 +327,11 @@ def replay_tum(
     sequence = TumSequence.open(folder, intrinsics)
     first = sequence.ground_truth_at(sequence.entries[0][0])
     T_W_S0 = np.eye(4) if first is None else first
-    n = int(math.ceil(volume_size_m / params.voxel_size_m))
-    T_W_V = T_W_S0 @ geometry.transform(None, (-volume_size_m / 2, -volume_size_m / 2, 0.0))
-    model = KinfuModel(None, params, volume=TsdfVolume.for_params(T_W_V, (n, n, n), params))
+    edge_m = UNBOUNDED_START_M if volume_size_m is None else volume_size_m
+    n = int(math.ceil(edge_m / params.voxel_size_m))
+    T_W_V = T_W_S0 @ geometry.transform(None, (-edge_m / 2, -edge_m / 2, 0.0))
+    volume = TsdfVolume.for_params(T_W_V, (n, n, n), params, grow=volume_size_m is None)
+    model = KinfuModel(None, params, volume=volume)
     aggregator = SceneAggregator([], approach, params, _FirstPose(T_W_S0), models={TUM_REGION: model})
     source = {
         "format": "tum_rgbd",
@@ -351,6 +355,9 @@ def replay_tum(
     result.source = source
     result.read_s = time.perf_counter() - start
     return result
+
+
+UNBOUNDED_START_M = 2.0  # a growing TUM volume's first cube, in front of the first camera
 
 
 class _FirstPose:

@@ -42,13 +42,16 @@ class OutputOptions:
 class TumOptions:
     """A TUM RGB-D folder's volume and camera (it has no compartments and no camera_info)."""
 
-    volume_size_m: float = 3.0
+    # None: a volume that grows wherever the camera looks (up to the approach's max_grid_bytes);
+    # a number: a cube of that edge in front of the first camera, which the scene may leave
+    volume_size_m: float | None = None
     intrinsics: tuple[float, float, float, float] | None = None  # None: the benchmark's defaults
 
     RANGES: ClassVar[dict[str, str]] = {"volume_size_m": "(0, 100]"}
 
     def __post_init__(self) -> None:
-        check_ranges(self)
+        if self.volume_size_m is not None:
+            check_ranges(self)
 
 
 @dataclass

@@ -15,6 +15,7 @@ import yaml
 
 from shelfscan import geometry
 from shelfscan.config import Topics, params_to_dict
+from shelfscan.errors import ConfigError
 from shelfscan.io import tum
 from shelfscan.io.bag_writer import RecordingWriter, bag_path
 from shelfscan.sim.robot import T_CAMERA_OPTICAL, RobotErrorParams, RobotParams, RobotRun
@@ -38,6 +39,10 @@ class DatasetSpec:
 def recording_name(mode: str, direction: str, arrangement: str) -> str:
     return f"{mode}_{direction}_{arrangement}"
 
+
+# the handheld room (sim/handheld.py): one TUM RGB-D folder, not a set of bags
+HANDHELD = "handheld"
+HANDHELD_NAME = "handheld_room"
 
 DATASETS = {
     "thesis": DatasetSpec(
@@ -251,6 +256,17 @@ def _write_image(writer, run, scene, sensor, camera, noise, rng, lo, hi, rp, t_c
 def simulate_dataset(
     out_dir: Path | str, dataset: str, *, seed: int = 0, fmt: str = "ros1", only: list[str] | None = None, progress=None
 ) -> list[Path]:
+    if dataset == HANDHELD:
+        from shelfscan.sim.handheld import simulate_handheld
+
+        if fmt != "ros1":
+            raise ConfigError(f"--format {fmt}: the {HANDHELD} set is a TUM RGB-D folder (no bag format to choose)")
+        if only and HANDHELD_NAME not in only:
+            return []
+        written = [simulate_handheld(Path(out_dir) / HANDHELD_NAME, seed=seed)]
+        if progress:
+            progress(HANDHELD_NAME)
+        return written
     spec = DATASETS[dataset]
     out_dir = Path(out_dir)
     written = []

@@ -232,4 +232,13 @@ class KinfuModel:
         return tsdf_mesh(self.core, self.T_C_M())
 
     def summary(self) -> dict:
-        return {"recovered": self.recovered, "longest_loss_frames": self.longest_loss}
+        volume = self.core.volume
+        out = {"recovered": self.recovered, "longest_loss_frames": self.longest_loss}
+        if volume.grow:
+            out["volume"] = {
+                "voxels": list(volume.dims),
+                "times_grown": volume.times_grown,
+                "bytes": volume.nbytes,
+                "budget_reached": volume.budget_reached,
+            }
+        return out

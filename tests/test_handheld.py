@@ -1,0 +1,114 @@
+"""The handheld room (sim/handheld.py) and KinectFusion on it: a TUM RGB-D folder whose camera turns
++-60 deg and walks out of any box in front of its first view; the volume that grows; recovery."""
+
+import numpy as np
+import pytest
+
+from shelfscan.config import KinfuParams
+from shelfscan.geometry import transform
+from shelfscan.io import tum
+from shelfscan.io.tum_rgbd import TumSequence
+from shelfscan.recon.tsdf._sampling import BLOCK
+from shelfscan.recon.tsdf.volume import TsdfVolume
+from shelfscan.run import TumOptions, run_recording
+from shelfscan.sim.handheld import HandheldParams, pose, room, simulate_handheld
+from shelfscan.sim.sensor import SensorParams, render_depth
+
+VOXEL = 0.02
+
+
+@pytest.fixture(scope="module")
+def walking(tmp_path_factory):
+    """8 s at 15 Hz, walking 0.2 m/s, noise-free: 120 frames."""
+    folder = tmp_path_factory.mktemp("hh") / "walk"
+    return simulate_handheld(folder, params=HandheldParams(duration_s=8.0, rate_hz=15.0), noise=None)
+
+
+@pytest.fixture(scope="module")
+def standing(tmp_path_factory):
+    """12 s at 15 Hz standing, turning +-60 deg: the view leaves a 3 m cube and comes back."""
+    folder = tmp_path_factory.mktemp("hh") / "stand"
+    return simulate_handheld(folder, params=HandheldParams(duration_s=12.0, rate_hz=15.0, walk_m_per_s=0.0), noise=None)
+
+
+def _run(folder, volume_size_m=None, **params):
+    run = run_recording(
+        folder,
+        approach="kinfu",
+        params=KinfuParams(voxel_size_m=VOXEL, **params),
+        tum_options=TumOptions(volume_size_m=volume_size_m),
+    )
+    (state,) = run.replay.aggregator.states.values()
+    stamps, poses = state.trajectory()
+    truth_stamps, truth = tum.read_tum(folder / "groundtruth.txt")
+    error = np.linalg.norm(poses[:, :3, 3] - truth[np.searchsorted(truth_stamps, stamps)][:, :3, 3], axis=1)
+    (summary,) = run.summaries.values()
+    return summary, float(np.sqrt(np.mean(error**2)))
+
+
+def test_the_folder_reads_back_as_rendered_at_its_ground_truth(walking):
+    sequence = TumSequence.open(walking)
+    frames = list(sequence.frames())
+    assert len(frames) == len(sequence.entries) == 120 and len(sequence.gt_stamps_ns) == 120
+    cuboids = room()
+    lo, hi = np.array([c.lo for c in cuboids]), np.array([c.hi for c in cuboids])
+    yaw = np.radians([c.yaw_deg for c in cuboids])
+    for n in (0, 37, 119):
+        T_W_S = sequence.ground_truth_at(frames[n].stamp_ns)
+        np.testing.assert_allclose(T_W_S, pose(n / 15.0, HandheldParams(duration_s=8.0, rate_hz=15.0)), atol=1e-8)
+        expected, _ = render_depth(SensorParams().camera, T_W_S, lo, hi, HandheldParams().max_range_m, yaw)
+        seen = np.isfinite(expected)
+        assert seen.mean() > 0.9
+        np.testing.assert_allclose(frames[n].depth_m[seen], expected[seen], atol=1.01 / 5000 / 2 + 1e-9)
+
+
+def test_the_volume_grows_with_the_walk_and_every_frame_is_tracked(walking):
+    summary, ate = _run(walking)
+    volume = summary["model"]["volume"]
+    assert summary["frames"]["integrated"] >= 0.97 * 120 and ate < 0.03, (summary["frames"], ate)
+    assert volume["times_grown"] >= 1 and volume["budget_reached"] is None
+    bounded, _ = _run(walking, volume_size_m=3.0)  # the walk leaves the cube: tracking is lost there
+    assert bounded["frames"]["integrated"] < summary["frames"]["integrated"] - 10
+
+
+def test_with_a_bound_the_view_leaves_the_tracker_recovers_when_it_returns(standing):
+    recovering, _ = _run(standing, volume_size_m=3.0)
+    plain, _ = _run(standing, volume_size_m=3.0, recover=False)
+    assert recovering["frames"]["integrated"] >= 0.95 * 180, recovering["frames"]
+    assert recovering["model"]["recovered"] >= 1 and recovering["model"]["longest_loss_frames"] <= 3
+    assert plain["frames"]["integrated"] < 0.8 * 180 and plain["model"]["longest_loss_frames"] > 10, plain["frames"]
+
+
+def test_a_grown_volume_equals_one_that_was_large_enough_from_the_start(standing):
+    """Growth moves the voxels, never changes them: a growing volume and a fixed one covering all,
+    on the same voxel lattice, hold the same TSDF where both have voxels."""
+    sequence = TumSequence.open(standing)
+    frames = [f for f in sequence.frames()][::10]
+    params = KinfuParams(voxel_size_m=0.04)
+    n = 2 * BLOCK
+    T_W_V = transform(None, (1.0, 1.0, 1.0))
+    growing = TsdfVolume.for_params(T_W_V, (n, n, n), params, grow=True)
+    big_n = 40 * BLOCK  # 12.8 m: the room and more
+    shift = 16 * BLOCK  # whole blocks: the same lattice
+    fixed = TsdfVolume.for_params(T_W_V @ transform(None, (-shift * 0.04,) * 3), (big_n,) * 3, params)
+    for frame in frames:
+        T_W_S = sequence.ground_truth_at(frame.stamp_ns)
+        growing.integrate(frame.depth_m, frame.camera, T_W_S)
+        fixed.integrate(frame.depth_m, frame.camera, T_W_S)
+    assert growing.times_grown >= 1 and growing.dims[0] > n
+    offset = np.rint((growing.T_M_V[:3, 3] - fixed.T_M_V[:3, 3]) / 0.04).astype(int)
+    assert (offset >= 0).all() and (offset % BLOCK == 0).all()
+    window = tuple(slice(o, o + d) for o, d in zip(offset, growing.dims))
+    np.testing.assert_array_equal(growing.tsdf, fixed.tsdf[window])
+    np.testing.assert_array_equal(growing.weight, fixed.weight[window])
+    assert (fixed.weight > 0).sum() == (growing.weight > 0).sum()  # nothing outside the grown one
+
+
+def test_the_growth_stops_at_the_budget_and_says_so(standing):
+    sequence = TumSequence.open(standing)
+    frame = next(iter(sequence.frames()))
+    params = KinfuParams(voxel_size_m=0.02, max_grid_bytes=3 * (4 * BLOCK) ** 3)
+    volume = TsdfVolume.for_params(np.eye(4), (2 * BLOCK,) * 3, params, grow=True)
+    volume.integrate(frame.depth_m, frame.camera, sequence.ground_truth_at(frame.stamp_ns))
+    assert volume.budget_reached and "max_grid_bytes" in volume.budget_reached
+    assert volume.nbytes - volume.blocks_seen.nbytes <= params.max_grid_bytes
