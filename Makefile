@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 
 ROS2_VENV := .venv-ros2
 
-.PHONY: demo test lint fuzz ros2 bench-ros2 bench-detect bench-picking bench-pick-grid bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
+.PHONY: demo test lint fuzz ros2 bench-tum bench-ros2 bench-detect bench-picking bench-pick-grid bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON_SYS) -m venv --system-site-packages $(VENV)
@@ -57,6 +57,13 @@ bench-peers: $(STAMP)
 	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && apt-get install -y -qq libusb-1.0-0 >/dev/null; } || true
 	$(PY) -m pip install -q -e '.[test,peers]'
 	$(PY) bench/peers.py
+
+# KinectFusion on TUM RGB-D folders (the real fr1/xyz sample, the simulated handheld room) beside
+# Open3D's VoxelBlockGrid and OpenCV (peers extra): frames tracked, recovered, ATE, ms by stage, memory
+bench-tum: $(STAMP)
+	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && apt-get install -y -qq libusb-1.0-0 >/dev/null; } || true
+	$(PY) -m pip install -q -e '.[test,peers]'
+	$(PY) bench/tum.py
 
 # the ROS 2 node fed a 640x480 stream at 30 Hz (Fused, 4 mm): images received vs integrated, latency
 bench-ros2: $(STAMP) ros2

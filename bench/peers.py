@@ -85,12 +85,13 @@ def _volume_box(compartment, voxel, margin=0.10):
     return dims, T_C_V
 
 
-def run_opencv(compartment, frames, first, voxel):
+def run_opencv(compartment, frames, first, voxel, box=None):
+    """box: (dims, T_C_V) of OpenCV's dense volume (default: the compartment's, with margin)."""
     import cv2
 
     cam = frames[0].camera
     K = np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1]], np.float32)
-    dims, T_C_V = _volume_box(compartment, voxel)
+    dims, T_C_V = box or _volume_box(compartment, voxel)
     settings = cv2.VolumeSettings(cv2.VolumeType_TSDF)
     settings.setVoxelSize(voxel)
     settings.setVolumeResolution(np.array(dims, np.int32))
@@ -122,7 +123,7 @@ def run_opencv(compartment, frames, first, voxel):
     for frame in frames:
         depth = np.nan_to_num(frame.depth_m, nan=0.0).astype(np.float32)  # metres, never > 10
         start = time.perf_counter()
-        track = 0.0
+        track, ok = 0.0, True
         if model is not None:
             current = cv2.OdometryFrame(depth=depth)
             odometry.prepareFrames(current, model)
@@ -138,12 +139,18 @@ def run_opencv(compartment, frames, first, voxel):
         t2 = time.perf_counter()
         poses.append(pose.copy())
         timings.append(
-            {"integrate": 1e3 * (t1 - t0), "raycast": 1e3 * (t2 - t1), "track": track, "total": 1e3 * (t2 - start)}
+            {
+                "integrate": 1e3 * (t1 - t0),
+                "raycast": 1e3 * (t2 - t1),
+                "track": track,
+                "total": 1e3 * (t2 - start),
+                "lost": not ok,
+            }
         )
     return poses, timings
 
 
-def run_open3d(compartment, frames, first, voxel):
+def run_open3d(compartment, frames, first, voxel, block_count=40000):
     import open3d as o3d
     import open3d.core as o3c
 
@@ -156,7 +163,7 @@ def run_open3d(compartment, frames, first, voxel):
         attr_channels=((1), (1)),
         voxel_size=voxel,
         block_resolution=8,
-        block_count=40000,
+        block_count=block_count,
         device=device,
     )
     odo = o3d.t.pipelines.odometry
