@@ -338,18 +338,50 @@ def test_a_killed_workers_runs_are_run_again(smoke_dir, tmp_path):
     assert all(row["status"] == "ok" for row in rows)
 
 
-def test_a_cut_short_mcap_bag_writes_what_it_held(tmp_path):
-    """An mcap file without its end (a recording cut short: no summary, no footer) is read forward:
-    the outputs hold the images before the cut, and the run exits 2 saying what was lost."""
+@pytest.mark.parametrize("fmt", ["ros2", "ros2-sqlite3"])
+def test_a_cut_short_ros2_bag_writes_what_it_held(tmp_path, fmt):
+    """An mcap file without its end (a recording cut short: no summary, no footer), an sqlite3
+    database without its last pages: read forward, the outputs hold the images before the cut, and
+    the run exits 2 saying what was lost."""
     from shelfscan.sim.datasets import DATASETS, simulate_recording
 
-    yaml_path = simulate_recording(tmp_path / "data", DATASETS["smoke"], "realistic", "left", "2-boxes", fmt="ros2")
-    (mcap,) = (tmp_path / "data" / NAME).glob("*.mcap")
-    data = mcap.read_bytes()
-    mcap.write_bytes(data[: int(0.6 * len(data))])
+    yaml_path = simulate_recording(tmp_path / "data", DATASETS["smoke"], "realistic", "left", "2-boxes", fmt=fmt)
+    (storage,) = (tmp_path / "data" / NAME).glob("*.mcap" if fmt == "ros2" else "*.db3")
+    data = storage.read_bytes()
+    storage.write_bytes(data[: int(0.6 * len(data))])
     proc = _reconstruct(tmp_path / "data" / NAME, yaml_path, tmp_path / "out", "assisted")
-    _one_line_error(proc, "end is missing or damaged", "of the 49 its metadata.yaml lists recovered")
+    _one_line_error(proc, "index or end is missing or damaged", "of the 49 its metadata.yaml lists recovered")
     summary = _summary(tmp_path / "out")
     assert 10 < summary["frames"]["integrated"] < summary["frames"]["in_recording"] == 49
     assert "read forward" in summary["error"]
     assert (tmp_path / "out" / "shelf_1_c2" / "projection.npy").exists()
+
+
+@pytest.mark.parametrize("share", [0.35, 0.6, 0.81])
+def test_a_cut_short_ros1_bag_writes_what_it_held(smoke_dir, tmp_path, share):
+    """A ROS 1 bag cut short (its index gone with its end) is read forward chunk by chunk: the
+    outputs hold the images of the chunks before the cut, and the run exits 2 saying what was lost."""
+    data = (smoke_dir / f"{NAME}.bag").read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[: int(share * len(data))])
+    proc = _reconstruct(cut, smoke_dir / f"{NAME}.yaml", tmp_path / "out", "assisted")
+    _one_line_error(proc, "cut.bag", "index or end is missing or damaged", "read forward")
+    summary = _summary(tmp_path / "out")
+    # 49 images over the bag: the cut keeps about its share of them, less the chunk it cut
+    assert 0.5 * share * 49 < summary["frames"]["read"] <= share * 49 + 1
+    assert summary["frames"]["integrated"] > 0 and "read forward" in summary["error"]
+    assert (tmp_path / "out" / "shelf_1_c2" / "projection.npy").exists()
+
+
+def test_an_unclosed_ros1_recording_is_read_forward(smoke_dir, tmp_path):
+    """`rosbag record` stopped short leaves NAME.bag.active: index_pos 0 in the header (rosbag writes
+    the index only on close) and the last chunk cut. Its chunks are read."""
+    data = bytearray((smoke_dir / f"{NAME}.bag").read_bytes())
+    pos = data.find(b"index_pos=") + len(b"index_pos=")
+    data[pos : pos + 8] = bytes(8)
+    active = tmp_path / f"{NAME}.bag.active"
+    active.write_bytes(bytes(data[: len(data) // 2]))
+    proc = _reconstruct(active, smoke_dir / f"{NAME}.yaml", tmp_path / "out", "assisted")
+    _one_line_error(proc, ".bag.active", "read forward")
+    read = _summary(tmp_path / "out")["frames"]["read"]
+    assert 10 < read < 49

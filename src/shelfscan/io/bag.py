@@ -48,31 +48,40 @@ class BagRecording:
     def __enter__(self) -> BagRecording:
         if not self.path.exists():
             raise InputError(f"{self.path}: no such bag file or folder")
-        store = typestore_for(ros1=self.path.suffix == ".bag")
+        # `rosbag record` stopped short leaves NAME.bag.active, a ROS 1 bag without its index
+        ros1 = self.path.suffix == ".bag" or self.path.name.endswith(".bag.active")
+        store = typestore_for(ros1=ros1)
         try:
+            if self.path.suffix == ".active":
+                raise ValueError("an unclosed recording (.bag.active) has no index")
             self._reader = AnyReader([self.path], default_typestore=store)
             self._reader.open()
         except Exception as err:  # rosbags raises many types for damaged files; all mean "unreadable"
-            self._reader = self._forward_reader(store, err)
+            self._reader = self._forward_reader(store, err, ros1=ros1)
         if self.require_topics:
             self._check_topics()
         return self
 
-    def _forward_reader(self, store, err: Exception):
-        """A ROS 2 mcap bag rosbags cannot open (its end is missing or damaged: a recording cut
-        short) is read forward instead, and what it holds is used; the damage is kept as the
-        recording's error. Anything else is unreadable."""
-        from shelfscan.io.mcap_forward import ForwardMcapReader
+    def _forward_reader(self, store, err: Exception, *, ros1: bool):
+        """A ROS 1 bag or a ROS 2 bag (one mcap or sqlite3 file) rosbags cannot open (its index or
+        its end is missing or damaged: a recording cut short) is read forward instead, and what it holds is used; the
+        damage is kept as the recording's error. Anything else is unreadable."""
+        from shelfscan.io.forward import ForwardMcapReader, ForwardRos1Reader, ForwardSqliteReader
 
-        files = sorted(self.path.glob("*.mcap")) if self.path.is_dir() else []
-        if len(files) != 1:
-            raise InputError(f"{self.path}: not a readable bag ({_describe(err)})") from err
-        reader = ForwardMcapReader(files[0], store)
+        if self.path.is_file() and ros1:
+            reader = ForwardRos1Reader(self.path, store)
+        else:
+            files = sorted(self.path.glob("*.mcap")) + sorted(self.path.glob("*.db3")) if self.path.is_dir() else []
+            if len(files) != 1:
+                raise InputError(f"{self.path}: not a readable bag ({_describe(err)})") from err
+            reader = (ForwardMcapReader if files[0].suffix == ".mcap" else ForwardSqliteReader)(files[0], store)
         try:
             reader.open()
         except Exception as forward_err:
+            reader.close()
             raise InputError(f"{self.path}: not a readable bag ({_describe(err)})") from forward_err
         if not reader.connections:
+            reader.close()
             raise InputError(f"{self.path}: not a readable bag ({_describe(err)}; no channel read forward)") from err
         images = sum(c.msgcount for c in reader.connections if c.topic == self.topics.image)
         listed = self._listed_in_metadata(self.topics.image)
@@ -80,7 +89,7 @@ class BagRecording:
         if listed is not None and listed >= images:
             of, self._images_listed = f" of the {listed} its metadata.yaml lists", listed
         self.damage = InputError(
-            f"{self.path}: the bag's end is missing or damaged ({_describe(err)}); read "
+            f"{self.path}: the bag's index or end is missing or damaged ({_describe(err)}); read "
             f"forward, {images} images{of} recovered, any after them lost"
         )
         return reader
