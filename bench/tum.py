@@ -2,6 +2,8 @@
 dense TSDF (the `peers` extra), one run, each system in its own process (its peak memory its own).
 
     python bench/tum.py [--voxel-size 0.01] [--handheld-s 20]
+    python bench/tum.py --ablation [--handheld-s 8]   # shelfscan alone, one setting changed at a time
+
 
 Sequences: the real TUM fr1/xyz sample beside the repository (`../shared/data/tum_fr1_xyz_head37`,
 where present) and the simulated handheld room (`shelfscan simulate --dataset handheld`, made in
@@ -11,7 +13,8 @@ against its raycast depth; OpenCV a dense 3 m cube in front of the first camera 
 unbounded volume), frame-to-model depth odometry. All start from the first ground-truth pose, with
 truncation 7 voxels, max weight 64, ICP 10-5-4 and depth up to 3 m. Prints frames tracked and
 recovered, true ATE (no alignment; metrics.ate_true, which equals evo_ape, tested), median ms per
-frame by stage and peak RSS; writes bench/results/tum.md.
+frame by stage and peak RSS; writes bench/results/tum.md. --ablation: shelfscan's true ATE with one
+setting changed at a time (ABLATION), on the same sequences; writes bench/results/tum-ablation.md.
 """
 
 from __future__ import annotations
@@ -36,6 +39,22 @@ import peers  # noqa: E402
 SYSTEMS = ("shelfscan", "opencv", "open3d")
 TUM_SAMPLE = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "tum_fr1_xyz_head37"
 OPENCV_CUBE_M = 3.0
+# what may keep KinectFusion behind an unbounded peer on real data (issue #18), one change at a time
+ABLATION = {
+    "defaults": {},
+    "truncation 5 voxels": {"truncation_voxels": 5.0},
+    "truncation 10 voxels": {"truncation_voxels": 10.0},
+    "max weight 255": {"max_weight": 255},
+    "max weight 16": {"max_weight": 16},
+    "no bilateral filter": {"bilateral_kernel_size": 1},
+    "model raycast every pixel (stride 1)": {"model_stride": 1},
+    "model raycast stride 2": {"model_stride": 2},
+    "ICP distance 0.05 m": {"icp_distance_threshold_m": 0.05},
+    "ICP distance 0.2 m": {"icp_distance_threshold_m": 0.2},
+    "ICP iterations 20-10-8": {"icp_iterations": (20, 10, 8)},
+    "depth kept to 4 m": {"depth_truncation_m": 4.0},
+    "depth kept to 2 m": {"depth_truncation_m": 2.0},
+}
 
 
 def _frames(folder: Path):
@@ -48,12 +67,12 @@ def _frames(folder: Path):
     return frames, np.eye(4) if first is None else first
 
 
-def run_shelfscan(folder: Path, voxel: float) -> tuple[np.ndarray, np.ndarray, list[dict], dict]:
+def run_shelfscan(folder: Path, voxel: float, **overrides) -> tuple[np.ndarray, np.ndarray, list[dict], dict]:
     from shelfscan.config import KinfuParams
     from shelfscan.run import run_recording
 
     start = time.perf_counter()
-    run = run_recording(folder, approach="kinfu", params=KinfuParams(voxel_size_m=voxel))
+    run = run_recording(folder, approach="kinfu", params=KinfuParams(voxel_size_m=voxel, **overrides))
     wall_ms = 1e3 * (time.perf_counter() - start)
     (state,) = run.replay.aggregator.states.values()
     stamps, poses = state.trajectory()
@@ -121,11 +140,29 @@ def worker(system: str, folder: Path, voxel: float, out: Path) -> None:
     )
 
 
+def ablation(sequences, voxel: float) -> list[str]:
+    from shelfscan.evaluation import metrics
+    from shelfscan.io import tum
+
+    header = "| setting | " + " | ".join(f"{title}: ATE m | lost" for title, _ in sequences) + " |"
+    lines = [header, "|---|" + "---:|---:|" * len(sequences)]
+    for name, overrides in ABLATION.items():
+        cells = []
+        for _title, folder in sequences:
+            stamps, poses, _timings, extra = run_shelfscan(folder, voxel, **overrides)
+            gt_stamps, gt_poses = tum.read_tum(folder / "groundtruth.txt")
+            cells.append(f"{metrics.ate_true(stamps, poses, gt_stamps, gt_poses):.4f} | {extra['lost']}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        print(lines[-1], file=sys.stderr)
+    return lines
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--voxel-size", type=float, default=0.01)
     parser.add_argument("--handheld-s", type=float, default=20.0, help="length of the simulated sequence")
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "shelfscan-tum")
+    parser.add_argument("--ablation", action="store_true", help="shelfscan alone, one setting changed at a time")
     parser.add_argument("--worker", choices=SYSTEMS, help=argparse.SUPPRESS)
     parser.add_argument("--folder", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--result", type=Path, help=argparse.SUPPRESS)
@@ -140,6 +177,18 @@ def main() -> int:
         simulate_handheld(handheld, params=HandheldParams(duration_s=args.handheld_s))
     sequences = [("TUM fr1/xyz, first 37 frames (real)", TUM_SAMPLE)] if TUM_SAMPLE.exists() else []
     sequences.append((f"simulated handheld room, {args.handheld_s:g} s", handheld))
+    if args.ablation:
+        lines = [
+            f"shelfscan's KinectFusion on TUM RGB-D folders at {args.voxel_size * 1e3:g} mm voxels, the TUM "
+            "interface's defaults but for one setting a row (`python bench/tum.py --ablation`). ATE: true, no "
+            "alignment, m; lost: frames neither tracked nor recovered.",
+            "",
+            *ablation(sequences, args.voxel_size),
+        ]
+        text = "\n".join(lines)
+        print(text)
+        (Path(__file__).parent / "results" / "tum-ablation.md").write_text(text + "\n")
+        return 0
     lines = [
         f"KinectFusion on TUM RGB-D folders at {args.voxel_size * 1e3:g} mm voxels, {platform.machine()}, "
         "2 cores, one run (`make bench-tum`, bench/tum.py). ATE: true, no alignment, m.",

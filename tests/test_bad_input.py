@@ -338,8 +338,9 @@ def test_a_killed_workers_runs_are_run_again(smoke_dir, tmp_path):
     assert all(row["status"] == "ok" for row in rows)
 
 
+@pytest.mark.parametrize("share", [0.3, 0.6])
 @pytest.mark.parametrize("fmt", ["ros2", "ros2-sqlite3"])
-def test_a_cut_short_ros2_bag_writes_what_it_held(tmp_path, fmt):
+def test_a_cut_short_ros2_bag_writes_what_it_held(tmp_path, fmt, share):
     """An mcap file without its end (a recording cut short: no summary, no footer), an sqlite3
     database without its last pages: read forward, the outputs hold the images before the cut, and
     the run exits 2 saying what was lost."""
@@ -348,12 +349,12 @@ def test_a_cut_short_ros2_bag_writes_what_it_held(tmp_path, fmt):
     yaml_path = simulate_recording(tmp_path / "data", DATASETS["smoke"], "realistic", "left", "2-boxes", fmt=fmt)
     (storage,) = (tmp_path / "data" / NAME).glob("*.mcap" if fmt == "ros2" else "*.db3")
     data = storage.read_bytes()
-    storage.write_bytes(data[: int(0.6 * len(data))])
+    storage.write_bytes(data[: int(share * len(data))])  # 0.3: inside the first of two mcap chunks
     proc = _reconstruct(tmp_path / "data" / NAME, yaml_path, tmp_path / "out", "assisted")
     _one_line_error(proc, "index or end is missing or damaged", "of the 49 its metadata.yaml lists recovered")
     summary = _summary(tmp_path / "out")
-    assert 10 < summary["frames"]["integrated"] < summary["frames"]["in_recording"] == 49
-    assert "read forward" in summary["error"]
+    assert 0.5 * share * 49 < summary["frames"]["integrated"] <= share * 49 + 1
+    assert summary["frames"]["in_recording"] == 49 and "read forward" in summary["error"]
     assert (tmp_path / "out" / "shelf_1_c2" / "projection.npy").exists()
 
 

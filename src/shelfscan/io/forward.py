@@ -48,12 +48,23 @@ class ForwardMcapReader:
         pass
 
     def _records(self):
+        """The file's records in order, up to the end of its last whole top-level record; then what
+        an uncompressed chunk the end cuts holds whole (the mcap library reads a short record without
+        complaint, so the records' own lengths decide what is whole)."""
         self.stopped = None
         with open(self.path, "rb") as fh:
+            whole_end = _end_of_whole_records(fh, len(MCAP_MAGIC))
+            fh.seek(0)
             try:
-                yield from StreamReader(fh, record_size_limit=1 << 30).records
-            except Exception as err:  # the end of what can be read: every record before it is whole
+                for record in StreamReader(fh, record_size_limit=1 << 30).records:
+                    if fh.tell() > whole_end:
+                        break  # a record (or a chunk's records) the end of the file cuts
+                    yield record
+            except Exception as err:  # the end of what can be read
                 self.stopped = err
+            if fh.seek(0, 2) > whole_end + len(MCAP_MAGIC):  # more than the closing magic: a cut record
+                self.stopped = self.stopped or ValueError(f"a record cut by the end of the file at byte {whole_end}")
+                yield from _cut_chunk_records(fh, whole_end)
 
     def messages(self, connections):
         wanted = {c.id: c for c in connections}
@@ -63,6 +74,46 @@ class ForwardMcapReader:
 
     def deserialize(self, rawdata: bytes, msgtype: str):
         return self.typestore.deserialize_cdr(rawdata, msgtype)
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _end_of_whole_records(fh, start: int) -> int:
+    """Where the last whole record from `start` on ends (mcap framing: opcode u8, length u64)."""
+    size = fh.seek(0, 2)
+    pos = start
+    while pos + 9 <= size:
+        fh.seek(pos + 1)
+        end = pos + 9 + int.from_bytes(fh.read(8), "little")
+        if end > size:
+            break
+        pos = end
+    return pos
+
+
+def _cut_chunk_records(fh, pos: int):
+    """The whole records inside an uncompressed chunk record at pos that the file's end cuts
+    (nothing from a compressed one: its data decompresses only whole)."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.opcode import Opcode
+
+    fh.seek(pos)
+    stream = ReadDataStream(fh)
+    try:
+        if stream.read1() != Opcode.CHUNK:
+            return
+        for _ in range(4):  # the record's length, the first and last message time, the uncompressed size
+            stream.read8()
+        stream.read4()  # the uncompressed data's CRC
+        if stream.read_prefixed_string():  # compression
+            return
+        stream.read8()  # the records' length (beyond the file's end)
+        records = BytesIO(fh.read())
+        whole = _end_of_whole_records(records, 0)
+        yield from StreamReader(BytesIO(records.getbuffer()[:whole]), skip_magic=True).records
+    except Exception:  # what stands before the damage has been given
+        return
 
 
 class ForwardRos1Reader:
