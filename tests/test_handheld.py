@@ -72,11 +72,14 @@ def test_the_volume_grows_with_the_walk_and_every_frame_is_tracked(walking):
 
 
 def test_with_a_bound_the_view_leaves_the_tracker_recovers_when_it_returns(standing):
-    recovering, _ = _run(standing, volume_size_m=3.0)
-    plain, _ = _run(standing, volume_size_m=3.0, recover=False)
+    """Where the view leaves the 3 m cube, frames are lost; recovery takes the pose up again where
+    it returns, verified, and stays on the true path; plain tracking (no recovery) goes on from
+    wherever its ICP ends, off the path (measured: 1.2 cm against 11 cm)."""
+    recovering, ate = _run(standing, volume_size_m=3.0)
+    plain, plain_ate = _run(standing, volume_size_m=3.0, recover=False)
     assert recovering["frames"]["integrated"] >= 0.95 * 180, recovering["frames"]
     assert recovering["model"]["recovered"] >= 1 and recovering["model"]["longest_loss_frames"] <= 3
-    assert plain["frames"]["integrated"] < 0.8 * 180 and plain["model"]["longest_loss_frames"] > 10, plain["frames"]
+    assert ate < 0.03 and plain_ate > 3 * ate, (ate, plain_ate)
 
 
 def test_a_grown_volume_equals_one_that_was_large_enough_from_the_start(standing):
