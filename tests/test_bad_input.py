@@ -5,12 +5,14 @@ and what was computed is kept."""
 import json
 import multiprocessing
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import bagedit
@@ -386,3 +388,41 @@ def test_an_unclosed_ros1_recording_is_read_forward(smoke_dir, tmp_path):
     _one_line_error(proc, ".bag.active", "read forward")
     read = _summary(tmp_path / "out")["frames"]["read"]
     assert 10 < read < 49
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "ros2", "ros2-sqlite3"])
+def test_what_a_cut_bag_gives_is_the_whole_bags_first_messages(tmp_path, fmt):
+    """Read forward, a bag cut at 55 % gives the intact bag's messages up to the cut, each as
+    recorded (topic, stamp, content), and nothing made up. (Order is compared by stamp: at equal
+    stamps rosbags' indexed reader goes by connection, a forward read by file position.)"""
+    from shelfscan.io.bag import BagRecording
+    from shelfscan.sim.datasets import DATASETS, simulate_recording
+
+    yaml_path = simulate_recording(tmp_path / "data", DATASETS["smoke"], "realistic", "left", "2-boxes", fmt=fmt)
+    whole_path = tmp_path / "data" / (yaml_path.stem + ".bag" if fmt == "ros1" else yaml_path.stem)
+    with BagRecording(whole_path) as bag:
+        whole = [(c.topic, stamp, msg) for c, stamp, msg in bag.recorded()]
+    cut_path = tmp_path / "cut" / whole_path.name
+    if fmt == "ros1":
+        cut_path.parent.mkdir()
+        data = whole_path.read_bytes()
+        cut_path.write_bytes(data[: int(0.55 * len(data))])
+    else:
+        shutil.copytree(whole_path, cut_path)
+        (storage,) = [p for p in cut_path.iterdir() if p.suffix in (".mcap", ".db3")]
+        data = storage.read_bytes()
+        storage.write_bytes(data[: int(0.55 * len(data))])
+    with BagRecording(cut_path) as bag:
+        assert bag.damage is not None and "read forward" in str(bag.damage)
+        cut = [(c.topic, stamp, msg) for c, stamp, msg in bag.recorded()]
+    assert 0.4 * len(whole) < len(cut) < 0.6 * len(whole)
+    stamps = [stamp for _, stamp, _ in cut]
+    assert stamps == sorted(stamps)
+    cut_keys = Counter((topic, stamp) for topic, stamp, _ in cut)
+    assert cut_keys <= Counter((topic, stamp) for topic, stamp, _ in whole)  # nothing made up
+    assert Counter((t, s) for t, s, _ in whole if s < stamps[-1]) <= cut_keys  # nothing lost before the cut
+    recorded_images = {stamp: msg for topic, stamp, msg in whole if topic == "/image_rect"}
+    images = [(stamp, msg) for topic, stamp, msg in cut if topic == "/image_rect"]
+    for stamp, msg in (images[0], images[-1]):
+        recorded = recorded_images[stamp]
+        assert bytes(msg.data) == bytes(recorded.data) and msg.header.stamp == recorded.header.stamp

@@ -64,8 +64,9 @@ class BagRecording:
 
     def _forward_reader(self, store, err: Exception, *, ros1: bool):
         """A ROS 1 bag or a ROS 2 bag (one mcap or sqlite3 file) rosbags cannot open (its index or
-        its end is missing or damaged: a recording cut short) is read forward instead, and what it holds is used; the
-        damage is kept as the recording's error. Anything else is unreadable."""
+        its end is missing or damaged: a recording cut short) is read forward instead (io/forward.py),
+        and what it holds is used; the damage is kept as the recording's error. Anything else is
+        unreadable."""
         from shelfscan.io.forward import ForwardMcapReader, ForwardRos1Reader, ForwardSqliteReader
 
         if self.path.is_file() and ros1:

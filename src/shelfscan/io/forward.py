@@ -1,5 +1,6 @@
 """Reading a bag forward, record by record, where rosbags' indexed readers refuse it (a recording cut
-short: an mcap file without its summary and footer, a ROS 1 bag without its index). Each reader
+short: a ROS 1 bag without its index, an mcap file without its summary and footer, an sqlite3
+database without its last pages). Each reader
 offers what BagRecording uses of rosbags' AnyReader: connections, messages(), deserialize(); and
 `stopped`, why the pass ended before the file's end (None: it read the whole file)."""
 
@@ -121,8 +122,8 @@ class ForwardRos1Reader:
     index is missing (a recording cut short, an unclosed .bag.active, index_pos 0) or damaged, which
     rosbags' indexed reader refuses (as `rosbag reindex` would rebuild it). What a chunk cut by the
     end of the file holds is read up to the cut where it is uncompressed (rosbag record's default),
-    lost whole where it is compressed. Types come from the message
-    definitions the bag's connection records carry, the default store's where one carries none."""
+    lost whole where it is compressed. Types come from the message definitions the bag's
+    connection records carry, the default store's where one carries none."""
 
     def __init__(self, path: Path, typestore) -> None:
         self.path = Path(path)
