@@ -230,6 +230,25 @@ def worker(system: str, recording: Path, voxel: float, limit: int | None, out: P
     )
 
 
+def run_workers(script: str, work: Path, worker_args: list[str], label: str = "") -> list[dict]:
+    """Each of SYSTEMS in its own process (`script --worker SYSTEM ... --result FILE`), so that its
+    peak memory is its own: the result records, or {"system", "error"} for one that failed."""
+    rows = []
+    for system in SYSTEMS:
+        result = work / f"{system}.json"
+        result.unlink(missing_ok=True)
+        cmd = [sys.executable, script, "--worker", system, *worker_args, "--result", str(result)]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode or not result.exists():
+            last = (proc.stderr.strip().splitlines() or ["?"])[-1]
+            rows.append({"system": system, "error": last})
+            print(f"{label}{system}: failed: {last}", file=sys.stderr)
+            continue
+        rows.append(json.loads(result.read_text()))
+        print(f"{label}{system}: done", file=sys.stderr)
+    return rows
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--recording", default="realistic_left_4-boxes")
@@ -247,34 +266,10 @@ def main() -> int:
         from shelfscan.sim.datasets import simulate_dataset
 
         simulate_dataset(args.work, "thesis", only=[args.recording])
-    rows = []
-    for system in SYSTEMS:
-        result = args.work / f"{system}.json"
-        result.unlink(missing_ok=True)
-        cmd = [
-            sys.executable,
-            __file__,
-            "--worker",
-            system,
-            "--recording",
-            args.recording,
-            "--voxel-size",
-            str(args.voxel_size),
-            "--work",
-            str(args.work),
-            "--result",
-            str(result),
-        ]
-        if args.frames:
-            cmd += ["--frames", str(args.frames)]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode or not result.exists():
-            last = (proc.stderr.strip().splitlines() or ["?"])[-1]
-            rows.append({"system": system, "error": last})
-            print(f"{system}: failed: {last}", file=sys.stderr)
-            continue
-        rows.append(json.loads(result.read_text()))
-        print(f"{system}: done", file=sys.stderr)
+    worker_args = ["--recording", args.recording, "--voxel-size", str(args.voxel_size), "--work", str(args.work)]
+    if args.frames:
+        worker_args += ["--frames", str(args.frames)]
+    rows = run_workers(__file__, args.work, worker_args)
     done = [r for r in rows if "ms" in r]
     fastest_peer = min((r["ms"]["total"] for r in done if r["system"] != "shelfscan"), default=None)
     lines = [

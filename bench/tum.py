@@ -25,7 +25,6 @@ import json
 import platform
 import resource
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -36,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 import peers  # noqa: E402
 
-SYSTEMS = ("shelfscan", "opencv", "open3d")
+SYSTEMS = peers.SYSTEMS
 TUM_SAMPLE = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "tum_fr1_xyz_head37"
 OPENCV_CUBE_M = 3.0
 # what may keep KinectFusion behind an unbounded peer on real data (issue #18), one change at a time
@@ -157,6 +156,13 @@ def ablation(sequences, voxel: float) -> list[str]:
     return lines
 
 
+def _write_result(name: str, lines: list[str]) -> int:
+    text = "\n".join(lines)
+    print(text)
+    (Path(__file__).parent / "results" / name).write_text(text + "\n")
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--voxel-size", type=float, default=0.01)
@@ -185,29 +191,15 @@ def main() -> int:
             "",
             *ablation(sequences, args.voxel_size),
         ]
-        text = "\n".join(lines)
-        print(text)
-        (Path(__file__).parent / "results" / "tum-ablation.md").write_text(text + "\n")
-        return 0
+        return _write_result("tum-ablation.md", lines)
     lines = [
         f"KinectFusion on TUM RGB-D folders at {args.voxel_size * 1e3:g} mm voxels, {platform.machine()}, "
         "2 cores, one run (`make bench-tum`, bench/tum.py). ATE: true, no alignment, m.",
         "",
     ]
     for title, folder in sequences:
-        rows = []
-        for system in SYSTEMS:
-            result = args.work / f"{system}.json"
-            result.unlink(missing_ok=True)
-            cmd = [sys.executable, __file__, "--worker", system, "--folder", str(folder), "--result", str(result)]
-            proc = subprocess.run([*cmd, "--voxel-size", str(args.voxel_size)], capture_output=True, text=True)
-            if proc.returncode or not result.exists():
-                last = (proc.stderr.strip().splitlines() or ["?"])[-1]
-                rows.append({"system": system, "error": last})
-                print(f"{title}: {system}: failed: {last}", file=sys.stderr)
-                continue
-            rows.append(json.loads(result.read_text()))
-            print(f"{title}: {system}: done", file=sys.stderr)
+        worker_args = ["--folder", str(folder), "--voxel-size", str(args.voxel_size)]
+        rows = peers.run_workers(__file__, args.work, worker_args, label=f"{title}: ")
         done = [r for r in rows if "ms" in r]
         open3d = next((r for r in done if r["system"] == "open3d"), None)
         lines += [
@@ -237,10 +229,7 @@ def main() -> int:
         "neither tracked nor integrated. OpenCV integrates a frame whose odometry fails at the last pose;",
         "Open3D's odometry reports no failure. Medians over the frames after the first.",
     ]
-    text = "\n".join(lines)
-    print(text)
-    (Path(__file__).parent / "results" / "tum.md").write_text(text + "\n")
-    return 0
+    return _write_result("tum.md", lines)
 
 
 if __name__ == "__main__":

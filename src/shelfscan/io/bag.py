@@ -49,10 +49,11 @@ class BagRecording:
         if not self.path.exists():
             raise InputError(f"{self.path}: no such bag file or folder")
         # `rosbag record` stopped short leaves NAME.bag.active, a ROS 1 bag without its index
-        ros1 = self.path.suffix == ".bag" or self.path.name.endswith(".bag.active")
+        unclosed = self.path.name.endswith(".bag.active")
+        ros1 = self.path.suffix == ".bag" or unclosed
         store = typestore_for(ros1=ros1)
         try:
-            if self.path.suffix == ".active":
+            if unclosed:
                 raise ValueError("an unclosed recording (.bag.active) has no index")
             self._reader = AnyReader([self.path], default_typestore=store)
             self._reader.open()
