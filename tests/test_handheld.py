@@ -5,11 +5,8 @@ import numpy as np
 import pytest
 
 from shelfscan.config import KinfuParams
-from shelfscan.geometry import transform
 from shelfscan.io import tum
 from shelfscan.io.tum_rgbd import TumSequence
-from shelfscan.recon.tsdf._sampling import BLOCK
-from shelfscan.recon.tsdf.volume import TsdfVolume
 from shelfscan.run import TumOptions, run_recording
 from shelfscan.sim.handheld import HandheldParams, pose, room, simulate_handheld
 from shelfscan.sim.sensor import SensorParams, render_depth
@@ -80,38 +77,3 @@ def test_with_a_bound_the_view_leaves_the_tracker_recovers_when_it_returns(stand
     assert recovering["frames"]["integrated"] >= 0.95 * 180, recovering["frames"]
     assert recovering["model"]["recovered"] >= 1 and recovering["model"]["longest_loss_frames"] <= 3
     assert ate < 0.03 and plain_ate > 3 * ate, (ate, plain_ate)
-
-
-def test_a_grown_volume_equals_one_that_was_large_enough_from_the_start(standing):
-    """Growth moves the voxels, never changes them: a growing volume and a fixed one covering all,
-    on the same voxel lattice, hold the same TSDF where both have voxels."""
-    sequence = TumSequence.open(standing)
-    frames = [f for f in sequence.frames()][::10]
-    params = KinfuParams(voxel_size_m=0.04)
-    n = 2 * BLOCK
-    T_W_V = transform(None, (1.0, 1.0, 1.0))
-    growing = TsdfVolume.for_params(T_W_V, (n, n, n), params, grow=True)
-    big_n = 40 * BLOCK  # 12.8 m: the room and more
-    shift = 16 * BLOCK  # whole blocks: the same lattice
-    fixed = TsdfVolume.for_params(T_W_V @ transform(None, (-shift * 0.04,) * 3), (big_n,) * 3, params)
-    for frame in frames:
-        T_W_S = sequence.ground_truth_at(frame.stamp_ns)
-        growing.integrate(frame.depth_m, frame.camera, T_W_S)
-        fixed.integrate(frame.depth_m, frame.camera, T_W_S)
-    assert growing.times_grown >= 1 and growing.dims[0] > n
-    offset = np.rint((growing.T_M_V[:3, 3] - fixed.T_M_V[:3, 3]) / 0.04).astype(int)
-    assert (offset >= 0).all() and (offset % BLOCK == 0).all()
-    window = tuple(slice(o, o + d) for o, d in zip(offset, growing.dims))
-    np.testing.assert_array_equal(growing.tsdf, fixed.tsdf[window])
-    np.testing.assert_array_equal(growing.weight, fixed.weight[window])
-    assert (fixed.weight > 0).sum() == (growing.weight > 0).sum()  # nothing outside the grown one
-
-
-def test_the_growth_stops_at_the_budget_and_says_so(standing):
-    sequence = TumSequence.open(standing)
-    frame = next(iter(sequence.frames()))
-    params = KinfuParams(voxel_size_m=0.02, max_grid_bytes=3 * (4 * BLOCK) ** 3)
-    volume = TsdfVolume.for_params(np.eye(4), (2 * BLOCK,) * 3, params, grow=True)
-    volume.integrate(frame.depth_m, frame.camera, sequence.ground_truth_at(frame.stamp_ns))
-    assert volume.budget_reached and "max_grid_bytes" in volume.budget_reached
-    assert volume.nbytes - volume.blocks_seen.nbytes <= params.max_grid_bytes

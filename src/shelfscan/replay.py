@@ -23,7 +23,7 @@ from shelfscan.io.tum_rgbd import TumSequence
 from shelfscan.recon.approaches import APPROACHES
 from shelfscan.recon.approaches import approach as find_approach
 from shelfscan.recon.approaches.kinfu import KinfuModel
-from shelfscan.recon.tsdf.volume import TsdfVolume
+from shelfscan.recon.tsdf.sparse import SparseTsdfVolume
 from shelfscan.tf import TfBuffer
 from shelfscan.tf.drift import DriftingTf
 
@@ -314,8 +314,9 @@ def replay_tum(
 ) -> ReplayResult:
     """KinectFusion on a TUM RGB-D folder through a SceneAggregator: one model (TUM_REGION), starting
     from the first ground-truth pose (identity without ground truth); poses in the ground truth's
-    frame. Its volume: a cube of `volume_size_m` in front of the first camera, or (None) one that
-    starts as a cube of UNBOUNDED_START_M there and grows wherever the camera looks, up to
+    frame. Its volume is block-sparse (blocks only where depth lands): bounded to a cube of
+    `volume_size_m` in front of the first camera, or (None) unbounded, its block index starting as
+    a cube of UNBOUNDED_START_M there and growing wherever the camera looks; its blocks up to
     max_grid_bytes."""
     if not find_approach(approach).first_pose_only:
         usable = ", ".join(name for name, entry in APPROACHES.items() if entry.first_pose_only)
@@ -330,7 +331,7 @@ def replay_tum(
     edge_m = UNBOUNDED_START_M if volume_size_m is None else volume_size_m
     n = int(math.ceil(edge_m / params.voxel_size_m))
     T_W_V = T_W_S0 @ geometry.transform(None, (-edge_m / 2, -edge_m / 2, 0.0))
-    volume = TsdfVolume.for_params(T_W_V, (n, n, n), params, grow=volume_size_m is None)
+    volume = SparseTsdfVolume.for_params(T_W_V, (n, n, n), params, bounded=volume_size_m is not None)
     model = KinfuModel(None, params, volume=volume)
     aggregator = SceneAggregator([], approach, params, _FirstPose(T_W_S0), models={TUM_REGION: model})
     source = {
@@ -357,7 +358,7 @@ def replay_tum(
     return result
 
 
-UNBOUNDED_START_M = 2.0  # a growing TUM volume's first cube, in front of the first camera
+UNBOUNDED_START_M = 2.0  # an unbounded TUM volume's first block index, a cube in front of the first camera
 
 
 class _FirstPose:

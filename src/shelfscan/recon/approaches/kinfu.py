@@ -21,6 +21,7 @@ from shelfscan.recon.grid import VoxelGrid
 from shelfscan.recon.projection import direct_projection, project_points
 from shelfscan.recon.tracking.icp import ModelView, recover_kinfu, track_kinfu
 from shelfscan.recon.tracking.preprocess import FrameBuffers, prepare_levels, strided_camera
+from shelfscan.recon.tsdf.sparse import SparseTsdfVolume
 from shelfscan.recon.tsdf.volume import TsdfVolume
 
 
@@ -33,7 +34,7 @@ class FrameToModel:
     which the next frame is tracked against. Shared by the KinectFusion and Fused models, whose
     tracking differs (tracking.icp.track_kinfu, tracking.prior.track_with_prior)."""
 
-    def __init__(self, volume: TsdfVolume, params) -> None:
+    def __init__(self, volume: TsdfVolume | SparseTsdfVolume, params) -> None:
         self.volume = volume
         self.params = params
         self.T_M_S: np.ndarray | None = None
@@ -140,7 +141,9 @@ class KinfuModel:
     # the same frames until one of them tracks a frame differently (same_path), and fork there
     bounded_params: tuple[str, ...] = ("icp_iterations",)
 
-    def __init__(self, compartment: Compartment | None, params: KinfuParams, volume: TsdfVolume | None = None) -> None:
+    def __init__(
+        self, compartment: Compartment | None, params: KinfuParams, volume: TsdfVolume | SparseTsdfVolume | None = None
+    ) -> None:
         self.compartment = compartment
         self.params = params
         self.grid = None if compartment is None else VoxelGrid.for_compartment(compartment, params.voxel_size_m)
@@ -232,13 +235,8 @@ class KinfuModel:
         return tsdf_mesh(self.core, self.T_C_M())
 
     def summary(self) -> dict:
-        volume = self.core.volume
         out = {"recovered": self.recovered, "longest_loss_frames": self.longest_loss}
-        if volume.grow:
-            out["volume"] = {
-                "voxels": list(volume.dims),
-                "times_grown": volume.times_grown,
-                "bytes": volume.nbytes,
-                "budget_reached": volume.budget_reached,
-            }
+        volume = self.core.volume.summary()
+        if volume is not None:
+            out["volume"] = volume
         return out

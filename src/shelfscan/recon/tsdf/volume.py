@@ -1,6 +1,6 @@
-"""The dense TSDF volume: arrays and the operations over them (integrate, raycast, surface). A
-growable volume (grow=True) extends itself, in whole blocks, wherever a frame's depth or camera
-falls outside it, up to max_grid_bytes: for a handheld camera the scene leaves any fixed box."""
+"""The dense TSDF volume: arrays and the operations over them (integrate, raycast, surface), over
+a fixed box (a compartment and its margin). Scenes without a box (TUM folders) use the block-sparse
+volume (recon.tsdf.sparse), which shares this volume's lattice, samplers and update rule."""
 
 from __future__ import annotations
 
@@ -18,9 +18,6 @@ from shelfscan.recon.tsdf import surface as _surface
 from shelfscan.recon.tsdf._sampling import BLOCK, TSDF_SCALE, UNSEEN
 
 BYTES_PER_VOXEL = 3  # int16 TSDF + uint8 weight
-# a growing volume adds this much beyond what a frame needs (at least), so that it grows seldom
-GROWTH_SLACK_M = 1.0
-GROWTH_SAMPLE_STRIDE_PX = 8  # the depth pixels whose points decide the extent a frame needs
 
 
 class TsdfVolume:
@@ -39,7 +36,6 @@ class TsdfVolume:
         raycast_step_factor: float,
         free_space_carving: bool,
         max_grid_bytes: int,
-        grow: bool = False,
     ) -> None:
         self.voxel = voxel_size_m
         self.trunc = truncation_m
@@ -49,9 +45,7 @@ class TsdfVolume:
         self.free_space_carving = free_space_carving
         self.T_M_V = np.asarray(T_M_V, float)
         self.T_V_M = geometry.inverse(self.T_M_V)
-        self.grow, self.max_grid_bytes = grow, max_grid_bytes
-        self.times_grown = 0
-        self.budget_reached: str | None = None  # why the volume stopped growing, once it did
+        self.max_grid_bytes = max_grid_bytes
         # whole blocks: every block then holds BLOCK^3 voxels (no partial blocks at the far faces)
         dims = tuple(-(-int(n) // BLOCK) * BLOCK for n in dims)
         self.dims = dims
@@ -72,7 +66,7 @@ class TsdfVolume:
         self._surface: tuple[int, np.ndarray, np.ndarray] | None = None
 
     @classmethod
-    def for_params(cls, T_M_V: np.ndarray, dims: tuple[int, int, int], params, *, grow: bool = False) -> TsdfVolume:
+    def for_params(cls, T_M_V: np.ndarray, dims: tuple[int, int, int], params) -> TsdfVolume:
         """A volume under a TSDF approach's parameter record (KinfuParams, FusedParams)."""
         return cls(
             T_M_V,
@@ -84,12 +78,15 @@ class TsdfVolume:
             raycast_step_factor=params.raycast_step_factor,
             free_space_carving=params.free_space_carving,
             max_grid_bytes=params.max_grid_bytes,
-            grow=grow,
         )
 
     @property
     def nbytes(self) -> int:
         return self.tsdf.nbytes + self.weight.nbytes + self.blocks_seen.nbytes
+
+    def summary(self) -> dict | None:
+        """What summary.json tells of the volume: nothing for a compartment's fixed box."""
+        return None
 
     def _new_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """TSDF and weight arrays of dims, x fastest, contents undefined (memory.VOLUMES: reused
@@ -111,70 +108,9 @@ class TsdfVolume:
         self.blocks_seen[:] = 0
         self._updates += 1
 
-    def needed_extent(self, depth_m: np.ndarray, camera: PinholeCamera, T_V_S: np.ndarray) -> np.ndarray | None:
-        """(2, 3) voxel indices [lo, hi) that a frame's surface band and its camera span in V, from
-        every GROWTH_SAMPLE_STRIDE_PX-th pixel (None: no depth)."""
-        s = GROWTH_SAMPLE_STRIDE_PX
-        x_over_z, y_over_z = camera.rays()  # per column, per row
-        z = depth_m[::s, ::s]
-        valid = np.isfinite(z) & (z > 0)
-        if not valid.any():
-            return None
-        columns, rows = np.broadcast_arrays(x_over_z[None, ::s], y_over_z[::s, None])
-        z = z[valid].astype(np.float64)
-        points = np.column_stack([columns[valid] * z, rows[valid] * z, z])
-        points = np.vstack([points @ T_V_S[:3, :3].T + T_V_S[:3, 3], T_V_S[:3, 3]])
-        lo = np.floor((points.min(axis=0) - self.trunc) / self.voxel)
-        hi = np.ceil((points.max(axis=0) + self.trunc) / self.voxel) + 1
-        return np.array([lo, hi], np.int64)
-
-    def _grow_to(self, extent: np.ndarray) -> None:
-        """Extend the volume in whole blocks to cover extent (voxel indices [lo, hi), may lie
-        outside), with GROWTH_SLACK_M more, within max_grid_bytes (else as far as the slack allows
-        none, else not at all: budget_reached says so)."""
-        dims = np.array(self.dims)
-        lo, hi = extent
-        if (lo >= 0).all() and (hi <= dims).all():
-            return
-        slack = int(np.ceil(GROWTH_SLACK_M / self.voxel))
-        for margin in (slack, 0):
-            new_lo = np.where(lo < 0, (np.floor((lo - margin) / BLOCK) * BLOCK).astype(np.int64), 0)
-            new_hi = np.where(hi > dims, (np.ceil((hi + margin) / BLOCK) * BLOCK).astype(np.int64), dims)
-            new_dims = new_hi - new_lo
-            need = int(np.prod(new_dims)) * BYTES_PER_VOXEL
-            if need <= self.max_grid_bytes:
-                break
-        else:
-            if self.budget_reached is None:
-                self.budget_reached = (
-                    f"the volume stopped growing at {self.dims[0]}x{self.dims[1]}x{self.dims[2]} voxels: the next "
-                    f"extent ({new_dims[0]}x{new_dims[1]}x{new_dims[2]}, {need / 2**30:.2f} GiB) is above "
-                    f"max_grid_bytes ({self.max_grid_bytes / 2**30:.2f} GiB); what lies outside is not integrated"
-                )
-            return
-        offset = -new_lo  # where the old voxels land in the new arrays
-        old_tsdf, old_weight, old_blocks = self.tsdf, self.weight, self.blocks_seen
-        self.dims = tuple(int(n) for n in new_dims)
-        self.tsdf, self.weight = self._new_arrays()
-        self.tsdf.fill(UNSEEN)
-        self.weight.fill(0)
-        window = tuple(slice(int(o), int(o) + int(n)) for o, n in zip(offset, dims))
-        self.tsdf[window] = old_tsdf
-        self.weight[window] = old_weight
-        self.blocks_seen = np.zeros(tuple(n // BLOCK for n in self.dims), np.uint8)
-        block_window = tuple(slice(int(o) // BLOCK, int(o) // BLOCK + int(n) // BLOCK) for o, n in zip(offset, dims))
-        self.blocks_seen[block_window] = old_blocks
-        self.T_M_V = self.T_M_V @ geometry.transform(None, -offset * self.voxel)
-        self.T_V_M = geometry.inverse(self.T_M_V)
-        self.times_grown += 1
-
     def integrate(self, depth_m: np.ndarray, camera: PinholeCamera, T_M_S: np.ndarray) -> int:
         """One depth image seen from T_M_S; returns how many voxels it updated."""
         self._updates += 1
-        if self.grow:
-            extent = self.needed_extent(depth_m, camera, self.T_V_M @ T_M_S)
-            if extent is not None:
-                self._grow_to(extent)
         T_V_S = self.T_V_M @ T_M_S
         frame_blocks = np.zeros_like(self.blocks_seen)
         # a pixel every ~half a block at 1 m is enough to find every block the band crosses
