@@ -1,6 +1,6 @@
 """The block-sparse TSDF volume: voxels exist only in the 8^3 blocks that a frame's truncation band
 (or carving) reaches, as in Open3D's VoxelBlockGrid, InfiniTAM and voxblox. Blocks live in a pool
-(tsdf[slot, k, j, i], x fastest inside a block, as the dense volume); a block index grid over the
+(tsdf[slot, k, j, i], x fastest inside a block, as in the dense volume); a block index grid over the
 scene's bounding box of blocks maps (bi, bj, bk) to a slot (NO_BLOCK: none). The index costs 5 bytes
 a block (1/300 of the block it points to), so unbounded, it grows with the scene at little cost,
 while memory follows the surface seen, not the box around it. Bounded (a `bound_voxels` cube), it
@@ -37,60 +37,88 @@ GROWTH_SAMPLE_STRIDE_PX = 8  # the depth pixels whose points decide the extent a
 MESH_CHUNK_VOXELS = 64  # marching cubes runs over chunks of this edge (a dense copy of each)
 
 
+# Kernels read the pool through its flat view (tsdf.reshape(-1)): voxel (li, lj, lk) of slot s at
+# s * BLOCK^3 + (lk * BLOCK + lj) * BLOCK + li; one unsigned index, no wrap-around check
+STRIDE_J, STRIDE_K, STRIDE_SLOT = BLOCK, BLOCK * BLOCK, BLOCK**3
+LOCAL = BLOCK - 1  # i & LOCAL: the index inside a block (BLOCK is a power of two)
+SHIFT = 3  # i >> SHIFT: the block (floor division by BLOCK, negative numbers included)
+assert 1 << SHIFT == BLOCK
+
+
 @njit(**NJIT_FAST_OPTIONS)
-def _voxel(index, tsdf, i, j, k):
+def _slot(index, bi, bj, bk):
+    """The slot of block (bi, bj, bk); NO_BLOCK outside the index or where none is allocated."""
+    if bi < 0 or bj < 0 or bk < 0 or bi >= index.shape[0] or bj >= index.shape[1] or bk >= index.shape[2]:
+        return NO_BLOCK
+    return index[np.uintp(bi), np.uintp(bj), np.uintp(bk)]
+
+
+@njit(**NJIT_FAST_OPTIONS)
+def _at(flat, slot, li, lj, lk):
+    return flat[np.uintp(slot * STRIDE_SLOT + lk * STRIDE_K + lj * STRIDE_J + li)]
+
+
+@njit(**NJIT_FAST_OPTIONS)
+def _voxel(index, flat, i, j, k):
     """TSDF value of voxel (i, j, k); UNSEEN outside the index or in an unallocated block."""
-    if i < 0 or j < 0 or k < 0:
-        return UNSEEN
-    bi, bj, bk = i // BLOCK, j // BLOCK, k // BLOCK
-    if bi >= index.shape[0] or bj >= index.shape[1] or bk >= index.shape[2]:
-        return UNSEEN
-    slot = index[bi, bj, bk]
-    if slot < 0:
-        return UNSEEN
-    return tsdf[slot, k - bk * BLOCK, j - bj * BLOCK, i - bi * BLOCK]
+    slot = _slot(index, i >> SHIFT, j >> SHIFT, k >> SHIFT)
+    return UNSEEN if slot < 0 else _at(flat, slot, i & LOCAL, j & LOCAL, k & LOCAL)
 
 
-@njit(**NJIT_FAST_OPTIONS)
-def _cell(index, tsdf, gx, gy, gz):
+@njit(**NJIT_FAST_OPTIONS, inline="always")
+def _cell(index, flat, gx, gy, gz):
     """The trilinear cell around a point given in voxels: (ok, fractions, 8 corner values v_ijk);
-    not ok if any corner is unseen. One index look-up when the cell lies inside one block."""
+    not ok if any corner is unseen. A cell inside one block takes one index look-up; one across
+    block faces one a block it touches."""
     gx, gy, gz = gx - 0.5, gy - 0.5, gz - 0.5
     i, j, k = int(math.floor(gx)), int(math.floor(gy)), int(math.floor(gz))
     fx_, fy_, fz_ = gx - i, gy - j, gz - k
-    li, lj, lk = i % BLOCK, j % BLOCK, k % BLOCK
-    bi, bj, bk = i // BLOCK, j // BLOCK, k // BLOCK
-    slot = -1
-    if (
-        li < BLOCK - 1
-        and lj < BLOCK - 1
-        and lk < BLOCK - 1
-        and 0 <= bi < index.shape[0]
-        and 0 <= bj < index.shape[1]
-        and 0 <= bk < index.shape[2]
-    ):
-        slot = index[bi, bj, bk]
-        if slot < 0:
-            return False, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0
-    if slot >= 0:
-        v000, v001 = tsdf[slot, lk, lj, li], tsdf[slot, lk + 1, lj, li]
-        v010, v011 = tsdf[slot, lk, lj + 1, li], tsdf[slot, lk + 1, lj + 1, li]
-        v100, v101 = tsdf[slot, lk, lj, li + 1], tsdf[slot, lk + 1, lj, li + 1]
-        v110, v111 = tsdf[slot, lk, lj + 1, li + 1], tsdf[slot, lk + 1, lj + 1, li + 1]
+    li, lj, lk = i & LOCAL, j & LOCAL, k & LOCAL
+    bi, bj, bk = i >> SHIFT, j >> SHIFT, k >> SHIFT
+    s000 = _slot(index, bi, bj, bk)
+    if s000 < 0:
+        return False, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0
+    if li != LOCAL and lj != LOCAL and lk != LOCAL:  # the cell lies inside one block
+        base = np.uintp(s000 * STRIDE_SLOT + lk * STRIDE_K + lj * STRIDE_J + li)
+        v000, v100 = flat[base], flat[base + 1]
+        v010, v110 = flat[base + STRIDE_J], flat[base + STRIDE_J + 1]
+        v001, v101 = flat[base + STRIDE_K], flat[base + STRIDE_K + 1]
+        v011, v111 = flat[base + STRIDE_K + STRIDE_J], flat[base + STRIDE_K + STRIDE_J + 1]
     else:
-        v000, v001 = _voxel(index, tsdf, i, j, k), _voxel(index, tsdf, i, j, k + 1)
-        v010, v011 = _voxel(index, tsdf, i, j + 1, k), _voxel(index, tsdf, i, j + 1, k + 1)
-        v100, v101 = _voxel(index, tsdf, i + 1, j, k), _voxel(index, tsdf, i + 1, j, k + 1)
-        v110, v111 = _voxel(index, tsdf, i + 1, j + 1, k), _voxel(index, tsdf, i + 1, j + 1, k + 1)
+        # the far corners' block and local index per axis: the next block where the cell crosses its face
+        ci, cj, ck = li == LOCAL, lj == LOCAL, lk == LOCAL
+        li1, lj1, lk1 = (li + 1) & LOCAL, (lj + 1) & LOCAL, (lk + 1) & LOCAL
+        s100 = _slot(index, bi + 1, bj, bk) if ci else s000
+        s010 = _slot(index, bi, bj + 1, bk) if cj else s000
+        s001 = _slot(index, bi, bj, bk + 1) if ck else s000
+        s110 = _slot(index, bi + 1, bj + 1, bk) if ci and cj else (s100 if ci else s010)
+        s101 = _slot(index, bi + 1, bj, bk + 1) if ci and ck else (s100 if ci else s001)
+        s011 = _slot(index, bi, bj + 1, bk + 1) if cj and ck else (s010 if cj else s001)
+        if ci and cj and ck:
+            s111 = _slot(index, bi + 1, bj + 1, bk + 1)
+        elif ci and cj:
+            s111 = s110
+        elif ci and ck:
+            s111 = s101
+        elif cj and ck:
+            s111 = s011
+        else:
+            s111 = s100 if ci else (s010 if cj else s001)
+        if min(min(min(s100, s010), min(s001, s110)), min(min(s101, s011), s111)) < 0:
+            return False, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0
+        v000, v100 = _at(flat, s000, li, lj, lk), _at(flat, s100, li1, lj, lk)
+        v010, v110 = _at(flat, s010, li, lj1, lk), _at(flat, s110, li1, lj1, lk)
+        v001, v101 = _at(flat, s001, li, lj, lk1), _at(flat, s101, li1, lj, lk1)
+        v011, v111 = _at(flat, s011, li, lj1, lk1), _at(flat, s111, li1, lj1, lk1)
     if min(min(min(v000, v001), min(v010, v011)), min(min(v100, v101), min(v110, v111))) == UNSEEN:
         return False, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0
     return True, fx_, fy_, fz_, v000, v001, v010, v011, v100, v101, v110, v111
 
 
-@njit(**NJIT_FAST_OPTIONS)
-def _trilinear(index, tsdf, gx, gy, gz):
+@njit(**NJIT_FAST_OPTIONS, inline="always")
+def _trilinear(index, flat, gx, gy, gz):
     """TSDF at a point given in voxels (NaN if a corner is unseen): _sampling.trilinear_grid's twin."""
-    ok, fx_, fy_, fz_, v000, v001, v010, v011, v100, v101, v110, v111 = _cell(index, tsdf, gx, gy, gz)
+    ok, fx_, fy_, fz_, v000, v001, v010, v011, v100, v101, v110, v111 = _cell(index, flat, gx, gy, gz)
     if not ok:
         return np.nan
     c00 = v000 * (1 - fx_) + v100 * fx_
@@ -103,10 +131,10 @@ def _trilinear(index, tsdf, gx, gy, gz):
 
 
 @njit(**NJIT_FAST_OPTIONS)
-def _gradient(index, tsdf, x, y, z, voxel):
+def _gradient(index, flat, x, y, z, voxel):
     """(ok, unit gradient of the trilinear cell at a point in metres): _sampling.gradient's twin."""
     ok, fx_, fy_, fz_, v000, v001, v010, v011, v100, v101, v110, v111 = _cell(
-        index, tsdf, x / voxel, y / voxel, z / voxel
+        index, flat, x / voxel, y / voxel, z / voxel
     )
     if not ok:
         return False, 0.0, 0.0, 0.0
@@ -189,7 +217,7 @@ def _groups(allocated):
 
 
 @njit(**NJIT_FAST_PARALLEL_OPTIONS)
-def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, tsdf, voxel, trunc, step_factor, max_range_m):
+def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, flat, voxel, trunc, step_factor, max_range_m):
     """raycast._raycast over the pool: the same march, jumps over unallocated blocks and groups,
     regula falsi and normals, reading voxels through the index."""
     h, w = y_over_z.shape[0], x_over_z.shape[0]
@@ -245,12 +273,12 @@ def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, tsdf, voxel, trunc, st
                     t = max(t_exit, t) + 1e-6
                     f_prev = np.nan
                     continue
-                f = _trilinear(index, tsdf, gx, gy, gz)
+                f = _trilinear(index, flat, gx, gy, gz)
                 if not math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and f <= 0.0:
                     t_lo, f_lo, t_hi, f_hi = t_prev, f_prev, t, f
                     t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
                     for _ in range(REFINE_STEPS):
-                        f_mid = _trilinear(index, tsdf, gox + t_hit * gdx, goy + t_hit * gdy, goz + t_hit * gdz)
+                        f_mid = _trilinear(index, flat, gox + t_hit * gdx, goy + t_hit * gdy, goz + t_hit * gdz)
                         if math.isnan(f_mid) or f_mid == 0.0:
                             break
                         if f_mid > 0.0:
@@ -259,11 +287,11 @@ def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, tsdf, voxel, trunc, st
                             t_hi, f_hi = t_hit, f_mid
                         t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
                     hx, hy, hz = ox + t_hit * direction[0], oy + t_hit * direction[1], oz + t_hit * direction[2]
-                    ok, ngx, ngy, ngz = _gradient(index, tsdf, hx, hy, hz, voxel)
+                    ok, ngx, ngy, ngz = _gradient(index, flat, hx, hy, hz, voxel)
                     if not ok:
                         ok, ngx, ngy, ngz = _gradient(
                             index,
-                            tsdf,
+                            flat,
                             ox + t_lo * direction[0],
                             oy + t_lo * direction[1],
                             oz + t_lo * direction[2],
@@ -272,7 +300,7 @@ def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, tsdf, voxel, trunc, st
                     if not ok:
                         ok, ngx, ngy, ngz = _gradient(
                             index,
-                            tsdf,
+                            flat,
                             ox + t_hi * direction[0],
                             oy + t_hi * direction[1],
                             oz + t_hi * direction[2],
@@ -299,7 +327,7 @@ def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, tsdf, voxel, trunc, st
 
 
 @njit(**NJIT_OPTIONS)
-def _surface_points(index, coords, count, tsdf, voxel):
+def _surface_points(index, coords, count, flat, voxel):
     """surface._surface_points over the allocated blocks (slot order, then x fastest)."""
     capacity = 1024
     points = np.empty((capacity, 3))
@@ -310,13 +338,13 @@ def _surface_points(index, coords, count, tsdf, voxel):
         for lk in range(BLOCK):
             for lj in range(BLOCK):
                 for li in range(BLOCK):
-                    value = tsdf[slot, lk, lj, li]
+                    value = flat[slot * STRIDE_SLOT + lk * STRIDE_K + lj * STRIDE_J + li]
                     if value == UNSEEN:
                         continue
                     f0 = value / TSDF_SCALE
                     i, j, k = i0 + li, j0 + lj, k0 + lk
                     for a in range(3):
-                        other = _voxel(index, tsdf, i + (a == 0), j + (a == 1), k + (a == 2))
+                        other = _voxel(index, flat, i + (a == 0), j + (a == 1), k + (a == 2))
                         if other == UNSEEN:
                             continue
                         f1 = other / TSDF_SCALE
@@ -326,7 +354,7 @@ def _surface_points(index, coords, count, tsdf, voxel):
                         x = (i + 0.5 + s * (a == 0)) * voxel
                         y = (j + 0.5 + s * (a == 1)) * voxel
                         z = (k + 0.5 + s * (a == 2)) * voxel
-                        ok, gx, gy, gz = _gradient(index, tsdf, x, y, z, voxel)
+                        ok, gx, gy, gz = _gradient(index, flat, x, y, z, voxel)
                         if not ok:
                             continue
                         if n == capacity:
@@ -344,13 +372,13 @@ def _surface_points(index, coords, count, tsdf, voxel):
 
 
 @njit(**NJIT_OPTIONS)
-def _dense_window(index, tsdf, lo, shape):
+def _dense_window(index, flat, lo, shape):
     """A dense copy (x first, UNSEEN where no block) of voxels [lo, lo + shape)."""
     out = np.empty((shape[0], shape[1], shape[2]), np.int16)
     for i in range(shape[0]):
         for j in range(shape[1]):
             for k in range(shape[2]):
-                out[i, j, k] = _voxel(index, tsdf, lo[0] + i, lo[1] + j, lo[2] + k)
+                out[i, j, k] = _voxel(index, flat, lo[0] + i, lo[1] + j, lo[2] + k)
     return out
 
 
@@ -454,7 +482,7 @@ class SparseTsdfVolume:
 
     def dense(self) -> tuple[np.ndarray, np.ndarray]:
         """(tsdf, weight) as dense arrays over the index grid (tests and small volumes only)."""
-        tsdf = _dense_window(self.index, self.tsdf, np.zeros(3, np.int64), np.array(self.dims, np.int64))
+        tsdf = _dense_window(self.index, self.tsdf.reshape(-1), np.zeros(3, np.int64), np.array(self.dims, np.int64))
         weight = np.zeros(self.dims, np.uint8)
         for slot in range(self.count):
             i, j, k = self.coords[slot] * BLOCK
@@ -613,7 +641,7 @@ class SparseTsdfVolume:
             y_over_z,
             self.index,
             self.allocated,
-            self.tsdf,
+            self.tsdf.reshape(-1),
             self.voxel,
             self.trunc,
             float(self.raycast_step_factor),
@@ -625,7 +653,7 @@ class SparseTsdfVolume:
     def surface_points(self) -> tuple[np.ndarray, np.ndarray]:
         """Zero crossings (model frame M) with unit normals out of the surface; cached per state."""
         if self._surface is None or self._surface[0] != self._updates:
-            points, normals = _surface_points(self.index, self.coords, self.count, self.tsdf, self.voxel)
+            points, normals = _surface_points(self.index, self.coords, self.count, self.tsdf.reshape(-1), self.voxel)
             points = points @ self.T_M_V[:3, :3].T + self.T_M_V[:3, 3]
             normals = normals @ self.T_M_V[:3, :3].T
             points.flags.writeable = normals.flags.writeable = False
@@ -648,7 +676,7 @@ class SparseTsdfVolume:
             lo = chunk * c
             # scikit-image takes a cube from its mask at the cube's high corner: this chunk's cubes have
             # it in [lo, lo + c), so they span voxels [lo - 1, lo + c), and the erosion needs one more
-            window = _dense_window(self.index, self.tsdf, lo - 2, np.full(3, c + 3, np.int64))
+            window = _dense_window(self.index, self.tsdf.reshape(-1), lo - 2, np.full(3, c + 3, np.int64))
             seen_wide = window != UNSEEN
             mask = ndimage.binary_erosion(seen_wide, structure=np.ones((3, 3, 3), bool), border_value=0)[
                 1:-1, 1:-1, 1:-1
