@@ -183,7 +183,9 @@ def test_recovery_after_an_occlusion_starts_from_tf_and_takes_only_verified_pose
     assert error[False].max() > 0.10 and error[True].max() < 0.02, (error[False].max(), error[True].max())
     state = states[True]
     assert state.frames_integrated == len(frames) - 8 and sum(state.skipped.values()) == 8
-    assert state.model.summary() == {"recovered": 1, "longest_loss_frames": 8}
+    summary = state.model.summary()
+    assert {k: summary[k] for k in ("recovered", "longest_loss_frames")} == {"recovered": 1, "longest_loss_frames": 8}
+    assert not summary["volume"]["grows"] and summary["volume"]["blocks"] > 0  # the compartment's bounded volume
     recovery = [d["recovery"] for d in state.diagnostics if "recovery" in d]
     assert recovery == [{"frames_lost": 8, "start": "tf"}]
     # however long the loss, the widened search stays within the parameters' ranges
@@ -348,14 +350,13 @@ def test_same_path_holds_while_no_level_needs_more_than_the_other_cap():
     assert not same([1, 1], stopped[:2], (10, 6))  # another pyramid
 
 
-def test_a_forked_model_is_independent_and_keeps_the_volume_layout():
+def test_a_forked_model_is_independent():
     model = KinfuModel(Compartment("c", 0.4, 0.3, 0.2), KinfuParams(voxel_size_m=0.02))
     twin = model.fork(KinfuParams(voxel_size_m=0.02, icp_iterations=(5, 3, 2)))
     volume, copy = model.core.volume, twin.core.volume
-    assert copy.tsdf.flags.f_contiguous and copy.tsdf.strides == volume.tsdf.strides
-    copy.tsdf[0, 0, 0] = 7
-    copy.blocks_seen[0, 0, 0] = 1
-    assert volume.tsdf[0, 0, 0] != 7 and volume.blocks_seen[0, 0, 0] == 0
+    copy.index[0, 0, 0] = 0
+    copy.allocated[0, 0, 0] = 1
+    assert volume.index[0, 0, 0] < 0 and volume.blocks_seen[0, 0, 0] == 0
     assert twin.params.icp_iterations == twin.core.params.icp_iterations == (5, 3, 2)
     assert model.params.icp_iterations != (5, 3, 2)
 

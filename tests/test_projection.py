@@ -20,7 +20,7 @@ PLANE_GRID = VoxelGrid(0.01, -10, 9, -25, 24, -10, 9)
 
 def _direct(volume, grid, block_mask=None, **kwargs):
     return projection.direct_projection(
-        tsdf=volume.tsdf,
+        tsdf=volume.dense_tsdf(),
         block_mask=volume.blocks_seen if block_mask is None else block_mask,
         voxel_size_m=volume.voxel,
         truncation_m=volume.trunc,
@@ -57,7 +57,7 @@ def test_surface_points_and_direct_projection_of_a_plane():
     assert observed[seen].all()  # a surface found is a cell observed
     # the march's own answer is the wall's y to a tenth of a voxel
     y_hit, _ = projection._front_projection(
-        volume.tsdf,
+        volume.dense_tsdf(),
         volume.blocks_seen,
         volume.voxel,
         volume.trunc,
@@ -96,7 +96,7 @@ def test_direct_projection_matches_naive():
         volume.integrate(depth, CAM, T)
     grid = VoxelGrid(0.01, -22, 17, -30, 29, -20, 29)  # its top rows lie above the volume: unobserved
     fast, fast_observed = _direct(volume, grid)
-    slow, slow_observed = naive.front_projection(volume.tsdf, volume.voxel, volume.trunc, volume.T_V_M, grid)
+    slow, slow_observed = naive.front_projection(volume.dense_tsdf(), volume.voxel, volume.trunc, volume.T_V_M, grid)
     assert (fast < grid.fall_through_m).mean() > 0.3 and not fast_observed.all()
     np.testing.assert_allclose(fast, slow, atol=1e-9)
     np.testing.assert_array_equal(fast_observed, slow_observed)

@@ -11,7 +11,7 @@ from shelfscan.config import KinfuParams
 from shelfscan.geometry import PinholeCamera
 from shelfscan.recon.tsdf import integrate as tsdf_integrate
 from shelfscan.recon.tsdf import surface as tsdf_surface
-from shelfscan.recon.tsdf._sampling import TSDF_SCALE, UNSEEN
+from shelfscan.recon.tsdf._sampling import BLOCK, TSDF_SCALE, UNSEEN
 from shelfscan.recon.tsdf.volume import TsdfVolume
 from shelfscan.sim.scene import SceneParams, build_scene
 from shelfscan.sim.sensor import render_depth
@@ -32,6 +32,14 @@ def scene_volume(voxel=0.01, frames=1, seed=0, **params):
     poses = [geometry.transform(R, (-0.1 + 0.02 * n, 0.7, 0.12)) for n in range(frames)]
     depths = [render_depth(CAM, T, lo, hi, 4.0)[0].astype(np.float32) for T in poses]
     return volume, poses, depths
+
+
+def _dense(coords, pool, dims):
+    """A pool's blocks (slot n at coords[n]) as a dense array, UNSEEN / 0 elsewhere."""
+    out = np.full(dims, UNSEEN if pool.dtype == np.int16 else 0, pool.dtype)
+    for (i, j, k), block in zip(coords * BLOCK, pool):
+        out[i : i + BLOCK, j : j + BLOCK, k : k + BLOCK] = block.transpose(2, 1, 0)  # pool blocks are [k, j, i]
+    return out
 
 
 @pytest.mark.parametrize("behind_fraction", [1.0, 0.5])
@@ -55,8 +63,10 @@ def test_integrate_blocks_matches_naive(behind_fraction):
         > 0
     )
     blocks = np.argwhere(marks)
-    a_t, a_w = volume.tsdf.copy(), np.zeros_like(volume.weight)
-    b_t, b_w = volume.tsdf.copy(), np.zeros_like(volume.weight)
+    slots = np.arange(len(blocks))[::-1].copy()  # any slot order
+    a_t = np.full((len(blocks), BLOCK, BLOCK, BLOCK), UNSEEN, np.int16)
+    a_w = np.zeros(a_t.shape, np.uint8)
+    b_t, b_w = np.full(volume.dims, UNSEEN, np.int16), np.zeros(volume.dims, np.uint8)
     for _ in range(3):  # repeated updates exercise the running mean and the weight cap
         tsdf_integrate.integrate_blocks(
             depth_m=depth,
@@ -67,12 +77,14 @@ def test_integrate_blocks_matches_naive(behind_fraction):
             truncation_behind_m=behind,
             max_weight=2.0,
             blocks=blocks,
+            slots=slots,
             tsdf=a_t,
             weight=a_w,
         )
         naive.integrate_blocks(
             depth, CAM, geometry.inverse(T_V_S), volume.voxel, volume.trunc, 2, blocks, b_t, b_w, trunc_behind=behind
         )
+    a_t, a_w = _dense(blocks[np.argsort(slots)], a_t, volume.dims), _dense(blocks[np.argsort(slots)], a_w, volume.dims)
     np.testing.assert_array_equal(a_w, b_w)
     assert a_w.max() == 2 and np.count_nonzero(a_w) > 1000
     assert np.abs(a_t.astype(int) - b_t).max() <= 1  # rounding of the int16 mean
@@ -176,27 +188,34 @@ def test_kernel_wrappers_refuse_wrong_inputs():
         tsdf_integrate.mark_band_blocks(depth_m=depth, stride=0, **common)
     with pytest.raises(ValueError, match="T_V_S must be 4x4"):
         tsdf_integrate.mark_band_blocks(depth_m=depth, stride=1, **{**common, "T_V_S": np.eye(3)})
-    with pytest.raises(TypeError, match="weight must be a 3-D uint8"):
-        tsdf_integrate.integrate_blocks(
-            depth_m=depth,
-            camera=CAM,
-            T_S_V=T,
-            voxel_size_m=0.01,
-            truncation_m=0.07,
-            truncation_behind_m=0.07,
-            max_weight=64,
-            blocks=np.zeros((0, 3), np.int64),
-            tsdf=volume.tsdf,
-            weight=volume.weight.astype(np.int16),
-        )
+    pool = dict(
+        depth_m=depth,
+        camera=CAM,
+        T_S_V=T,
+        voxel_size_m=0.01,
+        truncation_m=0.07,
+        truncation_behind_m=0.07,
+        max_weight=64,
+        blocks=np.zeros((1, 3), np.int64),
+        slots=np.zeros(1, np.int64),
+        tsdf=np.zeros((1, BLOCK, BLOCK, BLOCK), np.int16),
+        weight=np.zeros((1, BLOCK, BLOCK, BLOCK), np.uint8),
+    )
+    with pytest.raises(TypeError, match="weight must be a 4-D uint8"):
+        tsdf_integrate.integrate_blocks(**{**pool, "weight": pool["weight"].astype(np.int16)})
+    with pytest.raises(ValueError, match="slots must lie in"):
+        tsdf_integrate.integrate_blocks(**{**pool, "slots": np.ones(1, np.int64)})
+    with pytest.raises(ValueError, match="pool of"):
+        tsdf_integrate.integrate_blocks(**{**pool, "tsdf": np.zeros((1, 4, 4, 4), np.int16)})
     with pytest.raises(ValueError, match="step_factor"):
         from shelfscan.recon.tsdf.raycast import raycast
 
         raycast(
             T_V_S=T,
             camera=CAM,
+            index=volume.index,
+            allocated=volume.allocated,
             tsdf=volume.tsdf,
-            block_mask=marks,
             voxel_size_m=0.01,
             truncation_m=0.07,
             step_factor=0.0,
@@ -237,14 +256,14 @@ def test_raycast_matches_naive_and_input_depth():
     volume, (T,), (depth,) = scene_volume()
     volume.integrate(depth, CAM, T)
     fast, vertices, normals = volume.raycast(CAM, T)
-    slow = naive.raycast_depth(volume.T_V_M @ T, CAM, volume.tsdf, volume.voxel, 2.0, 0.1 * volume.voxel)
+    slow = naive.raycast_depth(volume.T_V_M @ T, CAM, volume.dense()[0], volume.voxel, 2.0, 0.1 * volume.voxel)
     both = np.isfinite(fast) & np.isfinite(slow)
     # Hit or no hit must agree, except at the image border and within 2 voxels of the volume's faces,
     # where the voxels along a ray are seen only in patches (their centres project off the image, or
     # interpolation runs out of the volume) and the twin's 0.1-voxel steps find valid samples the
     # kernel's truncation-sized steps do not.
     hit_V = CAM.backproject(slow) @ (volume.T_V_M @ T)[:3, :3].T + (volume.T_V_M @ T)[:3, 3]
-    size = np.array(volume.tsdf.shape) * volume.voxel
+    size = np.array(volume.dims) * volume.voxel
     inner = np.all((hit_V > 2 * volume.voxel) & (hit_V < size - 2 * volume.voxel), axis=-1)
     inner[:2], inner[-2:], inner[:, :2], inner[:, -2:] = False, False, False, False
     inner |= np.isfinite(fast) & ~np.isfinite(slow)
@@ -264,7 +283,7 @@ def test_raycast_matches_naive_and_input_depth():
     np.testing.assert_allclose(vertices[both], (rays[both] @ T[:3, :3].T + T[:3, 3]), atol=1e-5)
     assert np.all(np.abs(np.linalg.norm(normals[both], axis=-1) - 1) < 1e-5)
     # an empty view and an empty volume give nothing
-    empty = TsdfVolume.for_params(volume.T_M_V, volume.tsdf.shape, KinfuParams(voxel_size_m=volume.voxel))
+    empty = TsdfVolume.for_params(volume.T_M_V, volume.dims, KinfuParams(voxel_size_m=volume.voxel))
     assert np.isnan(empty.raycast(CAM, T)[0]).all()
 
 
@@ -293,18 +312,24 @@ def test_surface_points_match_naive():
         depth = depth.copy()
         depth[::4, ::3] = np.nan
         volume.integrate(depth, CAM, T)
-    fast = tsdf_surface.surface_points(tsdf=volume.tsdf, voxel_size_m=volume.voxel)
-    slow = naive.surface_points(volume.tsdf, volume.voxel)
+    fast = tsdf_surface.surface_points(
+        index=volume.index, coords=volume.coords, count=volume.count, tsdf=volume.tsdf, voxel_size_m=volume.voxel
+    )
+    slow = naive.surface_points(volume.dense()[0], volume.voxel)
     assert len(fast[0]) == len(slow[0]) > 500
     fast, slow = _sorted(*fast), _sorted(*slow)
     np.testing.assert_allclose(fast[0], slow[0], atol=1e-12)
     np.testing.assert_allclose(fast[1], slow[1], atol=1e-9)
     # an empty volume, and one seen only as free space: no surface
-    empty = np.full((16, 16, 16), UNSEEN, np.int16)
-    assert len(tsdf_surface.surface_points(tsdf=empty, voxel_size_m=0.01)[0]) == 0
-    free = np.full((16, 16, 16), int(TSDF_SCALE), np.int16)
+    index = np.full((2, 2, 2), -1, np.int32)
+    empty = np.zeros((0, BLOCK, BLOCK, BLOCK), np.int16)
+    none = np.zeros((0, 3), np.int64)
+    assert len(tsdf_surface.surface_points(index=index, coords=none, count=0, tsdf=empty, voxel_size_m=0.01)[0]) == 0
+    index = np.arange(8, dtype=np.int32).reshape(2, 2, 2)
+    free = np.full((8, BLOCK, BLOCK, BLOCK), int(TSDF_SCALE), np.int16)
+    coords = np.argwhere(index >= 0)[np.argsort(index.ravel())]
     assert (
-        len(tsdf_surface.surface_points(tsdf=free, voxel_size_m=0.01)[0])
+        len(tsdf_surface.surface_points(index=index, coords=coords, count=8, tsdf=free, voxel_size_m=0.01)[0])
         == 0
-        == len(naive.surface_points(free, 0.01)[0])
+        == len(naive.surface_points(np.full((16, 16, 16), int(TSDF_SCALE), np.int16), 0.01)[0])
     )

@@ -23,7 +23,7 @@ from shelfscan.io.tum_rgbd import TumSequence
 from shelfscan.recon.approaches import APPROACHES
 from shelfscan.recon.approaches import approach as find_approach
 from shelfscan.recon.approaches.kinfu import KinfuModel
-from shelfscan.recon.tsdf.sparse import SparseTsdfVolume
+from shelfscan.recon.tsdf.volume import TsdfVolume
 from shelfscan.tf import TfBuffer
 from shelfscan.tf.drift import DriftingTf
 
@@ -331,7 +331,7 @@ def replay_tum(
     edge_m = UNBOUNDED_START_M if volume_size_m is None else volume_size_m
     n = int(math.ceil(edge_m / params.voxel_size_m))
     T_W_V = T_W_S0 @ geometry.transform(None, (-edge_m / 2, -edge_m / 2, 0.0))
-    volume = SparseTsdfVolume.for_params(T_W_V, (n, n, n), params, bounded=volume_size_m is not None)
+    volume = TsdfVolume.for_params(T_W_V, (n, n, n), params, grow=volume_size_m is None)
     model = KinfuModel(None, params, volume=volume)
     aggregator = SceneAggregator([], approach, params, _FirstPose(T_W_S0), models={TUM_REGION: model})
     source = {

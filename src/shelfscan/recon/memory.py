@@ -60,7 +60,7 @@ class ArrayPool:
         return sum(self._arrays[n].nbytes for n in range(len(self._arrays)) if self._is_free(n))
 
 
-VOLUMES = ArrayPool()  # TsdfVolume's TSDF and weight arrays; sweep.worker sets how much it keeps
+VOLUMES = ArrayPool()  # dense copies of TsdfVolume (the projection's); sweep.worker sets how much it keeps
 
 
 # glibc's mallopt parameters (malloc.h)

@@ -21,7 +21,6 @@ from shelfscan.recon.grid import VoxelGrid
 from shelfscan.recon.projection import direct_projection, project_points
 from shelfscan.recon.tracking.icp import ModelView, recover_kinfu, track_kinfu
 from shelfscan.recon.tracking.preprocess import FrameBuffers, prepare_levels, strided_camera
-from shelfscan.recon.tsdf.sparse import SparseTsdfVolume
 from shelfscan.recon.tsdf.volume import TsdfVolume
 
 
@@ -34,7 +33,7 @@ class FrameToModel:
     which the next frame is tracked against. Shared by the KinectFusion and Fused models, whose
     tracking differs (tracking.icp.track_kinfu, tracking.prior.track_with_prior)."""
 
-    def __init__(self, volume: TsdfVolume | SparseTsdfVolume, params) -> None:
+    def __init__(self, volume: TsdfVolume, params) -> None:
         self.volume = volume
         self.params = params
         self.T_M_S: np.ndarray | None = None
@@ -114,7 +113,7 @@ def tsdf_projection(core: FrameToModel, grid: VoxelGrid, T_C_M: np.ndarray, para
         return D, np.ones(D.shape, bool)
     vol = core.volume
     return direct_projection(
-        tsdf=vol.tsdf,
+        tsdf=vol.dense_tsdf(),
         block_mask=vol.blocks_seen,
         voxel_size_m=vol.voxel,
         truncation_m=vol.trunc,
@@ -141,9 +140,7 @@ class KinfuModel:
     # the same frames until one of them tracks a frame differently (same_path), and fork there
     bounded_params: tuple[str, ...] = ("icp_iterations",)
 
-    def __init__(
-        self, compartment: Compartment | None, params: KinfuParams, volume: TsdfVolume | SparseTsdfVolume | None = None
-    ) -> None:
+    def __init__(self, compartment: Compartment | None, params: KinfuParams, volume: TsdfVolume | None = None) -> None:
         self.compartment = compartment
         self.params = params
         self.grid = None if compartment is None else VoxelGrid.for_compartment(compartment, params.voxel_size_m)

@@ -1,5 +1,5 @@
-"""Projective TSDF integration (KinectFusion eq. 6-11) over the blocks a depth image's truncation
-band crosses, and free-space carving of the seen blocks in front of it. Public wrappers check their
+"""Projective TSDF integration (KinectFusion eq. 6-11) over the pool blocks a depth image's
+truncation band crosses, and free-space carving of the seen blocks in front of it. Public wrappers check their
 inputs (keyword-only); private @njit loops do the work. Numpy twins: tests/naive.py."""
 
 from __future__ import annotations
@@ -95,8 +95,9 @@ def _marked_blocks(block_mask):
 
 
 @njit(**NJIT_FAST_PARALLEL_OPTIONS)
-def _integrate_blocks(depth, fx, fy, cx, cy, T_S_V, voxel, trunc, trunc_behind, max_weight, blocks, tsdf, weight):
-    """Projective TSDF update (KinectFusion eq. 6-11) of every voxel of the listed blocks.
+def _integrate_pool(depth, fx, fy, cx, cy, T_S_V, voxel, trunc, trunc_behind, max_weight, blocks, slots, tsdf, weight):
+    """Projective TSDF update (KinectFusion eq. 6-11) of every voxel of the listed pool blocks:
+    block n = blocks[n] (index coordinates) lives at slots[n].
 
     sdf = D(pixel) - z (projective distance along the optical axis), nearest pixel, in units of
     `trunc` (clipped at 1 in front); voxels more than `trunc_behind` behind the surface are left
@@ -105,24 +106,22 @@ def _integrate_blocks(depth, fx, fy, cx, cy, T_S_V, voxel, trunc, trunc_behind, 
     the divisions), then the updates: faster than one loop, the same values.
     """
     h, w = depth.shape
-    nx, ny, nz = tsdf.shape
-    depth_flat = depth.ravel()  # one index for numba to check, not two
+    depth_flat = depth.ravel()
     per_block = np.zeros(blocks.shape[0], np.int64)
     for b in prange(blocks.shape[0]):  # blocks are disjoint: no two threads touch one voxel
-        pixel = np.empty(BLOCK, np.int64)  # v w + u; -1: off the image or behind the camera
+        pixel = np.empty(BLOCK, np.int64)
         z_cam = np.empty(BLOCK)
         updated = 0
+        slot = slots[b]
         i0, j0, k0 = blocks[b, 0] * BLOCK, blocks[b, 1] * BLOCK, blocks[b, 2] * BLOCK
-        n_row = min(BLOCK, nx - i0)
-        # i innermost: the volume is stored with x fastest
-        for k in range(k0, min(k0 + BLOCK, nz)):
-            z = (k + 0.5) * voxel
-            for j in range(j0, min(j0 + BLOCK, ny)):
-                y = (j + 0.5) * voxel
+        for lk in range(BLOCK):
+            z = (k0 + lk + 0.5) * voxel
+            for lj in range(BLOCK):
+                y = (j0 + lj + 0.5) * voxel
                 bx = T_S_V[0, 2] * z + T_S_V[0, 1] * y + T_S_V[0, 3]
                 by = T_S_V[1, 2] * z + T_S_V[1, 1] * y + T_S_V[1, 3]
                 bz = T_S_V[2, 2] * z + T_S_V[2, 1] * y + T_S_V[2, 3]
-                for n in range(n_row):
+                for n in range(BLOCK):
                     x = (i0 + n + 0.5) * voxel
                     pz = bz + T_S_V[2, 0] * x
                     u = math.floor(fx * (bx + T_S_V[0, 0] * x) / pz + cx + 0.5)
@@ -130,7 +129,7 @@ def _integrate_blocks(depth, fx, fy, cx, cy, T_S_V, voxel, trunc, trunc_behind, 
                     inside = (pz > 0.0) & (u >= 0.0) & (u < w) & (v >= 0.0) & (v < h)
                     pixel[n] = int(v) * w + int(u) if inside else -1
                     z_cam[n] = pz
-                for n in range(n_row):
+                for n in range(BLOCK):
                     if pixel[n] < 0:
                         continue
                     d = depth_flat[pixel[n]]
@@ -139,21 +138,22 @@ def _integrate_blocks(depth, fx, fy, cx, cy, T_S_V, voxel, trunc, trunc_behind, 
                     sdf = d - z_cam[n]
                     if sdf < -trunc_behind:
                         continue
-                    # unsigned: the block lists are in the volume, so no negative-index wrap-around
-                    ui, uj, uk = np.uintp(i0 + n), np.uintp(j), np.uintp(k)
                     value = min(1.0, sdf / trunc)
-                    w_old = 0.0 if tsdf[ui, uj, uk] == UNSEEN else np.float64(weight[ui, uj, uk])
-                    mean = (tsdf[ui, uj, uk] / TSDF_SCALE * w_old + value) / (w_old + 1.0)
-                    tsdf[ui, uj, uk] = np.int16(round(mean * TSDF_SCALE))
-                    weight[ui, uj, uk] = np.uint8(min(w_old + 1.0, max_weight))
+                    old = tsdf[slot, lk, lj, n]
+                    w_old = 0.0 if old == UNSEEN else np.float64(weight[slot, lk, lj, n])
+                    mean = (old / TSDF_SCALE * w_old + value) / (w_old + 1.0)
+                    tsdf[slot, lk, lj, n] = np.int16(round(mean * TSDF_SCALE))
+                    weight[slot, lk, lj, n] = np.uint8(min(w_old + 1.0, max_weight))
                     updated += 1
         per_block[b] = updated
     return per_block.sum()
 
 
-def _volume_arrays(tsdf: np.ndarray, weight: np.ndarray) -> None:
-    _checks.array(tsdf, "tsdf", np.int16, 3)
-    _checks.array(weight, "weight", np.uint8, 3, tsdf.shape)
+def _pool_arrays(tsdf: np.ndarray, weight: np.ndarray) -> None:
+    _checks.array(tsdf, "tsdf", np.int16, 4)
+    if tsdf.shape[1:] != (BLOCK, BLOCK, BLOCK):
+        raise ValueError(f"tsdf must be a pool of (n, {BLOCK}, {BLOCK}, {BLOCK}) blocks, got {tsdf.shape}")
+    _checks.array(weight, "weight", np.uint8, 4, tsdf.shape)
 
 
 def _block_mask(block_mask: np.ndarray, name: str = "block_mask") -> np.ndarray:
@@ -238,28 +238,36 @@ def integrate_blocks(
     truncation_behind_m: float,
     max_weight: float,
     blocks: np.ndarray,
+    slots: np.ndarray,
     tsdf: np.ndarray,
     weight: np.ndarray,
 ) -> int:
-    """Update every voxel of the listed blocks from one depth image seen from T_S_V (sensor <- volume);
+    """Update every voxel of the listed blocks (index coordinates, (n, 3) int64), held in the pool
+    (tsdf, weight) at slots ((n,) int64), from one depth image seen from T_S_V (sensor <- volume);
     returns how many voxels changed."""
     _checks.depth_image(depth_m, camera)
-    _volume_arrays(tsdf, weight)
+    _pool_arrays(tsdf, weight)
     _checks.array(blocks, "blocks", np.int64, 2)
     if blocks.shape[1] != 3:
         raise ValueError(f"blocks must be (n, 3) block indices, got {blocks.shape}")
-    return _integrate_blocks(
-        depth_m,
-        camera.fx,
-        camera.fy,
-        camera.cx,
-        camera.cy,
-        _checks.transform(T_S_V, "T_S_V"),
-        _checks.positive(voxel_size_m, "voxel_size_m"),
-        _checks.positive(truncation_m, "truncation_m"),
-        float(truncation_behind_m),
-        float(max_weight),
-        blocks,
-        tsdf,
-        weight,
+    _checks.array(slots, "slots", np.int64, 1, blocks.shape[:1])
+    if len(slots) and (slots.min() < 0 or slots.max() >= len(tsdf)):
+        raise ValueError(f"slots must lie in [0, {len(tsdf)}), got [{slots.min()}, {slots.max()}]")
+    return int(
+        _integrate_pool(
+            depth_m,
+            camera.fx,
+            camera.fy,
+            camera.cx,
+            camera.cy,
+            _checks.transform(T_S_V, "T_S_V"),
+            _checks.positive(voxel_size_m, "voxel_size_m"),
+            _checks.positive(truncation_m, "truncation_m"),
+            float(truncation_behind_m),
+            float(max_weight),
+            blocks,
+            slots,
+            tsdf,
+            weight,
+        )
     )

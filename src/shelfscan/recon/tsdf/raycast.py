@@ -12,35 +12,32 @@ from numba import njit, prange
 from shelfscan._numba import NJIT_FAST_PARALLEL_OPTIONS
 from shelfscan.geometry import PinholeCamera
 from shelfscan.recon import _checks
-from shelfscan.recon.tsdf._sampling import BLOCK, GROUP, cell_exit_grid, gradient, groups_seen, trilinear_grid
+from shelfscan.recon.tsdf._sampling import BLOCK, GROUP, cell_exit_grid, groups_seen, pool_gradient, pool_trilinear
 
 REFINE_STEPS = 4  # regula falsi steps after the march brackets a zero crossing
 
 
 @njit(**NJIT_FAST_PARALLEL_OPTIONS)
-def _raycast(T_V_S, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_factor, max_range_m):
+def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, flat, voxel, trunc, step_factor, max_range_m):
     """March each pixel's ray to the first + -> - zero crossing of the TSDF (KinectFusion §3.5).
 
     Returns depth (along the optical axis), and vertices and normals in the volume frame. The step
-    inside the truncation band is trunc * step_factor; unseen blocks are crossed in one jump. The
-    march goes in voxels (o / voxel + t d / voxel): its samples and jumps divide nothing
-    (the same maps, faster).
+    inside the truncation band is trunc * step_factor; an unallocated block, or group of GROUP^3
+    blocks, is crossed in one jump; voxels are read through the block index. The march goes in
+    voxels (o / voxel + t d / voxel): its samples and jumps divide nothing (the same maps, faster).
     """
     h, w = y_over_z.shape[0], x_over_z.shape[0]
-    nx, ny, nz = tsdf.shape
-    nbx, nby, nbz = block_mask.shape
+    nbx, nby, nbz = index.shape
     depth = np.full((h, w), np.nan, np.float32)
     vertices = np.full((h, w, 3), np.nan, np.float32)
     normals = np.full((h, w, 3), np.nan, np.float32)
-    size = np.array([nx * voxel, ny * voxel, nz * voxel])
+    size = np.array([nbx * BLOCK * voxel, nby * BLOCK * voxel, nbz * BLOCK * voxel])
     step_min = trunc * step_factor
     ox, oy, oz = T_V_S[0, 3], T_V_S[1, 3], T_V_S[2, 3]
     origin = np.array([ox, oy, oz])
     inv_voxel = 1.0 / voxel
-    gox, goy, goz = ox * inv_voxel, oy * inv_voxel, oz * inv_voxel  # the origin in voxels
-    group_mask = groups_seen(block_mask)  # empty space is crossed a group at a time
-    # rows in interleaved order: a static split of prange then gives every thread rows from the
-    # whole image (rays hitting the near floor are cheap, those reaching the back panel are not)
+    gox, goy, goz = ox * inv_voxel, oy * inv_voxel, oz * inv_voxel
+    group_mask = groups_seen(allocated)
     order = np.argsort(np.arange(h) % 8, kind="mergesort")
     for n in prange(h):
         v = order[n]
@@ -48,7 +45,6 @@ def _raycast(T_V_S, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fac
         for u in range(w):
             for a in range(3):
                 direction[a] = T_V_S[a, 0] * x_over_z[u] + T_V_S[a, 1] * y_over_z[v] + T_V_S[a, 2]
-            # clip the ray to the volume box (parametrised by depth t)
             t_near, t_far = 0.0, max_range_m
             for a in range(3):
                 if direction[a] == 0.0:
@@ -63,7 +59,6 @@ def _raycast(T_V_S, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fac
                 t_far = min(t_far, t2)
             if t_near >= t_far:
                 continue
-            # the direction in voxels per metre of depth, and its reciprocals for the jumps
             gdx, gdy, gdz = direction[0] * inv_voxel, direction[1] * inv_voxel, direction[2] * inv_voxel
             inv_dx = 1.0 / gdx if gdx != 0.0 else 0.0
             inv_dy = 1.0 / gdy if gdy != 0.0 else 0.0
@@ -76,8 +71,7 @@ def _raycast(T_V_S, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fac
                 bi, bj, bk = int(gx * (1.0 / BLOCK)), int(gy * (1.0 / BLOCK)), int(gz * (1.0 / BLOCK))
                 if bi >= nbx or bj >= nby or bk >= nbz:
                     break
-                if block_mask[bi, bj, bk] == 0:
-                    # jump to where the ray leaves this block, or its whole group if that is unseen
+                if allocated[bi, bj, bk] == 0:
                     cell, ci, cj, ck = BLOCK, bi, bj, bk
                     if group_mask[bi // GROUP, bj // GROUP, bk // GROUP] == 0:
                         cell, ci, cj, ck = GROUP * BLOCK, bi // GROUP, bj // GROUP, bk // GROUP
@@ -85,13 +79,12 @@ def _raycast(T_V_S, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fac
                     t = max(t_exit, t) + 1e-6
                     f_prev = np.nan
                     continue
-                f = trilinear_grid(tsdf, gx, gy, gz)
+                f = pool_trilinear(index, flat, gx, gy, gz)
                 if not math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and f <= 0.0:
-                    # regula falsi inside the bracket: the TSDF is not linear over a long step
                     t_lo, f_lo, t_hi, f_hi = t_prev, f_prev, t, f
                     t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
                     for _ in range(REFINE_STEPS):
-                        f_mid = trilinear_grid(tsdf, gox + t_hit * gdx, goy + t_hit * gdy, goz + t_hit * gdz)
+                        f_mid = pool_trilinear(index, flat, gox + t_hit * gdx, goy + t_hit * gdy, goz + t_hit * gdz)
                         if math.isnan(f_mid) or f_mid == 0.0:
                             break
                         if f_mid > 0.0:
@@ -100,14 +93,24 @@ def _raycast(T_V_S, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fac
                             t_hi, f_hi = t_hit, f_mid
                         t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
                     hx, hy, hz = ox + t_hit * direction[0], oy + t_hit * direction[1], oz + t_hit * direction[2]
-                    ok, ngx, ngy, ngz = gradient(tsdf, hx, hy, hz, voxel)
-                    if not ok:  # the hit's cell touches an unseen voxel: use the seen bracket ends
-                        ok, ngx, ngy, ngz = gradient(
-                            tsdf, ox + t_lo * direction[0], oy + t_lo * direction[1], oz + t_lo * direction[2], voxel
+                    ok, ngx, ngy, ngz = pool_gradient(index, flat, hx, hy, hz, voxel)
+                    if not ok:
+                        ok, ngx, ngy, ngz = pool_gradient(
+                            index,
+                            flat,
+                            ox + t_lo * direction[0],
+                            oy + t_lo * direction[1],
+                            oz + t_lo * direction[2],
+                            voxel,
                         )
                     if not ok:
-                        ok, ngx, ngy, ngz = gradient(
-                            tsdf, ox + t_hi * direction[0], oy + t_hi * direction[1], oz + t_hi * direction[2], voxel
+                        ok, ngx, ngy, ngz = pool_gradient(
+                            index,
+                            flat,
+                            ox + t_hi * direction[0],
+                            oy + t_hi * direction[1],
+                            oz + t_hi * direction[2],
+                            voxel,
                         )
                     if ok:
                         depth[v, u] = t_hit
@@ -115,12 +118,10 @@ def _raycast(T_V_S, x_over_z, y_over_z, tsdf, block_mask, voxel, trunc, step_fac
                         normals[v, u, 0], normals[v, u, 1], normals[v, u, 2] = ngx, ngy, ngz
                     break
                 if not math.isnan(f) and f < 0.0 and (math.isnan(f_prev) or f_prev < 0.0):
-                    f_prev, t_prev = f, t  # behind a surface seen from elsewhere: no crossing here
+                    f_prev, t_prev = f, t
                     t += step_min
                     continue
                 if math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and t - t_prev > 0.25 * voxel:
-                    # an unseen sliver right behind a surface: step back towards the positive sample
-                    # rather than lose the bracket
                     t = t_prev + 0.5 * (t - t_prev)
                     continue
                 f_prev, t_prev = f, t
@@ -135,18 +136,21 @@ def raycast(
     *,
     T_V_S: np.ndarray,
     camera: PinholeCamera,
+    index: np.ndarray,
+    allocated: np.ndarray,
     tsdf: np.ndarray,
-    block_mask: np.ndarray,
     voxel_size_m: float,
     truncation_m: float,
     step_factor: float,
     max_range_m: float,
 ):
-    """(depth, vertices, normals) of the camera's pixels seen from T_V_S (volume <- sensor): depth
-    along the optical axis (float32 m, NaN: no surface), vertices and unit normals in the volume
-    frame V ((h, w, 3) float32, NaN where none)."""
-    _checks.array(tsdf, "tsdf", np.int16, 3)
-    _checks.array(block_mask, "block_mask", np.uint8, 3)
+    """(depth, vertices, normals) of the camera's pixels seen from T_V_S (volume <- sensor) over a
+    block pool (tsdf (n, BLOCK, BLOCK, BLOCK), its block index and allocated mask): depth along the
+    optical axis (float32 m, NaN: no surface), vertices and unit normals in the volume frame V
+    ((h, w, 3) float32, NaN where none)."""
+    _checks.array(index, "index", np.int32, 3)
+    _checks.array(allocated, "allocated", np.uint8, 3, index.shape)
+    _checks.array(tsdf, "tsdf", np.int16, 4)
     if not 0.0 < step_factor <= 1.0:
         raise ValueError(f"step_factor must be in (0, 1], got {step_factor}")
     x_over_z, y_over_z = camera.rays()
@@ -154,8 +158,9 @@ def raycast(
         _checks.transform(T_V_S, "T_V_S"),
         x_over_z,
         y_over_z,
-        tsdf,
-        block_mask,
+        index,
+        allocated,
+        tsdf.reshape(-1),
         _checks.positive(voxel_size_m, "voxel_size_m"),
         _checks.positive(truncation_m, "truncation_m"),
         float(step_factor),
