@@ -216,9 +216,16 @@ def test_kinfu_needs_tf_for_the_first_frame_only(smoke_dir):
     assert agg.states["shelf_1_c2"].frames_integrated == len(frames)
 
 
-def test_volume_at_2mm_fits_300MB():
-    model = KinfuModel(Compartment("c", 1.40, 0.50, 0.36), KinfuParams(voxel_size_m=0.002))
-    assert model.core.volume.nbytes <= 300 * 1024**2
+def test_a_whole_scan_at_2mm_fits_300MB(thesis_pair):
+    """The thesis compartment (1.40 x 0.50 x 0.36 m and its margin) scanned whole at 2 mm: the blocks
+    and index, with the projection's dense copy of the TSDF beside them, within 300 MB; and the
+    blocks fewer than a dense volume of the box would be."""
+    name = "ideal_left_4-stacks"
+    state = _kinfu(thesis_pair / f"{name}.bag", thesis_pair / f"{name}.yaml", voxel_size_m=0.002)
+    volume = state.model.core.volume
+    assert state.frames_integrated == 146 and volume.count > 0
+    assert volume.nbytes + volume.dense_tsdf().nbytes <= 300 * 1024**2, (volume.nbytes, volume.dims)
+    assert volume.nbytes < 0.8 * 3 * np.prod(volume.dims)
 
 
 def test_cli_kinfu_with_parameters(smoke_dir, tmp_path):

@@ -71,8 +71,9 @@ class TsdfVolume:
                 f"{dims[2]} voxels is {index_bytes / 2**30:.2f} GiB, above max_grid_bytes "
                 f"({max_grid_bytes / 2**30:.2f} GiB)"
             )
-        self.index = np.full(index_shape, NO_BLOCK, np.int32)
-        self.allocated = np.zeros(index_shape, np.uint8)
+        # block grids x fastest (Fortran order), as the blocks are listed for integration
+        self.index = np.full(index_shape, NO_BLOCK, np.int32, order="F")
+        self.allocated = np.zeros(index_shape, np.uint8, order="F")
         self.count = 0  # blocks in use: slots [0, count)
         self.tsdf, self.weight = self._new_pool(0)
         self.coords = np.empty((0, 3), np.int64)  # each slot's block, in index coordinates
@@ -121,7 +122,7 @@ class TsdfVolume:
         """An independent copy of this volume's state (a sweep's fork)."""
         twin = copy.copy(self)
         for name in ("index", "allocated", "coords"):
-            setattr(twin, name, getattr(self, name).copy())
+            setattr(twin, name, getattr(self, name).copy(order="K"))
         twin.tsdf, twin.weight = self._new_pool(len(self.tsdf))
         np.copyto(twin.tsdf[: self.count], self.tsdf[: self.count])
         np.copyto(twin.weight[: self.count], self.weight[: self.count])
@@ -195,9 +196,9 @@ class TsdfVolume:
             return
         offset = -new_lo
         window = tuple(slice(int(o), int(o) + int(n)) for o, n in zip(offset, shape))
-        index = np.full(tuple(int(n) for n in new_shape), NO_BLOCK, np.int32)
+        index = np.full(tuple(int(n) for n in new_shape), NO_BLOCK, np.int32, order="F")
         index[window] = self.index
-        allocated = np.zeros(index.shape, np.uint8)
+        allocated = np.zeros(index.shape, np.uint8, order="F")
         allocated[window] = self.allocated
         self.index, self.allocated = index, allocated
         self.coords[: self.count] += offset
