@@ -332,9 +332,10 @@ class TsdfVolume:
 
     def surface_mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(vertices, triangles, unit vertex normals), model frame M: marching cubes (scikit-image)
-        chunk by chunk (MESH_CHUNK_VOXELS, a dense copy of each with two voxels around it), with the
-        dense volume's rule: a cube with an unseen voxel within one voxel of a corner has no surface.
-        Each cube belongs to one chunk; vertices on a chunk's faces appear in both chunks."""
+        chunk by chunk (MESH_CHUNK_VOXELS, a dense copy of each with two voxels around it); a cube
+        with an unseen voxel within one voxel of a corner has no surface (next to never-updated
+        voxels there is none). Each cube belongs to one chunk; vertices on a chunk's faces appear in
+        both chunks."""
         from scipy import ndimage
         from skimage.measure import marching_cubes
 
