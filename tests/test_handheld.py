@@ -22,6 +22,14 @@ def walking(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def swinging(tmp_path_factory):
+    """8 s at 15 Hz standing, the heading swinging +-60 deg every 4 s: up to 94 deg/s, 6 deg a frame."""
+    folder = tmp_path_factory.mktemp("hh") / "swing"
+    params = HandheldParams(duration_s=8.0, rate_hz=15.0, walk_m_per_s=0.0, swing_period_s=4.0)
+    return simulate_handheld(folder, params=params, noise=None)
+
+
+@pytest.fixture(scope="module")
 def standing(tmp_path_factory):
     """12 s at 15 Hz standing, turning +-60 deg: the view leaves a 3 m cube and comes back."""
     folder = tmp_path_factory.mktemp("hh") / "stand"
@@ -69,11 +77,24 @@ def test_the_volume_grows_with_the_walk_and_every_frame_is_tracked(walking):
 
 
 def test_with_a_bound_the_view_leaves_the_tracker_recovers_when_it_returns(standing):
-    """Where the view leaves the 3 m cube, frames are lost; recovery takes the pose up again where
-    it returns, verified, and stays on the true path; plain tracking (no recovery) goes on from
-    wherever its ICP ends, off the path (measured: 1.2 cm against 11 cm)."""
-    recovering, ate = _run(standing, volume_size_m=3.0)
-    plain, plain_ate = _run(standing, volume_size_m=3.0, recover=False)
+    """Where the view leaves the 3 m cube, frames are lost (ICP started from the last pose, 4 deg
+    off a frame); recovery takes the pose up again where it returns, verified, and stays on the true
+    path; plain tracking (no recovery) goes on from wherever its ICP ends, off the path (measured:
+    1.2 cm against 11 cm). Started from the predicted rotation (the default) no frame is lost here."""
+    recovering, ate = _run(standing, volume_size_m=3.0, predict_rotation=False)
+    plain, plain_ate = _run(standing, volume_size_m=3.0, recover=False, predict_rotation=False)
     assert recovering["frames"]["integrated"] >= 0.95 * 180, recovering["frames"]
     assert recovering["model"]["recovered"] >= 1 and recovering["model"]["longest_loss_frames"] <= 3
     assert ate < 0.03 and plain_ate > 3 * ate, (ate, plain_ate)
+    default, default_ate = _run(standing, volume_size_m=3.0)
+    assert default["frames"]["integrated"] == 180 and default_ate < 0.03, (default["frames"], default_ate)
+
+
+def test_tracking_from_the_predicted_rotation_keeps_up_with_a_fast_swing(swinging):
+    """Started from the last pose, ICP is 6 deg off every frame and loses frames; started from the
+    rotation the last two frames predict, it tracks every frame, nearer the truth (measured: 94 of
+    120 integrated at ATE 13 mm, against 120 at 6.6 mm)."""
+    predicted, predicted_ate = _run(swinging)
+    last_pose, last_pose_ate = _run(swinging, predict_rotation=False)
+    assert predicted["frames"]["integrated"] == 120 and last_pose["frames"]["integrated"] < 110
+    assert predicted_ate < 0.01 and predicted_ate < 0.75 * last_pose_ate, (predicted_ate, last_pose_ate)

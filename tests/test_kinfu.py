@@ -435,3 +435,31 @@ def test_tum_folder_refuses_an_approach_that_needs_tf_and_a_bad_downsample(tmp_p
         "reconstruct", folder, "--approach", "kinfu", "--downsample", "0", "--out", tmp_path / "d", check_rc=2
     )
     assert "downsample" in proc.stderr and proc.stderr.count("\n") == 1
+
+
+def test_the_predicted_pose_turns_on_at_the_last_rotation_rate():
+    """A sensor turning at a constant rate about a tilted axis while it moves: the prediction has the
+    next frame's rotation (the interval ratio scaling it, capped at 3) at the last position; without
+    two frames, or with a stamp not after the last, the last pose."""
+    from scipy.spatial.transform import Rotation
+
+    from shelfscan.geometry import transform
+    from shelfscan.recon.approaches.kinfu import MAX_PREDICTION_RATIO, FrameToModel
+
+    axis = np.array([0.2, 1.0, 0.3]) / np.linalg.norm([0.2, 1.0, 0.3])
+
+    def pose(t_s):
+        return transform(Rotation.from_rotvec(axis * np.radians(40.0) * t_s).as_matrix(), (0.3 * t_s, 0.1, 1.0))
+
+    core = FrameToModel.__new__(FrameToModel)  # the pose bookkeeping only: no volume
+    core.before, core.stamp_ns, core.T_M_S = None, int(1e9), pose(1.0)
+    np.testing.assert_array_equal(core.predicted_pose(int(1.1e9)), pose(1.0))  # one frame: no motion known
+    core.before = (int(0.9e9), pose(0.9))
+    for later_s in (1.1, 1.25):
+        predicted = core.predicted_pose(int(later_s * 1e9))
+        np.testing.assert_allclose(predicted[:3, :3], pose(later_s)[:3, :3], atol=1e-9)
+        np.testing.assert_allclose(predicted[:3, 3], pose(1.0)[:3, 3], atol=1e-12)  # translation not predicted
+    capped = core.predicted_pose(int(3e9))  # a gap of 20 intervals: turned on by 3 only
+    np.testing.assert_allclose(capped[:3, :3], pose(1.0 + 0.1 * MAX_PREDICTION_RATIO)[:3, :3], atol=1e-9)
+    for not_after in (int(1e9), int(0.95e9)):
+        np.testing.assert_array_equal(core.predicted_pose(not_after), pose(1.0))

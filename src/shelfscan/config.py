@@ -186,6 +186,12 @@ class KinfuParams(TsdfParams):
     # After a lost frame the next ones are tracked again with a widened search, from tf's pose where
     # the recording has tf, else from the last good pose; a pose is integrated only once verified.
     recover: bool = True
+    # Track from the last pose turned on by the rotation between the last two frames (constant angular
+    # velocity, scaled by the frame intervals): a handheld camera turning 2 deg a frame starts ICP that
+    # much off, 10 cm at 3 m, where ICP can settle on a wrong pose. Translation is not predicted: along
+    # a direction the depth cannot fix ICP keeps its start, so a predicted error there would be carried
+    # on frame after frame (bench/results/design-measurements.md)
+    predict_rotation: bool = True
     recovery_iteration_factor: int = 3  # each level's ICP iterations x this
     recovery_distance_threshold_m: float = 0.3
     recovery_angle_threshold_deg: float = 45.0

@@ -42,7 +42,9 @@ GRIDS: dict[str, dict] = {
                 "voxel_size_m": VOXELS,
                 "icp_iterations": AXIS_VALUES["iterations"],
                 "raycast_step_factor": [0.25],
-                "recover": [False],  # the thesis's KinectFusion: tf for the first pose only, no recovery from it
+                # the thesis's KinectFusion: tf for the first pose only, no recovery from it, ICP from the last pose
+                "recover": [False],
+                "predict_rotation": [False],
             },
         },
     },
@@ -54,7 +56,8 @@ GRIDS: dict[str, dict] = {
         "recordings": ["realistic_left_empty", "realistic_left_2-boxes", "realistic_right_4-stacks"],
         "approaches": {
             "assisted": {"voxel_size_m": [0.004], "update": ["binary"]},
-            "kinfu": {"voxel_size_m": [0.004], "recover": [False]},  # Fig. 4.7's KinectFusion never reads tf again
+            # Fig. 4.7's KinectFusion never reads tf again (and tracks from the last pose, as the thesis's)
+            "kinfu": {"voxel_size_m": [0.004], "recover": [False], "predict_rotation": [False]},
             "fused": {"voxel_size_m": [0.004]},
         },
     },

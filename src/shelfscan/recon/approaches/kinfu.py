@@ -9,6 +9,7 @@ import math
 import time
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from shelfscan import geometry
 from shelfscan.compartment import Compartment
@@ -22,6 +23,10 @@ from shelfscan.recon.projection import direct_projection, project_points
 from shelfscan.recon.tracking.icp import ModelView, recover_kinfu, track_kinfu
 from shelfscan.recon.tracking.preprocess import FrameBuffers, prepare_levels, strided_camera
 from shelfscan.recon.tsdf.volume import TsdfVolume
+
+# a prediction spans at most this many of the last frame intervals (a gap in the stream: the motion
+# before it says little about the motion across it)
+MAX_PREDICTION_RATIO = 3.0
 
 
 def _ms_since(start: float) -> float:
@@ -37,6 +42,8 @@ class FrameToModel:
         self.volume = volume
         self.params = params
         self.T_M_S: np.ndarray | None = None
+        self.stamp_ns: int | None = None  # the last integrated frame's
+        self.before: tuple[int, np.ndarray] | None = None  # (stamp, pose) of the one integrated before it
         self.model: ModelView | None = None
         self.buffers = FrameBuffers()
 
@@ -47,7 +54,23 @@ class FrameToModel:
     def reset(self) -> None:
         self.volume.reset()
         self.T_M_S = None
+        self.stamp_ns = self.before = None
         self.model = None
+
+    def predicted_pose(self, stamp_ns: int) -> np.ndarray:
+        """The pose at stamp_ns if the sensor goes on turning as between the last two integrated
+        frames (that rotation, about the sensor, scaled by the ratio of the intervals, at most
+        MAX_PREDICTION_RATIO), at the last position; the last pose where there is no such motion."""
+        if self.before is None or self.stamp_ns is None:
+            return self.T_M_S
+        stamp_before, T_before = self.before
+        interval_ns, since_ns = self.stamp_ns - stamp_before, stamp_ns - self.stamp_ns
+        if interval_ns <= 0 or since_ns <= 0:
+            return self.T_M_S
+        ratio = min(since_ns / interval_ns, MAX_PREDICTION_RATIO)
+        step = geometry.inverse(T_before) @ self.T_M_S  # T_before @ step = the last pose
+        rotation = Rotation.from_rotvec(ratio * Rotation.from_matrix(step[:3, :3]).as_rotvec()).as_matrix()
+        return self.T_M_S @ geometry.transform(rotation, np.zeros(3))
 
     def fork(self, params) -> FrameToModel:
         """An independent copy in this one's state, continuing under params (other ICP caps)."""
@@ -76,7 +99,9 @@ class FrameToModel:
         start = time.perf_counter()
         updated = self.volume.integrate(tracked.depth_m, frame.camera, tracked.T_M_S)
         timings["integrate_ms"] = _ms_since(start)
-        self.T_M_S = tracked.T_M_S
+        if self.T_M_S is not None and self.stamp_ns is not None:
+            self.before = (self.stamp_ns, self.T_M_S)
+        self.T_M_S, self.stamp_ns = tracked.T_M_S, frame.stamp_ns
         start = time.perf_counter()
         self._render_model(frame.camera)
         timings["raycast_ms"] = _ms_since(start)
@@ -180,7 +205,8 @@ class KinfuModel:
         if self.frames_lost and self.params.recover:
             T, stats = recover_kinfu(levels, core.model, T_C_S_hint, self.frames_lost, self.params)
         else:
-            T, stats = track_kinfu(levels, core.model, self.params)
+            start_pose = core.predicted_pose(frame.stamp_ns) if self.params.predict_rotation else None
+            T, stats = track_kinfu(levels, core.model, self.params, start_pose)
         timings["track_ms"] = _ms_since(start)
         return Tracked(T, stats, timings, depth)
 

@@ -445,11 +445,12 @@ def recover_kinfu(levels, model: ModelView, T_hint: np.ndarray | None, frames_lo
     return T_settled, settled
 
 
-def track_kinfu(levels, model: ModelView, params) -> tuple[np.ndarray, dict]:
-    """KinectFusion's tracking of one frame from the reference pose: ICP with KinfuSolver, then the
-    plausibility checks (check_step)."""
+def track_kinfu(levels, model: ModelView, params, T_start: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """KinectFusion's tracking of one frame from T_start (default: the reference pose): ICP with
+    KinfuSolver, then the plausibility checks of the step from the reference pose (check_step)."""
     solver = KinfuSolver(params.min_eigenvalue_ratio)
-    T, stats = track(levels, model, model.T_M_R.copy(), solver, params)
+    start = model.T_M_R if T_start is None else T_start
+    T, stats = track(levels, model, np.array(start, float), solver, params)
     check_step(levels, stats, model.T_M_R, T, params, need_inliers=True, what="ICP jumped")
     stats["eigenvalues"] = [float(e) for e in solver.eigenvalues]
     return T, stats
