@@ -82,6 +82,9 @@ class AssistedParams:
         object.__setattr__(self, "update", UpdateRule(self.update))
 
 
+RAYCAST_RANGE_M = 10.0  # the farthest a TSDF model is raycast (a Kinect-class camera sees less)
+
+
 @dataclass(frozen=True, kw_only=True)
 class TsdfParams:
     """What the TSDF approaches (KinectFusion, Fused) share; defaults as OpenCV's
@@ -178,10 +181,27 @@ class TsdfParams:
     def truncation_distance_m(self) -> float:
         return self.truncation_voxels * self.voxel_size_m
 
+    @property
+    def correspondence_reach_m(self) -> float:
+        """The farthest a model point may lie from a frame point it is matched with."""
+        return self.icp_distance_threshold_m
+
+    @property
+    def model_range_m(self) -> float:
+        """How far the model is raycast for tracking: past the depth kept by more than a match can
+        reach, no model point can match a frame point (RAYCAST_RANGE_M without a depth limit)."""
+        if self.depth_truncation_m <= 0:
+            return RAYCAST_RANGE_M
+        return min(RAYCAST_RANGE_M, self.depth_truncation_m + self.correspondence_reach_m)
+
 
 @dataclass(frozen=True, kw_only=True)
 class KinfuParams(TsdfParams):
     """KinectFusion (Newcombe et al. 2011), with recovery after lost frames (tracking.icp.recover_kinfu)."""
+
+    @property
+    def correspondence_reach_m(self) -> float:
+        return max(self.icp_distance_threshold_m, self.recovery_distance_threshold_m if self.recover else 0.0)
 
     # After a lost frame the next ones are tracked again with a widened search, from tf's pose where
     # the recording has tf, else from the last good pose; a pose is integrated only once verified.

@@ -111,7 +111,9 @@ class FrameToModel:
         """One raycast at every `model_stride`-th pixel; coarser levels take every 2^l-th pixel of it,
         each with the intrinsics of its subsampling (not those of the block-averaged frame pyramid)."""
         stride = self.params.model_stride
-        _, vertices, normals = self.volume.raycast(strided_camera(camera, stride), self.T_M_S)
+        _, vertices, normals = self.volume.raycast(
+            strided_camera(camera, stride), self.T_M_S, max_range_m=self.params.model_range_m
+        )
         levels = []
         for level in range(self.params.pyramid_levels):
             s = 2**level

@@ -13,6 +13,7 @@ import copy
 import numpy as np
 
 from shelfscan import geometry
+from shelfscan.config import RAYCAST_RANGE_M
 from shelfscan.errors import ConfigError
 from shelfscan.geometry import PinholeCamera
 from shelfscan.recon import memory
@@ -299,7 +300,7 @@ class TsdfVolume:
             )
         )
 
-    def raycast(self, camera: PinholeCamera, T_M_S: np.ndarray, max_range_m: float = 10.0):
+    def raycast(self, camera: PinholeCamera, T_M_S: np.ndarray, max_range_m: float = RAYCAST_RANGE_M):
         """(depth, vertices, normals) seen from T_M_S; vertices and normals in the model frame M."""
         depth, vertices, normals = _raycast.raycast(
             T_V_S=self.T_V_M @ T_M_S,
