@@ -393,7 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--volume-size",
         type=float,
         help="TUM folders: a cube of this edge (m) in front of the first camera, which the scene may leave "
-        "(default: no bound; the volume grows wherever the camera looks, up to max_grid_bytes)",
+        "(default: no bound; the block-sparse volume adds blocks wherever the camera looks, up to max_grid_bytes)",
     )
     p.add_argument("--intrinsics", help="TUM folders: fx,fy,cx,cy (default: the benchmark's 525,525,319.5,239.5)")
     p.add_argument(

@@ -199,10 +199,6 @@ class TsdfParams:
 class KinfuParams(TsdfParams):
     """KinectFusion (Newcombe et al. 2011), with recovery after lost frames (tracking.icp.recover_kinfu)."""
 
-    @property
-    def correspondence_reach_m(self) -> float:
-        return max(self.icp_distance_threshold_m, self.recovery_distance_threshold_m if self.recover else 0.0)
-
     # After a lost frame the next ones are tracked again with a widened search, from tf's pose where
     # the recording has tf, else from the last good pose; a pose is integrated only once verified.
     recover: bool = True
@@ -226,6 +222,11 @@ class KinfuParams(TsdfParams):
         "recovery_angle_threshold_deg": "(0, 180]",
         "recovery_min_inlier_fraction": "[0, 1]",
     }
+
+    @property
+    def correspondence_reach_m(self) -> float:
+        """The normal search's reach, or the recovery's where it is wider."""
+        return max(self.icp_distance_threshold_m, self.recovery_distance_threshold_m if self.recover else 0.0)
 
 
 @dataclass(frozen=True, kw_only=True)

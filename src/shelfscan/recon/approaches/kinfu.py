@@ -260,8 +260,8 @@ class KinfuModel:
         return tsdf_mesh(self.core, self.T_C_M())
 
     def summary(self) -> dict:
-        out = {"recovered": self.recovered, "longest_loss_frames": self.longest_loss}
-        volume = self.core.volume.summary()
-        if volume is not None:
-            out["volume"] = volume
-        return out
+        return {
+            "recovered": self.recovered,
+            "longest_loss_frames": self.longest_loss,
+            "volume": self.core.volume.summary(),
+        }

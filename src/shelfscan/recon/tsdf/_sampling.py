@@ -143,7 +143,7 @@ def pool_voxel(index, flat, i, j, k):
 def pool_cell(index, flat, gx, gy, gz):
     """The trilinear cell around a point given in voxels: (ok, fractions, 8 corner values v_ijk);
     not ok if any corner is unseen. A cell inside one block takes one index look-up; one across
-    block faces one a block it touches."""
+    block faces, one for each block it touches. Inlined: the raycast's inner loop spends its time here."""
     gx, gy, gz = gx - 0.5, gy - 0.5, gz - 0.5
     i, j, k = int(math.floor(gx)), int(math.floor(gy)), int(math.floor(gz))
     fx_, fy_, fz_ = gx - i, gy - j, gz - k

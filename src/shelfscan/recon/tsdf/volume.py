@@ -108,6 +108,7 @@ class TsdfVolume:
         return self.count * BLOCK_BYTES + self.index.nbytes + self.allocated.nbytes
 
     def summary(self) -> dict:
+        """What summary.json tells of the volume (model.volume)."""
         return {
             "layout": "block-sparse",
             "grows": self.grow,
