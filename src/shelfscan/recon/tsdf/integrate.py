@@ -106,14 +106,15 @@ def _integrate_pool(depth, fx, fy, cx, cy, T_S_V, voxel, trunc, trunc_behind, ma
     the divisions), then the updates: faster than one loop, the same values.
     """
     h, w = depth.shape
-    depth_flat = depth.ravel()
+    depth_flat = depth.ravel()  # one index for numba to check, not two
     per_block = np.zeros(blocks.shape[0], np.int64)
     for b in prange(blocks.shape[0]):  # blocks are disjoint: no two threads touch one voxel
-        pixel = np.empty(BLOCK, np.int64)
+        pixel = np.empty(BLOCK, np.int64)  # v w + u; -1: off the image or behind the camera
         z_cam = np.empty(BLOCK)
         updated = 0
         slot = slots[b]
         i0, j0, k0 = blocks[b, 0] * BLOCK, blocks[b, 1] * BLOCK, blocks[b, 2] * BLOCK
+        # i innermost: a block is stored with x fastest
         for lk in range(BLOCK):
             z = (k0 + lk + 0.5) * voxel
             for lj in range(BLOCK):

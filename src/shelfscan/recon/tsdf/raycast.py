@@ -36,8 +36,10 @@ def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, flat, voxel, trunc, st
     ox, oy, oz = T_V_S[0, 3], T_V_S[1, 3], T_V_S[2, 3]
     origin = np.array([ox, oy, oz])
     inv_voxel = 1.0 / voxel
-    gox, goy, goz = ox * inv_voxel, oy * inv_voxel, oz * inv_voxel
-    group_mask = groups_seen(allocated)
+    gox, goy, goz = ox * inv_voxel, oy * inv_voxel, oz * inv_voxel  # the origin in voxels
+    group_mask = groups_seen(allocated)  # empty space is crossed a group at a time
+    # rows in interleaved order: a static split of prange then gives every thread rows from the
+    # whole image (rays hitting the near floor are cheap, those reaching the back panel are not)
     order = np.argsort(np.arange(h) % 8, kind="mergesort")
     for n in prange(h):
         v = order[n]
@@ -45,6 +47,7 @@ def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, flat, voxel, trunc, st
         for u in range(w):
             for a in range(3):
                 direction[a] = T_V_S[a, 0] * x_over_z[u] + T_V_S[a, 1] * y_over_z[v] + T_V_S[a, 2]
+            # clip the ray to the volume box (parametrised by depth t)
             t_near, t_far = 0.0, max_range_m
             for a in range(3):
                 if direction[a] == 0.0:
@@ -59,6 +62,7 @@ def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, flat, voxel, trunc, st
                 t_far = min(t_far, t2)
             if t_near >= t_far:
                 continue
+            # the direction in voxels per metre of depth, and its reciprocals for the jumps
             gdx, gdy, gdz = direction[0] * inv_voxel, direction[1] * inv_voxel, direction[2] * inv_voxel
             inv_dx = 1.0 / gdx if gdx != 0.0 else 0.0
             inv_dy = 1.0 / gdy if gdy != 0.0 else 0.0
@@ -72,6 +76,7 @@ def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, flat, voxel, trunc, st
                 if bi >= nbx or bj >= nby or bk >= nbz:
                     break
                 if allocated[bi, bj, bk] == 0:
+                    # jump to where the ray leaves this block, or its whole group if that is unseen
                     cell, ci, cj, ck = BLOCK, bi, bj, bk
                     if group_mask[bi // GROUP, bj // GROUP, bk // GROUP] == 0:
                         cell, ci, cj, ck = GROUP * BLOCK, bi // GROUP, bj // GROUP, bk // GROUP
@@ -81,6 +86,7 @@ def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, flat, voxel, trunc, st
                     continue
                 f = pool_trilinear(index, flat, gx, gy, gz)
                 if not math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and f <= 0.0:
+                    # regula falsi inside the bracket: the TSDF is not linear over a long step
                     t_lo, f_lo, t_hi, f_hi = t_prev, f_prev, t, f
                     t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
                     for _ in range(REFINE_STEPS):
@@ -94,7 +100,7 @@ def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, flat, voxel, trunc, st
                         t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
                     hx, hy, hz = ox + t_hit * direction[0], oy + t_hit * direction[1], oz + t_hit * direction[2]
                     ok, ngx, ngy, ngz = pool_gradient(index, flat, hx, hy, hz, voxel)
-                    if not ok:
+                    if not ok:  # the hit's cell touches an unseen voxel: use the seen bracket ends
                         ok, ngx, ngy, ngz = pool_gradient(
                             index,
                             flat,
@@ -118,10 +124,12 @@ def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, flat, voxel, trunc, st
                         normals[v, u, 0], normals[v, u, 1], normals[v, u, 2] = ngx, ngy, ngz
                     break
                 if not math.isnan(f) and f < 0.0 and (math.isnan(f_prev) or f_prev < 0.0):
-                    f_prev, t_prev = f, t
+                    f_prev, t_prev = f, t  # behind a surface seen from elsewhere: no crossing here
                     t += step_min
                     continue
                 if math.isnan(f) and not math.isnan(f_prev) and f_prev > 0.0 and t - t_prev > 0.25 * voxel:
+                    # an unseen sliver right behind a surface: step back towards the positive sample
+                    # rather than lose the bracket
                     t = t_prev + 0.5 * (t - t_prev)
                     continue
                 f_prev, t_prev = f, t
