@@ -363,7 +363,7 @@ def test_a_forked_model_is_independent():
     volume, copy = model.core.volume, twin.core.volume
     copy.index[0, 0, 0] = 0
     copy.allocated[0, 0, 0] = 1
-    assert volume.index[0, 0, 0] < 0 and volume.blocks_seen[0, 0, 0] == 0
+    assert volume.index[0, 0, 0] < 0 and volume.allocated[0, 0, 0] == 0
     assert twin.params.icp_iterations == twin.core.params.icp_iterations == (5, 3, 2)
     assert model.params.icp_iterations != (5, 3, 2)
 

@@ -21,7 +21,7 @@ PLANE_GRID = VoxelGrid(0.01, -10, 9, -25, 24, -10, 9)
 def _direct(volume, grid, block_mask=None, **kwargs):
     return projection.direct_projection(
         tsdf=volume.dense_tsdf(),
-        block_mask=volume.blocks_seen if block_mask is None else block_mask,
+        block_mask=volume.allocated if block_mask is None else block_mask,
         voxel_size_m=volume.voxel,
         truncation_m=volume.trunc,
         T_V_C=volume.T_V_M,
@@ -58,7 +58,7 @@ def test_surface_points_and_direct_projection_of_a_plane():
     # the march's own answer is the wall's y to a tenth of a voxel
     y_hit, _ = projection._front_projection(
         volume.dense_tsdf(),
-        volume.blocks_seen,
+        volume.allocated,
         volume.voxel,
         volume.trunc,
         volume.T_V_M,
@@ -73,11 +73,11 @@ def test_surface_points_and_direct_projection_of_a_plane():
     )
     np.testing.assert_allclose(y_hit[seen], -0.123, atol=0.001)
     # jumping over unseen blocks changes nothing: the same as marching every sample (all blocks "seen")
-    every, observed_every = _direct(volume, PLANE_GRID, block_mask=np.ones_like(volume.blocks_seen))
+    every, observed_every = _direct(volume, PLANE_GRID, block_mask=np.ones_like(volume.allocated))
     np.testing.assert_array_equal(D, every)
     np.testing.assert_array_equal(observed, observed_every)
-    assert volume.blocks_seen.mean() < 0.5  # there were unseen blocks to jump ...
-    assert (groups_seen(volume.blocks_seen) == 0).any()  # ... and whole unseen groups
+    assert volume.allocated.mean() < 0.5  # there were unseen blocks to jump ...
+    assert (groups_seen(volume.allocated) == 0).any()  # ... and whole unseen groups
     # cells whose lines never meet a seen voxel are reported unobserved: all of an empty volume
     empty = TsdfVolume.for_params(
         geometry.transform(None, (-0.3, -0.3, -0.3)), (60, 60, 60), KinfuParams(voxel_size_m=0.01)

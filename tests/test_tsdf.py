@@ -48,7 +48,7 @@ def test_integrate_blocks_matches_naive(behind_fraction):
     depth[::3, ::2] = np.nan
     T_V_S = volume.T_V_M @ T
     behind = behind_fraction * volume.trunc
-    marks = np.zeros_like(volume.blocks_seen)
+    marks = np.zeros_like(volume.allocated)
     assert (
         tsdf_integrate.mark_band_blocks(
             depth_m=depth,
@@ -100,7 +100,7 @@ def test_band_marks_match_naive(stride, behind_fraction):
     depth[5, :] = 0.0
     T_V_S = volume.T_V_M @ T
     behind = behind_fraction * volume.trunc
-    marks = np.zeros_like(volume.blocks_seen)
+    marks = np.zeros_like(volume.allocated)
     n = tsdf_integrate.mark_band_blocks(
         depth_m=depth,
         camera=CAM,
@@ -153,7 +153,7 @@ def test_carving_marks_match_naive():
     depth[::3, ::2] = np.nan
     T_V_S = volume.T_V_M @ T
     rng = np.random.default_rng(3)
-    seen = (rng.random(volume.blocks_seen.shape) < 0.5).astype(np.uint8)
+    seen = (rng.random(volume.allocated.shape) < 0.5).astype(np.uint8)
 
     def carve(depth_m, blocks_seen, stride, marks):
         return tsdf_integrate.mark_seen_in_front(
@@ -180,7 +180,7 @@ def test_carving_marks_match_naive():
 
 def test_kernel_wrappers_refuse_wrong_inputs():
     volume, (T,), (depth,) = scene_volume()
-    marks = np.zeros_like(volume.blocks_seen)
+    marks = np.zeros_like(volume.allocated)
     common = dict(camera=CAM, T_V_S=T, voxel_size_m=0.01, truncation_m=0.07, truncation_behind_m=0.07, block_mask=marks)
     with pytest.raises(TypeError, match="depth_m must be a 2-D float32"):
         tsdf_integrate.mark_band_blocks(depth_m=depth.astype(np.float64), stride=1, **common)

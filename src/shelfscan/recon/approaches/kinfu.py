@@ -61,7 +61,7 @@ class FrameToModel:
         """The pose at stamp_ns if the sensor goes on turning as between the last two integrated
         frames (that rotation, about the sensor, scaled by the ratio of the intervals, at most
         MAX_PREDICTION_RATIO), at the last position; the last pose where there is no such motion."""
-        if self.before is None or self.stamp_ns is None:
+        if self.before is None:
             return self.T_M_S
         stamp_before, T_before = self.before
         interval_ns, since_ns = self.stamp_ns - stamp_before, stamp_ns - self.stamp_ns
@@ -99,7 +99,7 @@ class FrameToModel:
         start = time.perf_counter()
         updated = self.volume.integrate(tracked.depth_m, frame.camera, tracked.T_M_S)
         timings["integrate_ms"] = _ms_since(start)
-        if self.T_M_S is not None and self.stamp_ns is not None:
+        if self.T_M_S is not None:  # stamp_ns is set with it
             self.before = (self.stamp_ns, self.T_M_S)
         self.T_M_S, self.stamp_ns = tracked.T_M_S, frame.stamp_ns
         start = time.perf_counter()
@@ -141,7 +141,7 @@ def tsdf_projection(core: FrameToModel, grid: VoxelGrid, T_C_M: np.ndarray, para
     vol = core.volume
     return direct_projection(
         tsdf=vol.dense_tsdf(),
-        block_mask=vol.blocks_seen,
+        block_mask=vol.allocated,
         voxel_size_m=vol.voxel,
         truncation_m=vol.trunc,
         T_V_C=vol.T_V_M @ geometry.inverse(T_C_M),

@@ -41,6 +41,19 @@ def block_of(px, py, pz, block_m, shape):
     return 0 <= bi < shape[0] and 0 <= bj < shape[1] and 0 <= bk < shape[2], bi, bj, bk
 
 
+@njit(**NJIT_FAST_OPTIONS, inline="always")
+def _interpolate(fx_, fy_, fz_, v000, v001, v010, v011, v100, v101, v110, v111):
+    """The trilinear interpolant of a cell's 8 corner values v_ijk at fractions (fx_, fy_, fz_), in
+    units of the truncation distance: the dense and the pool samplers' one arithmetic."""
+    c00 = v000 * (1 - fx_) + v100 * fx_
+    c01 = v001 * (1 - fx_) + v101 * fx_
+    c10 = v010 * (1 - fx_) + v110 * fx_
+    c11 = v011 * (1 - fx_) + v111 * fx_
+    c0 = c00 * (1 - fy_) + c10 * fy_
+    c1 = c01 * (1 - fy_) + c11 * fy_
+    return (c0 * (1 - fz_) + c1 * fz_) / TSDF_SCALE
+
+
 @njit(**NJIT_FAST_OPTIONS)
 def trilinear(tsdf, x, y, z, voxel):
     """TSDF at a point of the volume frame from the 8 surrounding voxel centres; NaN if any unseen."""
@@ -64,13 +77,7 @@ def trilinear_grid(tsdf, x, y, z):
     if min(min(min(v000, v001), min(v010, v011)), min(min(v100, v101), min(v110, v111))) == UNSEEN:
         return np.nan  # UNSEEN is the smallest int16: one comparison for all eight
     fx_, fy_, fz_ = gx - i, gy - j, gz - k
-    c00 = v000 * (1 - fx_) + v100 * fx_
-    c01 = v001 * (1 - fx_) + v101 * fx_
-    c10 = v010 * (1 - fx_) + v110 * fx_
-    c11 = v011 * (1 - fx_) + v111 * fx_
-    c0 = c00 * (1 - fy_) + c10 * fy_
-    c1 = c01 * (1 - fy_) + c11 * fy_
-    return (c0 * (1 - fz_) + c1 * fz_) / TSDF_SCALE
+    return _interpolate(fx_, fy_, fz_, v000, v001, v010, v011, v100, v101, v110, v111)
 
 
 @njit(**NJIT_FAST_OPTIONS)
@@ -195,13 +202,7 @@ def pool_trilinear(index, flat, gx, gy, gz):
     ok, fx_, fy_, fz_, v000, v001, v010, v011, v100, v101, v110, v111 = pool_cell(index, flat, gx, gy, gz)
     if not ok:
         return np.nan
-    c00 = v000 * (1 - fx_) + v100 * fx_
-    c01 = v001 * (1 - fx_) + v101 * fx_
-    c10 = v010 * (1 - fx_) + v110 * fx_
-    c11 = v011 * (1 - fx_) + v111 * fx_
-    c0 = c00 * (1 - fy_) + c10 * fy_
-    c1 = c01 * (1 - fy_) + c11 * fy_
-    return (c0 * (1 - fz_) + c1 * fz_) / TSDF_SCALE
+    return _interpolate(fx_, fy_, fz_, v000, v001, v010, v011, v100, v101, v110, v111)
 
 
 @njit(**NJIT_FAST_OPTIONS)

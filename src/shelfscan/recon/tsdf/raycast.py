@@ -100,24 +100,11 @@ def _raycast(T_V_S, x_over_z, y_over_z, index, allocated, flat, voxel, trunc, st
                         t_hit = t_lo + (t_hi - t_lo) * f_lo / (f_lo - f_hi)
                     hx, hy, hz = ox + t_hit * direction[0], oy + t_hit * direction[1], oz + t_hit * direction[2]
                     ok, ngx, ngy, ngz = pool_gradient(index, flat, hx, hy, hz, voxel)
-                    if not ok:  # the hit's cell touches an unseen voxel: use the seen bracket ends
-                        ok, ngx, ngy, ngz = pool_gradient(
-                            index,
-                            flat,
-                            ox + t_lo * direction[0],
-                            oy + t_lo * direction[1],
-                            oz + t_lo * direction[2],
-                            voxel,
-                        )
-                    if not ok:
-                        ok, ngx, ngy, ngz = pool_gradient(
-                            index,
-                            flat,
-                            ox + t_hi * direction[0],
-                            oy + t_hi * direction[1],
-                            oz + t_hi * direction[2],
-                            voxel,
-                        )
+                    for t_end in (t_lo, t_hi):  # the hit's cell touches an unseen voxel: the seen bracket ends
+                        if ok:
+                            break
+                        ex, ey, ez = ox + t_end * direction[0], oy + t_end * direction[1], oz + t_end * direction[2]
+                        ok, ngx, ngy, ngz = pool_gradient(index, flat, ex, ey, ez, voxel)
                     if ok:
                         depth[v, u] = t_hit
                         vertices[v, u, 0], vertices[v, u, 1], vertices[v, u, 2] = hx, hy, hz

@@ -143,11 +143,6 @@ class TsdfVolume:
         self.count = 0
         self._updates += 1
 
-    @property
-    def blocks_seen(self) -> np.ndarray:
-        """(nbx, nby, nbz) uint8: 1 where a block is allocated (seen by some frame)."""
-        return self.allocated
-
     def dense_tsdf(self) -> np.ndarray:
         """The TSDF as a dense array over the index's box, x fastest in memory (memory.VOLUMES: reused
         memory where the process keeps it): the direct projection's input."""
