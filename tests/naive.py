@@ -5,19 +5,24 @@ from __future__ import annotations
 import numpy as np
 
 
-def integrate_points(depth, camera, T_C_S, grid, counts):
+def integrate_points(depth, camera, T_C_S, grid, counts, y_sums=None):
+    """Alg. 1; y_sums (sub-voxel map): each counted point's y within its voxel, in voxels, added."""
     valid = np.isfinite(depth) & (depth > 0)
     points = camera.backproject(depth)[valid]  # thesis eq. 2.2
     p = points @ T_C_S[:3, :3].T + T_C_S[:3, 3]
-    idx = np.floor(p / grid.voxel_size_m).astype(np.int64) - np.array([grid.i_min, grid.j_min, grid.k_min])
+    scaled = p / grid.voxel_size_m - np.array([grid.i_min, grid.j_min, grid.k_min])
+    idx = np.floor(scaled).astype(np.int64)
     inside = np.all((idx >= 0) & (idx < np.array(grid.shape)), axis=1)
-    for i, j, k in idx[inside]:
+    for (i, j, k), y in zip(idx[inside], scaled[inside, 1]):
         if counts[i, j, k] < 65535:
             counts[i, j, k] += 1
+            if y_sums is not None:
+                y_sums[i, j, k] += y - j
     return int(inside.sum())
 
 
-def project_first_hit(counts, min_hits, voxel):
+def project_first_hit(counts, min_hits, voxel, y_sums=None, j_min=0, front_y_m=0.0):
+    """Alg. 2; sub-voxel (y_sums given): front_y_m - the mean y of the first occupied voxel's points."""
     n_x, n_y, n_z = counts.shape
     D = np.empty((n_x, n_z), np.float32)
     for i in range(n_x):
@@ -25,6 +30,8 @@ def project_first_hit(counts, min_hits, voxel):
             occupied = np.nonzero(counts[i, :, k] >= min_hits)[0]
             j = occupied.max() if len(occupied) else -1
             D[i, k] = voxel * (n_y - 1 - j)
+            if y_sums is not None and j >= 0:
+                D[i, k] = max(front_y_m - (j + j_min + y_sums[i, j, k] / counts[i, j, k]) * voxel, 0.0)
     return D
 
 
@@ -282,13 +289,14 @@ def surface_points(tsdf, voxel):
     return points[ok], normals[ok]
 
 
-def front_projection(tsdf, voxel, trunc, T_V_C, grid):
+def front_projection(tsdf, voxel, trunc, T_V_C, grid, front_y_m=None):
     """Twin of the direct projection: each cell's five lines along -y (centre and 0.45 cell towards
     each side) marched at every half voxel from the front face with no skipping; a line's surface is
     its first + -> - crossing (linear between the samples), or where it first came within half a cell
     of a surface it never crossed for a whole cell. The cell's surface is its lines' front-most; D as
-    v * (j_max - j) of the cell holding it, the fall-through where none. Also returns `observed`:
-    whether any line met a surface or a seen voxel in front of one."""
+    v * (j_max - j) of the cell holding it (sub-voxel, front_y_m given: front_y_m - the mean y of
+    the lines within half a voxel of the front-most), the fall-through where none. Also returns
+    `observed`: whether any line met a surface or a seen voxel in front of one."""
     v = grid.voxel_size_m
     n_x, n_z = grid.projection_shape
     y_front, y_back = (grid.j_max + 1) * v, grid.j_min * v
@@ -300,7 +308,7 @@ def front_projection(tsdf, voxel, trunc, T_V_C, grid):
     offsets = [(0.0, 0.0), (-0.45, 0.0), (0.45, 0.0), (0.0, -0.45), (0.0, 0.45)]
     for ii in range(n_x):
         for kk in range(n_z):
-            best = np.nan
+            best, lines = np.nan, []
             for ox, oz in offsets:
                 x = (ii + grid.i_min + 0.5 + ox) * v
                 z = (kk + grid.k_min + 0.5 + oz) * v
@@ -320,8 +328,12 @@ def front_projection(tsdf, voxel, trunc, T_V_C, grid):
                     y_line = close
                 met = np.any(f[: n + 1] > 0) or not np.isnan(y_line)
                 observed[ii, kk] |= bool(met)
+                lines.append(y_line)
                 if not np.isnan(y_line) and (np.isnan(best) or y_line > best):
                     best = y_line
-            if not np.isnan(best):
+            if not np.isnan(best) and front_y_m is not None:
+                near_best = [y for y in lines if y >= best - 0.5 * voxel]
+                D[ii, kk] = max(front_y_m - np.mean(near_best), 0.0)
+            elif not np.isnan(best):
                 D[ii, kk] = v * (grid.j_max - np.floor(best / v + 1e-9))
     return D, observed

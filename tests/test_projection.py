@@ -56,7 +56,7 @@ def test_surface_points_and_direct_projection_of_a_plane():
     np.testing.assert_allclose(D[seen], 0.37, atol=1e-9)
     assert observed[seen].all()  # a surface found is a cell observed
     # the march's own answer is the wall's y to a tenth of a voxel
-    y_hit, _ = projection._front_projection(
+    y_hit, _, _ = projection._front_projection(
         volume.dense_tsdf(),
         volume.allocated,
         volume.voxel,

@@ -53,6 +53,16 @@ class ProjectionMethod(enum.StrEnum):
     POINTS = "points"  # thesis Alg. 3 over the extracted surface points
 
 
+class FrontMap(enum.StrEnum):
+    """What eq. 2.13's array holds in a cell with a surface."""
+
+    # the distance from the front side back to where the surface is (the mean of the points in the
+    # first occupied voxel; a TSDF's interpolated zero crossing): fronts closer than a voxel apart
+    # stay apart, so the detector parts boxes stacked a millimetre or two behind each other
+    SUBVOXEL = "subvoxel"
+    QUANTISED = "quantised"  # the thesis's v * (j_max - j) of the voxel holding it (the thesis grids)
+
+
 @dataclass(frozen=True)
 class Topics:
     image: str = "/image_rect"
@@ -68,6 +78,7 @@ class AssistedParams:
     # BINARY, is what the thesis grids and the mismatch reference run)
     update: UpdateRule = UpdateRule.HITS
     min_hits: int = 3  # only for UpdateRule.HITS
+    front_map: FrontMap = FrontMap.SUBVOXEL  # sub-voxel: a float32 sum of y per voxel besides the counts
     # Refuse a voxel grid above this size before allocating it (uint16 hit counts per voxel).
     max_grid_bytes: int = 2 * 1024**3
 
@@ -80,6 +91,7 @@ class AssistedParams:
     def __post_init__(self) -> None:
         check_ranges(self)
         object.__setattr__(self, "update", UpdateRule(self.update))
+        object.__setattr__(self, "front_map", FrontMap(self.front_map))
 
 
 RAYCAST_RANGE_M = 10.0  # the farthest a TSDF model is raycast (a Kinect-class camera sees less)
@@ -116,6 +128,7 @@ class TsdfParams:
     # planar shelf surfaces the point-to-plane residual is the same (bench/results/design-measurements.md).
     model_stride: int = 4
     projection: ProjectionMethod = ProjectionMethod.DIRECT
+    front_map: FrontMap = FrontMap.SUBVOXEL
     # a level's iterations stop early once an update moves less than this (m and rad): 0.3 mm and
     # 0.017 deg are far below voxel and sensor noise, and the update is applied before stopping;
     # the same ATE as smaller thresholds in half the iterations (bench/results/design-measurements.md)
@@ -170,6 +183,7 @@ class TsdfParams:
             )
         check_ranges(self)
         object.__setattr__(self, "projection", ProjectionMethod(self.projection))
+        object.__setattr__(self, "front_map", FrontMap(self.front_map))
         if self.bilateral_kernel_size % 2 == 0:
             raise ConfigError(f"bilateral_kernel_size: must be odd, got {self.bilateral_kernel_size}")
 

@@ -12,7 +12,7 @@ from typing import ClassVar
 import numpy as np
 
 from shelfscan import code_version
-from shelfscan.compartment import Compartment
+from shelfscan.compartment import Compartment, compartment_from_entry
 from shelfscan.config import DetectParams, ReplayOptions, check_ranges, params_to_dict
 from shelfscan.detection.boxes import BoxFace, detect_boxes
 from shelfscan.errors import ConfigError, InputError
@@ -253,8 +253,8 @@ def detect_run(run_dir: Path | str, params: DetectParams = DetectParams()) -> di
         compartment_entry = summary.get("compartment")
         if not compartment_entry:
             continue  # a TUM folder's volume is no compartment
+        compartment = compartment_from_entry(compartment_entry, f"{folder / 'summary.json'}: compartment")
         try:
-            compartment = Compartment(compartment_entry["frame_id"], *map(float, compartment_entry["size"]))
             voxel_size_m = float(summary["parameters"]["voxel_size_m"])
         except (KeyError, TypeError, ValueError) as err:
             raise InputError(f"{folder / 'summary.json'}: no compartment or voxel size ({err})") from None

@@ -1,7 +1,10 @@
 """Eq. 2.13's front-side map D[i', j'] from a model: Alg. 2 over occupancy counts, Alg. 3 over
 surface points, and the direct orthographic march through a TSDF. Every method reports a cell with
-no surface as the grid's fall-through distance (VoxelGrid.fall_through_m), and the cell holding a
-surface as v * (j_max - j). Frames: C the compartment, V a TSDF volume. Public functions keyword-only
+no surface as the grid's fall-through distance (VoxelGrid.fall_through_m), and a cell holding a
+surface either as the thesis does, quantised to the voxel holding it, v * (j_max - j), or sub-voxel
+(front_y_m given): the distance front_y_m - y from the compartment's front side back to where the
+surface is (the mean of the points in the first occupied voxel; the TSDF's interpolated zero
+crossing), at least 0. Frames: C the compartment, V a TSDF volume. Public functions keyword-only
 over private @njit loops; numpy twins: tests/naive.py."""
 
 from __future__ import annotations
@@ -20,10 +23,12 @@ from shelfscan.recon.tsdf._sampling import BLOCK, GROUP, TSDF_SCALE, cell_exit, 
 
 
 @njit(**NJIT_OPTIONS)
-def _project_first_hit(counts, min_hits, voxel, fall_through_m):
+def _project_first_hit(counts, min_hits, voxel, fall_through_m, y_sums, j_min, front_y_m):
     # Alg. 2: from the front layer (j_max) walk back along y to the first occupied voxel. All rows k
-    # of one i walk together, so memory is read along its contiguous k axis.
+    # of one i walk together, so memory is read along its contiguous k axis. y_sums (sub-voxel; empty
+    # for the quantised map): per voxel the sum of its points' y within it, in voxels.
     n_x, n_y, n_z = counts.shape
+    subvoxel = y_sums.size > 0
     D = np.empty((n_x, n_z), np.float32)
     first = np.empty(n_z, np.int64)
     for i in range(n_x):
@@ -37,25 +42,55 @@ def _project_first_hit(counts, min_hits, voxel, fall_through_m):
             if remaining == 0:
                 break
         for k in range(n_z):
-            D[i, k] = fall_through_m if first[k] < 0 else voxel * (n_y - 1 - first[k])
+            j = first[k]
+            if j < 0:
+                D[i, k] = fall_through_m
+            elif subvoxel:
+                y = (j + j_min + y_sums[i, j, k] / counts[i, j, k]) * voxel
+                D[i, k] = max(front_y_m - y, 0.0)
+            else:
+                D[i, k] = voxel * (n_y - 1 - j)
     return D
 
 
-def project_first_hit(*, counts: np.ndarray, min_hits: int, grid: VoxelGrid) -> np.ndarray:
+def project_first_hit(
+    *,
+    counts: np.ndarray,
+    min_hits: int,
+    grid: VoxelGrid,
+    y_sums: np.ndarray | None = None,
+    front_y_m: float | None = None,
+) -> np.ndarray:
     """Eq. 2.13 by Alg. 2: D[i', j'] = v * (j_max - j) of the front-most voxel with >= min_hits
-    points; a row with no occupied voxel ends below j_min, as Alg. 2's loop does (the fall-through)."""
+    points; a row with no occupied voxel ends below j_min, as Alg. 2's loop does (the fall-through).
+    Sub-voxel (y_sums, the per-voxel sums of the points' y within their voxel in voxels, and the
+    front side's y given): front_y_m - the mean y of that voxel's points."""
     _checks.array(counts, "counts", np.uint16, 3, grid.shape)
     if min_hits < 1:
         raise ValueError(f"min_hits must be >= 1, got {min_hits}")
-    return _project_first_hit(counts, int(min_hits), float(grid.voxel_size_m), float(grid.fall_through_m))
+    if (y_sums is None) != (front_y_m is None):
+        raise ValueError("a sub-voxel map needs both y_sums and front_y_m")
+    if y_sums is None:
+        y_sums, front_y_m = np.zeros((0, 0, 0), np.float32), 0.0
+    else:
+        _checks.array(y_sums, "y_sums", np.float32, 3, grid.shape)
+    return _project_first_hit(
+        counts,
+        int(min_hits),
+        float(grid.voxel_size_m),
+        float(grid.fall_through_m),
+        y_sums,
+        int(grid.j_min),
+        float(front_y_m),
+    )
 
 
 # --- Alg. 3: surface points -----------------------------------------------------------------------
 
 
-def project_points(*, points_C: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+def project_points(*, points_C: np.ndarray, grid: VoxelGrid, front_y_m: float | None = None) -> np.ndarray:
     """Thesis Alg. 3: start from the fall-through, keep each cell's smallest j_max v - p_y over the
-    points (compartment frame) inside the grid."""
+    points (compartment frame) inside the grid (sub-voxel: front_y_m - p_y, at least 0)."""
     v = grid.voxel_size_m
     n_x, n_z = grid.projection_shape
     D = np.full((n_x, n_z), grid.fall_through_m, np.float32)
@@ -64,7 +99,10 @@ def project_points(*, points_C: np.ndarray, grid: VoxelGrid) -> np.ndarray:
         j = np.floor(points_C[:, 1] / v).astype(np.int64)
         kk = np.floor(points_C[:, 2] / v).astype(np.int64) - grid.k_min
         inside = (i >= 0) & (i < n_x) & (kk >= 0) & (kk < n_z) & (j >= grid.j_min) & (j <= grid.j_max)
-        d = (grid.j_max * v - points_C[inside, 1]).astype(np.float32)
+        front = grid.j_max * v if front_y_m is None else front_y_m
+        d = (front - points_C[inside, 1]).astype(np.float32)
+        if front_y_m is not None:
+            d = np.maximum(d, 0.0)
         np.minimum.at(D, (i[inside], kk[inside]), d)
     return D
 
@@ -216,11 +254,14 @@ def _front_projection(
     centre and 0.45 c towards each side in x and z); on each, the surface is where it first crosses
     + -> -, or where it first comes within half a cell of a surface it never crosses (a board lying
     on the cell's face, as the floor does at z = -z_end). The front-most of the five is the cell's
-    first surface, as Alg. 2 counts a voxel that holds any surface point. Returns its y (NaN: none)
-    and whether any of the five lines met a surface or free space (False: the scan never observed the
-    cell, or saw only the inside of a solid there).
+    first surface, as Alg. 2 counts a voxel that holds any surface point. Returns its y (NaN: none),
+    the mean y of the lines within half a voxel of it (the sub-voxel map's surface: one line's zero
+    crossing is the front-most of five noisy ones), and whether any of the five lines met a surface
+    or free space (False: the scan never observed the cell, or saw only the inside of a solid there).
     """
     y_hit = np.full((n_x, n_z), np.nan)
+    y_mean = np.full((n_x, n_z), np.nan)
+    ys = np.empty((n_x, 5))
     observed = np.zeros((n_x, n_z), np.bool_)
     step = 0.5 * voxel
     near = 0.5 * cell_m / trunc  # half a cell, in TSDF units
@@ -258,10 +299,18 @@ def _front_projection(
                     axis_aligned,
                 )
                 observed[ii, kk] = observed[ii, kk] or seen
+                ys[ii, o] = y
                 if not math.isnan(y) and (math.isnan(best) or y > best):
                     best = y
             y_hit[ii, kk] = best
-    return y_hit, observed
+            if not math.isnan(best):
+                total, n = 0.0, 0
+                for o in range(offsets.shape[0]):
+                    if ys[ii, o] >= best - 0.5 * voxel:  # (NaN compares False)
+                        total += ys[ii, o]
+                        n += 1
+                y_mean[ii, kk] = total / n
+    return y_hit, y_mean, observed
 
 
 def direct_projection(
@@ -273,15 +322,17 @@ def direct_projection(
     T_V_C: np.ndarray,
     grid: VoxelGrid,
     skip_clear: bool = True,
+    front_y_m: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(D, observed): eq. 2.13 of a TSDF volume (T_V_C: volume <- compartment) by the direct
     orthographic march (_front_projection), D as float64 with the fall-through where no line met a
-    surface; observed: whether the scan met a surface or free space in the cell."""
+    surface (quantised, or sub-voxel from the front side at front_y_m); observed: whether the scan
+    met a surface or free space in the cell."""
     _checks.array(tsdf, "tsdf", np.int16, 3)
     _checks.array(block_mask, "block_mask", np.uint8, 3)
     v = grid.voxel_size_m
     n_x, n_z = grid.projection_shape
-    y_hit, observed = _front_projection(
+    y_hit, y_mean, observed = _front_projection(
         tsdf,
         block_mask,
         _checks.positive(voxel_size_m, "voxel_size_m"),
@@ -296,6 +347,8 @@ def direct_projection(
         v,
         bool(skip_clear),
     )
+    if front_y_m is not None:
+        return np.where(np.isnan(y_mean), grid.fall_through_m, np.maximum(front_y_m - y_mean, 0.0)), observed
     # the cell holding the surface, as Alg. 2 reports it: v * (j_max - j); a surface on the front
     # face itself (y = (j_max + 1) v, where the march starts) belongs to the front layer
     j = np.minimum(np.floor(y_hit / v + 1e-9), grid.j_max)

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shelfscan.compartment import Compartment
+from shelfscan.config import FrontMap
 from shelfscan.recon.grid import VoxelGrid, cell_index
 
 ARRANGEMENTS = ("empty", "1-box", "1-stack", "2-boxes", "2-stacks", "4-boxes", "4-stacks")
@@ -225,13 +226,15 @@ def build_scene(arrangement: str, params: SceneParams, rng: np.random.Generator)
     return Scene(params, arrangement, tuple(parts))
 
 
-def analytic_projection(scene: Scene, voxel_size_m: float) -> np.ndarray:
+def analytic_projection(scene: Scene, voxel_size_m: float, front_map: FrontMap = FrontMap.QUANTISED) -> np.ndarray:
     """Eq. 2.13 evaluated on the true solids: for each voxel row (i, k), the front-most voxel j that
-    any solid intersects (cells half-open [iv, (i+1)v), solids closed), as Alg. 2 would find it."""
+    any solid intersects (cells half-open [iv, (i+1)v), solids closed), as Alg. 2 would find it;
+    sub-voxel: the distance from the front side back to the front-most solid's front in the cell."""
     grid = VoxelGrid.for_compartment(scene.params.compartment, voxel_size_m)
     v = voxel_size_m
     n_x, n_y, n_z = grid.shape
     best_j = np.full((n_x, n_z), grid.j_min - 1, np.int64)
+    best_y = np.full((n_x, n_z), -np.inf)
     for c in scene.cuboids:
         (x_lo, x_hi), (y_lo, y_hi) = c.x_range, c.y_range
         i0, i1 = max(cell_index(x_lo, v), grid.i_min), min(cell_index(x_hi, v), grid.i_max)
@@ -239,15 +242,21 @@ def analytic_projection(scene: Scene, voxel_size_m: float) -> np.ndarray:
         j_front = min(cell_index(y_hi, v), grid.j_max)
         if i0 > i1 or k0 > k1 or j_front < grid.j_min or cell_index(y_lo, v) > grid.j_max:
             continue
-        view = best_j[i0 - grid.i_min : i1 - grid.i_min + 1, k0 - grid.k_min : k1 - grid.k_min + 1]
+        cells = (slice(i0 - grid.i_min, i1 - grid.i_min + 1), slice(k0 - grid.k_min, k1 - grid.k_min + 1))
+        view, view_y = best_j[cells], best_y[cells]
         if c.yaw_deg:  # turned: the front is highest over each column's x-interval, column by column
             i = np.arange(i0, i1 + 1)
             front = c.front_y(i * v, (i + 1) * v * (1 - 1e-12))
             j_column = [min(cell_index(y, v), grid.j_max) if np.isfinite(y) else grid.j_min - 1 for y in front]
             np.maximum(view, np.asarray(j_column)[:, None], out=view)
+            np.maximum(view_y, front[:, None], out=view_y)
         else:
             np.maximum(view, j_front, out=view)
-    D = v * (grid.j_max - best_j)
+            np.maximum(view_y, y_hi, out=view_y)
+    if front_map is FrontMap.SUBVOXEL:
+        D = np.maximum(scene.params.depth_m / 2 - best_y, 0.0)
+    else:
+        D = v * (grid.j_max - best_j)
     D[best_j < grid.j_min] = grid.fall_through_m  # no solid in the row
     return D.astype(np.float32)
 

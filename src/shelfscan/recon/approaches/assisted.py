@@ -6,7 +6,7 @@ import numpy as np
 
 from shelfscan import geometry
 from shelfscan.compartment import Compartment
-from shelfscan.config import AssistedParams, UpdateRule
+from shelfscan.config import AssistedParams, FrontMap, UpdateRule
 from shelfscan.io.images import DepthFrame
 from shelfscan.recon.approaches.base import Tracked
 from shelfscan.recon.grid import VoxelGrid
@@ -25,8 +25,11 @@ class AssistedModel:
         self.compartment = compartment
         self.params = params
         self.grid = VoxelGrid.for_compartment(compartment, params.voxel_size_m)
-        self.grid.check_memory(np.dtype(np.uint16).itemsize, params.max_grid_bytes, "Assisted hit-count")
+        subvoxel = params.front_map is FrontMap.SUBVOXEL
+        # uint16 hit counts, and for the sub-voxel map a float32 sum of the points' y per voxel
+        self.grid.check_memory(2 + 4 * subvoxel, params.max_grid_bytes, "Assisted hit-count")
         self.counts = np.zeros(self.grid.shape, np.uint16)
+        self.y_sums = np.zeros(self.grid.shape, np.float32) if subvoxel else None
 
     @property
     def min_hits(self) -> int:
@@ -35,18 +38,31 @@ class AssistedModel:
 
     def reset(self) -> None:
         self.counts[:] = 0
+        if self.y_sums is not None:
+            self.y_sums[:] = 0
 
     def track(self, frame: DepthFrame, T_C_S_hint: np.ndarray) -> Tracked:
         return Tracked(T_C_S_hint)
 
     def commit(self, frame: DepthFrame, tracked: Tracked) -> dict:
         inside = integrate_points(
-            depth_m=frame.depth_m, camera=frame.camera, T_C_S=tracked.T_M_S, grid=self.grid, counts=self.counts
+            depth_m=frame.depth_m,
+            camera=frame.camera,
+            T_C_S=tracked.T_M_S,
+            grid=self.grid,
+            counts=self.counts,
+            y_sums=self.y_sums,
         )
         return {"points_in_grid": inside}
 
     def projection(self) -> np.ndarray:
-        return project_first_hit(counts=self.counts, min_hits=self.min_hits, grid=self.grid)
+        return project_first_hit(
+            counts=self.counts,
+            min_hits=self.min_hits,
+            grid=self.grid,
+            y_sums=self.y_sums,
+            front_y_m=None if self.y_sums is None else self.compartment.depth_m / 2,
+        )
 
     def cloud(self) -> tuple[np.ndarray, np.ndarray | None, dict]:
         """Centres of the occupied voxels in the compartment frame, with their hit counts."""

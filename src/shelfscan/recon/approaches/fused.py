@@ -127,7 +127,7 @@ class FusedModel:
         return self._anchored()[0]
 
     def projection(self) -> np.ndarray:
-        D, observed = tsdf_projection(self.core, self.grid, self.T_C_M(), self.params)
+        D, observed = tsdf_projection(self.core, self.compartment, self.grid, self.T_C_M(), self.params)
         if self.params.structure_prior:  # (Alg. 3 over points reports every cell observed: no change)
             D = self._unobserved_as_empty(D, observed)
         return D.astype(np.float32)

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from shelfscan import geometry
 from shelfscan.compartment import Compartment
-from shelfscan.config import KinfuParams, ProjectionMethod
+from shelfscan.config import FrontMap, KinfuParams, ProjectionMethod
 from shelfscan.errors import FrameSkipped, SkipReason, TrackingLost
 from shelfscan.geometry import PinholeCamera
 from shelfscan.io.images import DepthFrame
@@ -131,12 +131,16 @@ def compartment_volume(compartment: Compartment, params) -> TsdfVolume:
     return TsdfVolume.for_params(T_C_V, dims, params)
 
 
-def tsdf_projection(core: FrameToModel, grid: VoxelGrid, T_C_M: np.ndarray, params) -> tuple[np.ndarray, np.ndarray]:
-    """(D, observed) of a TSDF model whose frame M sits at T_C_M, by params.projection."""
+def tsdf_projection(
+    core: FrameToModel, compartment: Compartment, grid: VoxelGrid, T_C_M: np.ndarray, params
+) -> tuple[np.ndarray, np.ndarray]:
+    """(D, observed) of a TSDF model whose frame M sits at T_C_M, by params.projection, as
+    params.front_map says."""
+    front_y_m = compartment.depth_m / 2 if params.front_map is FrontMap.SUBVOXEL else None
     if params.projection is ProjectionMethod.POINTS:
         points, _ = core.volume.surface_points()
         points_C = points @ T_C_M[:3, :3].T + T_C_M[:3, 3]
-        D = project_points(points_C=points_C, grid=grid)
+        D = project_points(points_C=points_C, grid=grid, front_y_m=front_y_m)
         return D, np.ones(D.shape, bool)
     vol = core.volume
     return direct_projection(
@@ -146,6 +150,7 @@ def tsdf_projection(core: FrameToModel, grid: VoxelGrid, T_C_M: np.ndarray, para
         truncation_m=vol.trunc,
         T_V_C=vol.T_V_M @ geometry.inverse(T_C_M),
         grid=grid,
+        front_y_m=front_y_m,
     )
 
 
@@ -250,7 +255,7 @@ class KinfuModel:
         return np.eye(4)  # the first tf pose anchors the model in the compartment for good
 
     def projection(self) -> np.ndarray:
-        D, _ = tsdf_projection(self.core, self.grid, self.T_C_M(), self.params)
+        D, _ = tsdf_projection(self.core, self.compartment, self.grid, self.T_C_M(), self.params)
         return D.astype(np.float32)
 
     def cloud(self) -> tuple[np.ndarray, np.ndarray | None, dict]:
