@@ -19,7 +19,6 @@ from typing import Any
 from shelfscan.errors import InputError
 from shelfscan.files import load_yaml
 
-
 COMPARTMENT_KEYS = ("frame_id", "size", "articles")
 ARTICLE_KEYS = ("name", "size")
 

@@ -1,6 +1,7 @@
 """The occupancy grid's integration, thesis Alg. 1: a depth image's points mark the voxels they fall
-into (hit counts), and, for the sub-voxel map, add their y within the voxel to its sum (a running sum,
-so the map needs no second pass over the points). Public wrapper keyword-only over a private @njit loop; numpy twin: tests/naive.py."""
+into (hit counts), and, for the sub-voxel map, add their y within the voxel to its sum (a running
+sum, so the map needs no second pass over the points). Public wrapper keyword-only over a private
+@njit loop; numpy twin: tests/naive.py."""
 
 from __future__ import annotations
 
