@@ -281,7 +281,8 @@ def test_a_face_partly_hidden_by_a_box_in_front_is_its_largest_visible_rectangle
 
 def test_row_medians_and_outline_runs_equal_plain_loops():
     """The vectorised helpers against the loops they replace: NaN rows, empty rows, single lines."""
-    from shelfscan.detection.boxes import _runs, nan_medians
+    from shelfscan.detection.boxes import _runs
+    from shelfscan.detection.split import nan_medians
 
     rng = np.random.default_rng(11)
     for _ in range(200):

@@ -7,7 +7,7 @@ find_package(builtin_interfaces REQUIRED)
 find_package(geometry_msgs REQUIRED)
 find_package(sensor_msgs REQUIRED)
 rosidl_generate_interfaces(${PROJECT_NAME}
-  "msg/BoxFace.msg"
+  "msg/BoxFace.msg" "msg/Article.msg"
   "srv/ReqAggSceneData.srv" "srv/ResetCompartment.srv" "srv/ManageCompartments.srv" "srv/DetectBoxes.srv"
   DEPENDENCIES builtin_interfaces geometry_msgs sensor_msgs)
 ament_export_dependencies(rosidl_default_runtime)

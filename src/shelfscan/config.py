@@ -353,6 +353,10 @@ class DetectParams:
     back_margin_m: float = 0.03
     # cells this close to the front side that touch the map's border are boards or pillars
     structure_depth_m: float = 0.005
+    # on a sub-voxel map, fronts this far apart in depth are different boxes when their bands are
+    # flat to subvoxel_flat_m (fronts 2 mm apart part, flush fronts stay one region)
+    subvoxel_step_m: float = 0.0012
+    subvoxel_flat_m: float = 0.0006
     min_face_m: float = 0.03  # a face narrower or lower than this is noise
     min_fill: float = 0.5  # share of its bounding box a face's cells must cover
     pick_tolerance_m: float = 0.010  # scoring: a pick point within this in x, z and depth is pickable
@@ -361,6 +365,8 @@ class DetectParams:
         "depth_step_m": "(0, 1]",
         "back_margin_m": "[0, 1]",
         "structure_depth_m": "[0, 1]",
+        "subvoxel_step_m": "(0, 1]",
+        "subvoxel_flat_m": "(0, 1]",
         "min_face_m": "(0, 10]",
         "min_fill": "(0, 1]",
         "pick_tolerance_m": "(0, 1]",

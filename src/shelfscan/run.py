@@ -118,7 +118,15 @@ def run_recording(
         state = result.aggregator.states.get(truth.frame_id)
         if state is not None:
             stamps, poses = state.trajectory()
-            entry = score(truth, run.projections[truth.frame_id], stamps, poses, params.voxel_size_m, reference)
+            entry = score(
+                truth,
+                run.projections[truth.frame_id],
+                stamps,
+                poses,
+                params.voxel_size_m,
+                reference,
+                front_map=params.front_map,
+            )
             run.scores[truth.frame_id] = entry
             if out_dir is not None:
                 folder = Path(out_dir) / truth.frame_id
@@ -245,7 +253,7 @@ def _summary(result: ReplayResult, state, D: np.ndarray | None, projection_s: fl
 def detect_run(run_dir: Path | str, params: DetectParams = DetectParams()) -> dict[str, list[BoxFace]]:
     """The reference box detector on each compartment folder of a `reconstruct --out` folder:
     boxes.json beside its projection.npy. Returns the faces per compartment."""
-    from shelfscan.evaluation.evaluate import run_folders
+    from shelfscan.evaluation.evaluate import run_folders, run_front_map
 
     found = {}
     for folder in run_folders(Path(run_dir)):
@@ -262,12 +270,15 @@ def detect_run(run_dir: Path | str, params: DetectParams = DetectParams()) -> di
             D = np.load(folder / "projection.npy")
         except (OSError, ValueError) as err:
             raise InputError(f"{folder / 'projection.npy'}: cannot read ({err})") from err
-        faces = detect_boxes(D, VoxelGrid.for_compartment(compartment, voxel_size_m), compartment, params)
+        grid = VoxelGrid.for_compartment(compartment, voxel_size_m)
+        front_map = run_front_map(summary, folder / "summary.json")
+        faces = detect_boxes(D, grid, compartment, params, front_map=front_map)
         outputs.write_json(
             folder / "boxes.json",
             {
                 "compartment": compartment.to_yaml_entry(),
                 "voxel_size_m": voxel_size_m,
+                "front_map": str(front_map),
                 "detector": params_to_dict(params),
                 "boxes": [face.to_json() for face in faces],
             },

@@ -13,16 +13,21 @@ documented, no learned model:
    is either one face partly hidden by a box in front of it (the cells its rectangle leaves out are
    mostly nearer): then its largest visible rectangle is the face, where a suction cup can reach;
    or two touching boxes of different sizes: then it is cut there into rectangles.
-5. A face whose rows step in depth by a voxel or more between two flat bands is cut at the step:
-   boxes stacked with fronts closer than the depth step (only along z: boxes stand upright, so no
-   box front changes depth from row to row; a turned box's front slopes along x).
-6. Each rectangle narrower or lower than `min_face_m`, or covering less than `min_fill` of its
+5. A face whose rows (stacked boxes) or columns (boxes side by side) step in depth between two
+   flat bands is cut at the step (split "depth"): fronts closer than the depth step. On a sub-voxel
+   map a step of `subvoxel_step_m` parts them; on the quantised map, a voxel (split.StepRule). A
+   turned box's front slopes along x: no two flat bands, no cut.
+6. Where the compartment names its articles, a face whose extent is a whole multiple of an
+   article's width (side by side) or height (a stack) is cut into article-sized faces along the
+   seam the map supports best: a sub-voxel depth step, a notch in the outline, else the multiple
+   (split.split_by_article); each face says which article it is and how it was parted.
+7. Each rectangle narrower or lower than `min_face_m`, or covering less than `min_fill` of its
    bounding box, is dropped; the others are faces: their x and z extent in the compartment frame,
    distance from the front side (the median of the cells), the pick point (the face's centre) and a
    confidence (fill x planarity: 1 - residual RMS of a plane fit over the depth step).
 
-Faces that touch at the same depth are one component: the map alone cannot separate them
-(evaluation scores both ways).
+Faces that touch at the same depth are one component: the map alone cannot separate them without
+the articles (evaluation scores both ways, with and without articles).
 """
 
 from __future__ import annotations
@@ -32,8 +37,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy import ndimage
 
-from shelfscan.compartment import Compartment
-from shelfscan.config import DetectParams
+from shelfscan.compartment import Article, Compartment
+from shelfscan.config import DetectParams, FrontMap
+from shelfscan.detection.split import StepRule, split_at_steps, split_by_article
 from shelfscan.errors import InputError
 from shelfscan.recon.grid import VoxelGrid
 
@@ -48,6 +54,8 @@ class BoxFace:
     z_max_m: float
     distance_m: float
     confidence: float = 1.0
+    article: str = ""  # the compartment's article this face matched ("" where none did)
+    split: str = "none"  # how the face was parted from its region: none, depth, outline, article
 
     @property
     def pick_point(self) -> tuple[float, float, float]:
@@ -69,7 +77,7 @@ class BoxFace:
     def to_json(self) -> dict:
         x, z, d = self.pick_point
         return {
-            **{k: round(v, 6) for k, v in asdict(self).items()},
+            **{k: round(v, 6) if isinstance(v, float) else v for k, v in asdict(self).items()},
             "pick_point_m": [round(x, 6), round(z, 6), round(d, 6)],
         }
 
@@ -166,50 +174,6 @@ def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int]:
     return best
 
 
-def nan_medians(values: np.ndarray) -> np.ndarray:
-    """Each row's median over its non-NaN entries (NaN where it has none), as np.median of those
-    entries gives: one sort of the whole array (np.nanmedian goes through masked arrays, 10x slower)."""
-    ordered = np.sort(values, axis=1)  # NaN sorts last
-    n = np.count_nonzero(~np.isnan(values), axis=1)
-    lo = np.take_along_axis(ordered, np.maximum((n - 1) // 2, 0)[:, None], axis=1)[:, 0]
-    hi = np.take_along_axis(ordered, np.maximum(n // 2, 0)[:, None], axis=1)[:, 0]
-    out = (lo + hi) / 2
-    out[n == 0] = np.nan
-    return out
-
-
-def _split_at_row_step(mask: np.ndarray, depths: np.ndarray, min_cells: int, voxel_m: float) -> list[np.ndarray]:
-    """Cut a face where its rows step in depth by a voxel or more between two flat bands: boxes
-    stacked with fronts closer than the depth step. Only along z: boxes stand upright, so no box
-    front changes depth from row to row (a turned box's front slopes along x only)."""
-    rows = mask.T  # [k', i']
-    medians = nan_medians(np.where(rows, depths.T, np.nan))
-    medians[rows.sum(axis=1) < 3] = np.nan
-    present = np.flatnonzero(np.isfinite(medians))
-    if len(present) < 2 * min_cells:
-        return [mask]
-    m = medians[present]
-    if m.max() - m.min() < 0.75 * voxel_m:  # no two bands can be a step apart (most faces: flat)
-        return [mask]
-    # the seam: the cut that fits two flat bands best (least absolute deviation from their depths),
-    # every cut at once: row c of `before` holds m[:cuts[c]], of `after` m[cuts[c]:], NaN elsewhere
-    cuts = np.arange(min_cells, len(m) - min_cells + 1)
-    before = np.where(np.arange(len(m))[None, :] < cuts[:, None], m[None, :], np.nan)
-    after = np.where(np.isnan(before), m[None, :], np.nan)
-    low_all, high_all = nan_medians(before), nan_medians(after)
-    costs = np.nansum(np.abs(before - low_all[:, None]), axis=1) + np.nansum(np.abs(after - high_all[:, None]), axis=1)
-    best = int(np.argmin(costs))  # the first of equal costs: the lowest cut
-    c, low, high = int(cuts[best]), low_all[best], high_all[best]
-    # a step of a voxel or more between flat bands: nine rows in ten within half a voxel of theirs
-    off = np.concatenate([np.abs(m[:c] - low), np.abs(m[c:] - high)]) >= 0.5 * voxel_m
-    if abs(low - high) < 0.75 * voxel_m or off.mean() > 0.1:
-        return [mask]
-    cut = present[c]
-    below, above = np.zeros_like(mask), np.zeros_like(mask)
-    below[:, :cut], above[:, cut:] = mask[:, :cut], mask[:, cut:]
-    return _split_at_row_step(below, depths, min_cells, voxel_m) + _split_at_row_step(above, depths, min_cells, voxel_m)
-
-
 def merge_touching(faces: list[BoxFace], step_m: float, gap_m: float) -> list[BoxFace]:
     """Faces whose rectangles touch (within gap_m) and whose distances differ by at most step_m,
     merged into one: the regions of touching faces at one depth (how evaluation scores regions)."""
@@ -252,10 +216,28 @@ def _hidden_by_nearer(component: np.ndarray, depths: np.ndarray, distance_m: flo
     return bool(nearer[notch].mean() >= 0.5)
 
 
+def step_rule(params: DetectParams, voxel_size_m: float, front_map: FrontMap) -> StepRule:
+    """When a face's bands are different fronts: a sub-voxel map resolves subvoxel_step_m; the
+    quantised map moves in whole voxels, so a step is a voxel or more (0.75 v of row medians) and
+    its bands are flat to half a voxel."""
+    if front_map is FrontMap.SUBVOXEL:
+        return StepRule(params.subvoxel_step_m, params.subvoxel_flat_m)
+    return StepRule(0.75 * voxel_size_m, 0.5 * voxel_size_m)
+
+
 def detect_boxes(
-    D: np.ndarray, grid: VoxelGrid, compartment: Compartment, params: DetectParams = DetectParams()
+    D: np.ndarray,
+    grid: VoxelGrid,
+    compartment: Compartment,
+    params: DetectParams = DetectParams(),
+    *,
+    front_map: FrontMap = FrontMap.SUBVOXEL,
+    articles: tuple[Article, ...] | None = None,
 ) -> list[BoxFace]:
-    """The visible box front faces of one compartment's map, largest first."""
+    """The visible box front faces of one compartment's map (sub-voxel or quantised, as front_map
+    says), largest first; articles: those to part regions by (None: the compartment's, (): none)."""
+    articles = compartment.articles if articles is None else tuple(articles)
+    rule = step_rule(params, grid.voxel_size_m, front_map)
     D = np.asarray(D)
     if D.shape != grid.projection_shape:
         raise InputError(f"projection: shape {D.shape}, the compartment's grid gives {grid.projection_shape}")
@@ -273,14 +255,34 @@ def detect_boxes(
         if window is None:
             continue
         component = labels[window] == n
-        parts = _rectangles(component, jump=min_cells)
-        if len(parts) > 1 and _hidden_by_nearer(component, D[window], float(np.median(D[window][component])), step_m):
+        depths_window = D[window]
+        outline = _rectangles(component, jump=min_cells)
+        split = "outline" if len(outline) > 1 else "none"
+        if len(outline) > 1 and _hidden_by_nearer(
+            component, depths_window, float(np.median(depths_window[component])), step_m
+        ):
             # one face, partly hidden by a box in front: its largest visible rectangle
             i0, i1, k0, k1 = largest_rectangle(component)
-            parts = [np.zeros_like(component)]
-            parts[0][i0 : i1 + 1, k0 : k1 + 1] = True
-        parts = [piece for part in parts for piece in _split_at_row_step(part, D[window], min_cells, v)]
-        for mask in parts:
+            outline = [np.zeros_like(component)]
+            outline[0][i0 : i1 + 1, k0 : k1 + 1] = True
+            split = "none"
+        parts = []
+        for part in outline:
+            stepped = [
+                column
+                for row in split_at_steps(part, depths_window, min_cells, rule, axis=1)
+                for column in split_at_steps(row, depths_window, min_cells, rule, axis=0)
+            ]
+            kind = "depth" if len(stepped) > 1 else split
+            for piece in stepped:
+                if articles:
+                    parts += [
+                        (mask, kind if how == "none" else how, name)
+                        for mask, how, name in split_by_article(piece, depths_window, articles, v, rule)
+                    ]
+                else:
+                    parts.append((piece, kind, ""))
+        for mask, how, article in parts:
             if not mask.any():
                 continue
             i_cells, k_cells = np.nonzero(mask)
@@ -306,6 +308,8 @@ def detect_boxes(
                     z_max_m=float(min((grid.k_min + k_last + 1) * v, z_end)),
                     distance_m=float(np.median(depths)),
                     confidence=float(fill * max(0.0, 1.0 - rms / step_m)),
+                    article=article,
+                    split=how,
                 )
             )
     return sorted(faces, key=lambda f: -f.area_m2)

@@ -136,12 +136,22 @@ def match(detected: list[BoxFace], truth: list[BoxFace]) -> list[tuple[int, int]
     return out
 
 
+def pickable_faces(detected: list[BoxFace], truth: list[BoxFace], params: DetectParams = DetectParams()) -> np.ndarray:
+    """Per true face: whether its matched detection's pick point lies within the tolerance."""
+    out = np.zeros(len(truth), bool)
+    for i, j in match(detected, truth):
+        out[j] = bool(
+            np.all(np.abs(np.subtract(detected[i].pick_point, truth[j].pick_point)) <= params.pick_tolerance_m + 1e-9)
+        )
+    return out
+
+
 def score_faces(detected: list[BoxFace], truth: list[BoxFace], params: DetectParams = DetectParams()) -> dict:
     pairs = match(detected, truth)
     errors = np.array([np.subtract(detected[i].pick_point, truth[j].pick_point) for i, j in pairs], np.float64).reshape(
         -1, 3
     )
-    pickable = int(np.sum(np.all(np.abs(errors) <= params.pick_tolerance_m + 1e-9, axis=1)))
+    pickable = int(pickable_faces(detected, truth, params).sum())
     out = {
         "true": len(truth),
         "detected": len(detected),

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shelfscan.config import DetectParams
+from shelfscan.config import DetectParams, FrontMap
 from shelfscan.detection.boxes import detect_boxes
 from shelfscan.errors import InputError
 from shelfscan.evaluation import metrics
@@ -17,7 +17,7 @@ from shelfscan.files import load_yaml
 from shelfscan.io import outputs, tum
 from shelfscan.recon.grid import VoxelGrid
 from shelfscan.sim.datasets import scene_from_yaml
-from shelfscan.sim.scene import Scene, analytic_projection, edge_mask
+from shelfscan.sim.scene import Scene, analytic_projection, box_front_cells, edge_mask
 
 
 @dataclass(frozen=True)
@@ -67,9 +67,11 @@ def score(
     voxel_size_m: float,
     reference: np.ndarray | None = None,
     where: str = "projection",
+    front_map: FrontMap = FrontMap.SUBVOXEL,
 ) -> dict:
-    """The thesis's scores (§3.4) and ours of one compartment's projection and trajectory."""
-    D_true = analytic_projection(truth.scene, voxel_size_m)
+    """The thesis's scores (§3.4) and ours of one compartment's projection (of the kind front_map
+    names, scored against the analytic map of that kind) and trajectory."""
+    D_true = analytic_projection(truth.scene, voxel_size_m, front_map)
     if D_true.shape != D.shape:
         raise InputError(f"{where}: shape {D.shape}, the recording's compartment gives {D_true.shape}")
     est = truth.estimates
@@ -87,14 +89,21 @@ def score(
         if len(stamps_ns)
         else float("nan"),
         "ate_true_m": metrics.ate_true(stamps_ns, poses, truth.gt_stamps_ns, truth.gt_poses),
+        "front_map": str(front_map),
         "mismatch_analytic": metrics.mismatch_ratio(D, D_true),
+        # where the map puts the box fronts against their true distances (either kind of map)
+        **metrics.map_error_mm(
+            D,
+            analytic_projection(truth.scene, voxel_size_m, FrontMap.SUBVOXEL),
+            exclude=edge_mask(truth.scene, voxel_size_m) | ~box_front_cells(truth.scene, voxel_size_m),
+        ),
         "within_voxel_analytic_interior": metrics.within_ratio(
             D, D_true, voxel_size_m, exclude=edge_mask(truth.scene, voxel_size_m)
         ),
         "travel_estimated_m": metrics.travel_length(poses),
         "travel_true_m": metrics.true_travel(stamps_ns, truth.gt_stamps_ns, truth.gt_poses),
     }
-    entry.update(box_scores(truth, D, voxel_size_m))
+    entry.update(box_scores(truth, D, voxel_size_m, front_map=front_map))
     if reference is not None:
         if reference.shape != D.shape:
             raise InputError(f"reference projection: shape {reference.shape} differs from the run's {D.shape}")
@@ -102,21 +111,35 @@ def score(
     return entry
 
 
-def box_scores(truth: Truth, D: np.ndarray, voxel_size_m: float, params: DetectParams = DetectParams()) -> dict:
-    """The reference detector on the map, scored against the scene's visible faces: the sweep's
-    columns (box_precision, box_recall, pick_success, region_*) and the whole record ("boxes")."""
-    compartment = truth.scene.params.compartment
+def box_scores(
+    truth: Truth,
+    D: np.ndarray,
+    voxel_size_m: float,
+    params: DetectParams = DetectParams(),
+    *,
+    front_map: FrontMap = FrontMap.SUBVOXEL,
+) -> dict:
+    """The reference detector on the map, scored against the scene's visible faces, from the map
+    alone and with the compartment's articles: the sweep's columns (box_precision, box_recall,
+    pick_success, region_*; *_articles) and the whole records ("boxes", "boxes_articles")."""
+    compartment = truth.scene.compartment
     grid = VoxelGrid.for_compartment(compartment, voxel_size_m)
-    scores = score_detection(detect_boxes(D, grid, compartment, params), truth.scene, voxel_size_m, params)
-    faces, regions = scores["faces"], scores["regions"]
-    return {
-        "box_precision": faces["precision"],
-        "box_recall": faces["recall"],
-        "pick_success": faces["pick_success"],
-        "region_recall": regions["recall"],
-        "region_pick_success": regions["pick_success"],
-        "boxes": scores,
-    }
+    out = {}
+    for suffix, articles in (("", ()), ("_articles", compartment.articles)):
+        faces_found = detect_boxes(D, grid, compartment, params, front_map=front_map, articles=articles)
+        scores = score_detection(faces_found, truth.scene, voxel_size_m, params)
+        faces, regions = scores["faces"], scores["regions"]
+        out.update(
+            {
+                f"box_precision{suffix}": faces["precision"],
+                f"box_recall{suffix}": faces["recall"],
+                f"pick_success{suffix}": faces["pick_success"],
+                f"region_recall{suffix}": regions["recall"],
+                f"region_pick_success{suffix}": regions["pick_success"],
+                f"boxes{suffix}": scores,
+            }
+        )
+    return out
 
 
 def load_reference(path: Path | str | None) -> np.ndarray | None:
@@ -150,6 +173,15 @@ def plot_trajectory(path: Path, truth: Truth, stamps: np.ndarray, poses: np.ndar
         truth.gt_poses[j, :3, 3],
         title=f"{truth.path.stem}: true ATE {entry['ate_true_m'] * 1e3:.1f} mm over {len(i)} images",
     )
+
+
+def run_front_map(summary: dict, where: Path) -> FrontMap:
+    """The kind of map a run wrote (runs from before the sub-voxel map have no field: quantised)."""
+    value = (summary.get("parameters") or {}).get("front_map", FrontMap.QUANTISED.value)
+    try:
+        return FrontMap(value)
+    except ValueError:
+        raise InputError(f"{where}: parameters.front_map: {value!r} is none of {[m.value for m in FrontMap]}") from None
 
 
 def run_folders(run_dir: Path) -> list[Path]:
@@ -187,6 +219,7 @@ def evaluate_run(run_dir: Path | str, recording_yaml: Path | str, reference: Pat
             float(summary["parameters"]["voxel_size_m"]),
             ref_D,
             where=str(folder / "projection.npy"),
+            front_map=run_front_map(summary, folder / "summary.json"),
         )
         results[truth.frame_id] = entry
         outputs.write_json(folder / "metrics.json", entry)

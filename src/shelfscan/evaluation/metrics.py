@@ -7,6 +7,7 @@ import numpy as np
 from shelfscan.io.tum import associate
 
 MISMATCH_THRESHOLD_M = 0.10  # thesis §3.4: pixels differing by more than ten centimetres diverge
+MAP_GROSS_M = 0.01  # a cell further than this from the true distance shows another surface (the detector's depth step)
 
 
 def rmse(differences: np.ndarray) -> float:
@@ -55,6 +56,25 @@ def mismatch_ratio(
         raise ValueError(f"projection shapes differ: {D.shape} vs {D_ref.shape}")
     keep = np.ones(D.shape, bool) if exclude is None else ~exclude
     return float(np.mean(np.abs(D[keep] - D_ref[keep]) > threshold_m))
+
+
+def map_error_mm(
+    D: np.ndarray, D_ref: np.ndarray, exclude: np.ndarray | None = None, gross_m: float = MAP_GROSS_M
+) -> dict:
+    """Where the map puts the surfaces, against a reference map, over the cells not excluded (the
+    edges, where the true answer flips between neighbouring cells): RMS and 95th percentile (mm) of
+    |D - D_ref| over the cells within gross_m of the reference (the same surface), and the share of
+    cells beyond it (another surface: a wrong or missing one, which no sub-voxel accuracy mends)."""
+    keep = np.ones(D.shape, bool) if exclude is None else ~exclude
+    error = np.abs(D[keep].astype(np.float64) - D_ref[keep].astype(np.float64))
+    same = error[error <= gross_m] * 1e3
+    if not len(same):
+        return {"map_error_rms_mm": float("nan"), "map_error_p95_mm": float("nan"), "map_error_gross": 1.0}
+    return {
+        "map_error_rms_mm": float(np.sqrt(np.mean(same**2))),
+        "map_error_p95_mm": float(np.percentile(same, 95)),
+        "map_error_gross": float(np.mean(error > gross_m)),
+    }
 
 
 def within_ratio(D: np.ndarray, D_ref: np.ndarray, tolerance_m: float, exclude: np.ndarray | None = None) -> float:

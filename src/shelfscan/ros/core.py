@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shelfscan.aggregator import Snapshot
-from shelfscan.compartment import Compartment
+from shelfscan.compartment import Compartment, compartment_from_entry
 from shelfscan.detection.boxes import BoxFace, detect_boxes
 from shelfscan.errors import ShelfscanError, SkipReason
 from shelfscan.live import LiveAggregator, warm_up
@@ -192,15 +192,16 @@ class NodeCore:
             return False, str(err)
         return True, ""
 
-    def manage(self, action: int, frame_id: str, size) -> tuple[bool, str, list[str]]:
-        """ADD a compartment of size [width, depth, height] m, or REMOVE one."""
+    def manage(self, action: int, frame_id: str, size, articles=()) -> tuple[bool, str, list[str]]:
+        """ADD a compartment of size [width, depth, height] m (with the articles it stores:
+        [{name, size}, ...]), checked as a compartments file's entry, or REMOVE one."""
         agg = self.aggregator
         try:
             if action == ADD:
-                size = list(size)
-                if len(size) != 3 or min(size) <= 0:
-                    raise ShelfscanError(f"size: expected [width, depth, height] > 0 in metres, got {size}")
-                agg.add_compartment(Compartment(frame_id.lstrip("/"), *map(float, size)))
+                entry = {"frame_id": frame_id, "size": [float(v) for v in size]}
+                if articles:
+                    entry["articles"] = list(articles)
+                agg.add_compartment(compartment_from_entry(entry, "manage_compartments"))
             elif action == REMOVE:
                 agg.remove_compartment(frame_id.lstrip("/"))
             else:
@@ -215,7 +216,8 @@ class NodeCore:
         snapshot = self.aggregator.snapshot(frame_id)
         compartment = self.compartment(frame_id)
         grid = VoxelGrid.for_compartment(compartment, self.aggregator.params.voxel_size_m)
-        return snapshot, detect_boxes(snapshot.projection, grid, compartment, self.settings.detect)
+        front_map = self.aggregator.params.front_map
+        return snapshot, detect_boxes(snapshot.projection, grid, compartment, self.settings.detect, front_map=front_map)
 
     def pick_point_C(self, frame_id: str, face: BoxFace) -> tuple[float, float, float]:
         """A face's pick point as a point of the compartment frame (y: the face's plane)."""
@@ -255,3 +257,8 @@ class NodeCore:
                 )
             )
         return out
+
+
+def articles_of(request) -> list[dict]:
+    """A ManageCompartments request's articles (shelfscan_msgs/Article) as compartments-file entries."""
+    return [{"name": a.name, "size": [a.width_m, a.depth_m, a.height_m]} for a in request.articles]

@@ -9,7 +9,7 @@ import numpy as np
 from shelfscan.config import params_to_dict
 from shelfscan.errors import ShelfscanError
 from shelfscan.io.outputs import colour_image
-from shelfscan.ros.core import NODE_NAME, ImageLayout, NodeCore, projection_image, rgb_image
+from shelfscan.ros.core import NODE_NAME, ImageLayout, NodeCore, articles_of, projection_image, rgb_image
 from shelfscan.ros.settings import NodeSettings, load_settings
 
 
@@ -86,7 +86,9 @@ class SceneAggregatorNode:
     def _serve_manage(self, request):
         from shelfscan_msgs.srv import ManageCompartmentsResponse
 
-        success, message, active = self.core.manage(request.action, request.frame_id, request.size)
+        success, message, active = self.core.manage(
+            request.action, request.frame_id, request.size, articles_of(request)
+        )
         return ManageCompartmentsResponse(success=success, message=message, active_compartments=active)
 
     def _serve_detect(self, request):

@@ -21,7 +21,7 @@ import numpy as np
 from shelfscan.config import params_to_dict
 from shelfscan.errors import ShelfscanError
 from shelfscan.io.outputs import colour_image
-from shelfscan.ros.core import NODE_NAME, ImageLayout, NodeCore, projection_image, rgb_image
+from shelfscan.ros.core import NODE_NAME, ImageLayout, NodeCore, articles_of, projection_image, rgb_image
 from shelfscan.ros.settings import NodeSettings, from_ros2_parameters, load_settings
 
 S = 1_000_000_000
@@ -189,7 +189,7 @@ class SceneAggregatorNode2:
 
     def _serve_manage(self, request, response):
         response.success, response.message, response.active_compartments = self.core.manage(
-            request.action, request.frame_id, request.size
+            request.action, request.frame_id, request.size, articles_of(request)
         )
         return response
 

@@ -226,7 +226,7 @@ def simulate_recording(
         "sensor": params_to_dict(spec.sensor),
         "robot": params_to_dict(rp),
         "errors": {"robot": params_to_dict(errors), "depth": params_to_dict(noise) if noise else None},
-        "compartments": [sp.compartment.to_yaml_entry()],
+        "compartments": [scene.compartment.to_yaml_entry()],
     }
     yaml_path = out_dir / f"{name}.yaml"
     yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False))

@@ -6,11 +6,12 @@ projection (`analytic_projection`), so tests compare against geometry, not again
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
-from shelfscan.compartment import Compartment
+from shelfscan.compartment import Article, Compartment
 from shelfscan.config import FrontMap
 from shelfscan.recon.grid import VoxelGrid, cell_index
 
@@ -18,7 +19,21 @@ ARRANGEMENTS = ("empty", "1-box", "1-stack", "2-boxes", "2-stacks", "4-boxes", "
 # Beyond the thesis's seven, for box detection (README "Box detection"): boxes of different sizes
 # side by side, gaps narrower than a box, a box set back behind a smaller one's front (partly
 # hidden), two boxes flush side by side (one region in the map), and boxes turned a few degrees.
-PICKING_ARRANGEMENTS = ("mixed-sizes", "narrow-gaps", "set-back", "flush-pair", "rotated")
+# And stored as warehouses store articles (the compartment names them): flush stacks two and three
+# high, stacks whose upper box stands 1-4 mm further back, two articles in one compartment, a full
+# row of five flush side by side.
+PICKING_ARRANGEMENTS = (
+    "mixed-sizes",
+    "narrow-gaps",
+    "set-back",
+    "flush-pair",
+    "rotated",
+    "flush-stack",
+    "offset-stack",
+    "mixed-articles",
+    "full-row",
+)
+SHOEBOX_M = (0.18, 0.30, 0.11)  # a smaller article: three stand 0.33 m high, under a 0.36 m compartment
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -122,13 +137,24 @@ class Scene:
     def boxes(self) -> list[Cuboid]:
         return [c for c in self.cuboids if c.kind == "box"]
 
+    @property
+    def compartment(self) -> Compartment:
+        """The compartment with the articles it stores: each box size the scene holds (the
+        scene's standard box where it holds none), as the warehouse's records would list them."""
+        sizes = sorted({tuple(round(hi - lo, 6) for lo, hi in zip(b.lo, b.hi)) for b in self.boxes})
+        sizes = sizes or [tuple(self.params.box_size_m)]
+        articles = tuple(
+            Article("box_" + "x".join(f"{1000 * v:.0f}" for v in size), *map(float, size)) for size in sizes
+        )
+        return Compartment(*dataclasses.astuple(self.params.compartment)[:4], articles)
+
     def yaw_rad(self) -> np.ndarray:
         return np.radians(np.array([c.yaw_deg for c in self.cuboids], np.float64))
 
     def as_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         lo = np.array([c.lo for c in self.cuboids], np.float64)
         hi = np.array([c.hi for c in self.cuboids], np.float64)
-        kinds = np.array([{"box": 0, "structure": 1, "neighbour": 2}[c.kind] for c in self.cuboids], np.int64)
+        kinds = np.array([KINDS.index(c.kind) for c in self.cuboids], np.int64)
         return lo, hi, kinds
 
 
@@ -184,6 +210,42 @@ def _picking_boxes(arrangement: str, params: SceneParams, rng: np.random.Generat
             yaw = rng.choice([-1.0, 1.0]) * rng.uniform(2.0, 5.0)
             boxes.append(Cuboid(box.lo, box.hi, "box", yaw_deg=float(yaw)))
         return boxes
+    return _article_boxes(arrangement, params, rng, front, jitter)
+
+
+def _stack(xc: float, front_y: float, floor: float, size, levels: int, set_back_m=(0.0, 0.0), rng=None) -> list:
+    """A stack of `levels` boxes of one size, each set back from the one below by a draw from set_back_m."""
+    boxes, z0 = [], floor
+    for level in range(levels):
+        if level and rng is not None:
+            front_y -= rng.uniform(*set_back_m)
+        boxes.append(_box(xc, front_y, z0, size))
+        z0 += size[2]
+    return boxes
+
+
+def _article_boxes(arrangement: str, params: SceneParams, rng: np.random.Generator, front, jitter) -> list[Cuboid]:
+    """The arrangements of stored articles (flush or nearly so: the map alone cannot part them all)."""
+    floor = -params.height_m / 2
+    if arrangement == "flush-stack":  # two and three high, each box's front flush with the one below
+        return _stack(-0.3 + jitter(), front(), floor, SHOEBOX_M, 2) + _stack(
+            0.25 + jitter(), front(), floor, SHOEBOX_M, 3
+        )
+    if arrangement == "offset-stack":  # each upper box 1-4 mm behind the one below
+        return [
+            box
+            for xc in (-0.45, 0.0, 0.45)
+            for box in _stack(xc + jitter(), front(), floor, params.box_size_m, 2, (0.001, 0.004), rng)
+        ]
+    if arrangement == "mixed-articles":  # a flush stack of one article, a flush pair of another
+        wide = (0.26, 0.30, 0.16)
+        xc, y = 0.25 + jitter(), front()
+        pair = [_box(xc - wide[0] / 2, y, floor, wide), _box(xc + wide[0] / 2, y, floor, wide)]
+        return _stack(-0.45 + jitter(), front(), floor, params.box_size_m, 2) + pair
+    if arrangement == "full-row":  # five side by side, flush
+        w, y = params.box_size_m[0], front()
+        x0 = -2 * w + jitter()
+        return [_box(x0 + n * w, y, floor, params.box_size_m) for n in range(5)]
     raise ValueError(f"arrangement must be one of {ARRANGEMENTS + PICKING_ARRANGEMENTS}, got {arrangement!r}")
 
 
@@ -226,15 +288,16 @@ def build_scene(arrangement: str, params: SceneParams, rng: np.random.Generator)
     return Scene(params, arrangement, tuple(parts))
 
 
-def analytic_projection(scene: Scene, voxel_size_m: float, front_map: FrontMap = FrontMap.QUANTISED) -> np.ndarray:
-    """Eq. 2.13 evaluated on the true solids: for each voxel row (i, k), the front-most voxel j that
-    any solid intersects (cells half-open [iv, (i+1)v), solids closed), as Alg. 2 would find it;
-    sub-voxel: the distance from the front side back to the front-most solid's front in the cell."""
+def _fronts(scene: Scene, voxel_size_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per voxel row (i, k): the front-most voxel j that any solid intersects (cells half-open
+    [iv, (i+1)v), solids closed; j_min - 1 where none), that solid's front y, and its kind (the index
+    into KINDS; -1 where none)."""
     grid = VoxelGrid.for_compartment(scene.params.compartment, voxel_size_m)
     v = voxel_size_m
     n_x, n_y, n_z = grid.shape
     best_j = np.full((n_x, n_z), grid.j_min - 1, np.int64)
     best_y = np.full((n_x, n_z), -np.inf)
+    kind = np.full((n_x, n_z), -1, np.int64)
     for c in scene.cuboids:
         (x_lo, x_hi), (y_lo, y_hi) = c.x_range, c.y_range
         i0, i1 = max(cell_index(x_lo, v), grid.i_min), min(cell_index(x_hi, v), grid.i_max)
@@ -243,22 +306,40 @@ def analytic_projection(scene: Scene, voxel_size_m: float, front_map: FrontMap =
         if i0 > i1 or k0 > k1 or j_front < grid.j_min or cell_index(y_lo, v) > grid.j_max:
             continue
         cells = (slice(i0 - grid.i_min, i1 - grid.i_min + 1), slice(k0 - grid.k_min, k1 - grid.k_min + 1))
-        view, view_y = best_j[cells], best_y[cells]
         if c.yaw_deg:  # turned: the front is highest over each column's x-interval, column by column
             i = np.arange(i0, i1 + 1)
             front = c.front_y(i * v, (i + 1) * v * (1 - 1e-12))
             j_column = [min(cell_index(y, v), grid.j_max) if np.isfinite(y) else grid.j_min - 1 for y in front]
-            np.maximum(view, np.asarray(j_column)[:, None], out=view)
-            np.maximum(view_y, front[:, None], out=view_y)
+            j_here, y_here = np.asarray(j_column)[:, None], front[:, None]
         else:
-            np.maximum(view, j_front, out=view)
-            np.maximum(view_y, y_hi, out=view_y)
+            j_here, y_here = np.int64(j_front), y_hi
+        nearer = y_here > best_y[cells]
+        kind[cells] = np.where(nearer, KINDS.index(c.kind), kind[cells])
+        best_j[cells] = np.maximum(best_j[cells], j_here)
+        best_y[cells] = np.maximum(best_y[cells], y_here)
+    return best_j, best_y, kind
+
+
+KINDS = ("box", "structure", "neighbour")
+
+
+def analytic_projection(scene: Scene, voxel_size_m: float, front_map: FrontMap = FrontMap.QUANTISED) -> np.ndarray:
+    """Eq. 2.13 evaluated on the true solids: for each voxel row (i, k), the front-most voxel j that
+    any solid intersects (cells half-open [iv, (i+1)v), solids closed), as Alg. 2 would find it;
+    sub-voxel: the distance from the front side back to the front-most solid's front in the cell."""
+    grid = VoxelGrid.for_compartment(scene.params.compartment, voxel_size_m)
+    best_j, best_y, _ = _fronts(scene, voxel_size_m)
     if front_map is FrontMap.SUBVOXEL:
         D = np.maximum(scene.params.depth_m / 2 - best_y, 0.0)
     else:
-        D = v * (grid.j_max - best_j)
+        D = voxel_size_m * (grid.j_max - best_j)
     D[best_j < grid.j_min] = grid.fall_through_m  # no solid in the row
     return D.astype(np.float32)
+
+
+def box_front_cells(scene: Scene, voxel_size_m: float) -> np.ndarray:
+    """The projection cells whose first surface is a box's (what a picker reads the map for)."""
+    return _fronts(scene, voxel_size_m)[2] == KINDS.index("box")
 
 
 def edge_mask(scene: Scene, voxel_size_m: float, margin_cells: int = 1) -> np.ndarray:

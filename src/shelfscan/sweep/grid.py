@@ -37,7 +37,8 @@ GRIDS: dict[str, dict] = {
         "downsample": AXIS_VALUES["downsample"],
         "recordings": "all",
         "approaches": {
-            "assisted": {"voxel_size_m": VOXELS, "update": ["binary"]},  # the thesis's Alg. 1 (f = 1)
+            # the thesis's Alg. 1 (f = 1) and its map, quantised to whole voxels (eq. 2.13)
+            "assisted": {"voxel_size_m": VOXELS, "update": ["binary"], "front_map": ["quantised"]},
             "kinfu": {
                 "voxel_size_m": VOXELS,
                 "icp_iterations": AXIS_VALUES["iterations"],
@@ -45,6 +46,7 @@ GRIDS: dict[str, dict] = {
                 # the thesis's KinectFusion: tf for the first pose only, no recovery from it, ICP from the last pose
                 "recover": [False],
                 "predict_rotation": [False],
+                "front_map": ["quantised"],
             },
         },
     },
@@ -55,9 +57,14 @@ GRIDS: dict[str, dict] = {
         "tf_drift_z_m_per_s": [0.0, 0.005, 0.01, 0.02, 0.04],
         "recordings": ["realistic_left_empty", "realistic_left_2-boxes", "realistic_right_4-stacks"],
         "approaches": {
-            "assisted": {"voxel_size_m": [0.004], "update": ["binary"]},
+            "assisted": {"voxel_size_m": [0.004], "update": ["binary"], "front_map": ["quantised"]},
             # Fig. 4.7's KinectFusion never reads tf again (and tracks from the last pose, as the thesis's)
-            "kinfu": {"voxel_size_m": [0.004], "recover": [False], "predict_rotation": [False]},
+            "kinfu": {
+                "voxel_size_m": [0.004],
+                "recover": [False],
+                "predict_rotation": [False],
+                "front_map": ["quantised"],
+            },
             "fused": {"voxel_size_m": [0.004]},
         },
     },

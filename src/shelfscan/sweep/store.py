@@ -26,6 +26,15 @@ SCORES = (
     "pick_success",
     "region_recall",
     "region_pick_success",
+    # ... and with the compartment's articles (detection/split.py)
+    "box_precision_articles",
+    "box_recall_articles",
+    "pick_success_articles",
+    "region_pick_success_articles",
+    # where the map puts the surfaces against their true distances, edges left out (metrics.map_error_mm)
+    "map_error_rms_mm",
+    "map_error_p95_mm",
+    "map_error_gross",
 )
 METRICS = (
     *SCORES,
