@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from shelfscan.config import AssistedParams
-from shelfscan.io.images import DepthFrame
+from shelfscan.frames import DepthFrame
 from shelfscan.recon.approaches.assisted import AssistedModel
 from shelfscan.recon.occupancy import integrate_points
 from shelfscan.recon.projection import project_first_hit

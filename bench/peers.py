@@ -35,8 +35,8 @@ ICP_ITERATIONS = (10, 5, 4)  # fine -> coarse
 
 def load_sequence(recording: Path, limit: int | None):
     from shelfscan.compartment import load_compartments
+    from shelfscan.frames import DepthFrame
     from shelfscan.io.bag import BagRecording
-    from shelfscan.io.images import DepthFrame
     from shelfscan.tf import TfBuffer
 
     compartment = load_compartments(recording.with_suffix(".yaml"))[0]

@@ -57,7 +57,7 @@ ABLATION = {
 
 
 def _frames(folder: Path):
-    from shelfscan.io.images import DepthFrame
+    from shelfscan.frames import DepthFrame
     from shelfscan.io.tum_rgbd import TumSequence
 
     sequence = TumSequence.open(folder)

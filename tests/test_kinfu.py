@@ -14,8 +14,8 @@ from shelfscan.aggregator import SceneAggregator
 from shelfscan.compartment import Compartment, load_compartments
 from shelfscan.config import KinfuParams, ProjectionMethod
 from shelfscan.evaluation import metrics
+from shelfscan.frames import DepthFrame
 from shelfscan.io.bag import BagRecording
-from shelfscan.io.images import DepthFrame
 from shelfscan.recon.approaches.kinfu import KinfuModel
 from shelfscan.replay import replay
 from shelfscan.sim.datasets import scene_from_yaml

@@ -7,8 +7,8 @@ import pytest
 from shelfscan import geometry
 from shelfscan.compartment import Compartment
 from shelfscan.config import AssistedParams, FrontMap, KinfuParams
+from shelfscan.frames import DepthFrame
 from shelfscan.geometry import PinholeCamera
-from shelfscan.io.images import DepthFrame
 from shelfscan.recon.approaches.assisted import AssistedModel
 from shelfscan.recon.approaches.base import Tracked
 from shelfscan.recon.approaches.kinfu import KinfuModel

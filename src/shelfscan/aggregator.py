@@ -15,7 +15,7 @@ import numpy as np
 
 from shelfscan.compartment import Compartment
 from shelfscan.errors import ConfigError, FrameSkipped, LookupFailed, SkipReason
-from shelfscan.io.images import DepthFrame
+from shelfscan.frames import DepthFrame
 from shelfscan.recon.approaches import approach as find_approach
 from shelfscan.recon.approaches.base import Model, Tracked
 

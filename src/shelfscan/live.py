@@ -23,8 +23,8 @@ from shelfscan.aggregator import SceneAggregator
 from shelfscan.compartment import Compartment
 from shelfscan.config import check_ranges
 from shelfscan.errors import FrameError, LookupFailed, SkipReason
+from shelfscan.frames import DepthFrame
 from shelfscan.geometry import PinholeCamera
-from shelfscan.io.images import DepthFrame
 from shelfscan.io.messages import CameraInfoTrack, add_tf_message, frame_from_messages, stamp_ns
 from shelfscan.tf import TfBuffer
 

@@ -21,7 +21,7 @@ from shelfscan.aggregator import SceneAggregator
 from shelfscan.errors import ConfigError
 from shelfscan.evaluation.evaluate import Truth
 from shelfscan.files import writable_file
-from shelfscan.io.images import DepthFrame
+from shelfscan.frames import DepthFrame
 from shelfscan.io.outputs import colour_image
 
 APPLICATION_ID = "shelfscan"

@@ -11,7 +11,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from shelfscan.config import Topics
 from shelfscan.errors import FrameError, InputError, SkipReason
-from shelfscan.io.images import DepthFrame
+from shelfscan.frames import DepthFrame
 from shelfscan.io.messages import CameraInfoTrack, add_tf_message, frame_from_messages, stamp_ns
 from shelfscan.tf import TfBuffer
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from shelfscan.errors import FrameError, SkipReason
@@ -16,17 +14,6 @@ DEPTH_ENCODINGS: dict[str, tuple[str, float]] = {
     "32FC1": ("f4", 1.0),
 }
 MAX_IMAGE_SIDE = 16384  # pixels: larger is a corrupt header, not a depth camera
-
-
-@dataclass(frozen=True)
-class DepthFrame:
-    depth_m: np.ndarray  # (H, W) float32, NaN where there is no valid return
-    camera: PinholeCamera
-    stamp_ns: int
-    frame_id: str
-    # What approaches derive from this image alone (KinectFusion's filtered pyramid), kept with a
-    # frame that is replayed again (replay.RecordingCache); None: the frame is used once.
-    derived: dict | None = field(default=None, compare=False, repr=False)
 
 
 def decode_depth(*, encoding: str, height: int, width: int, step: int, is_bigendian: bool, data) -> np.ndarray:

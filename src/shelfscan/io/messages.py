@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from shelfscan.errors import FrameError, SkipReason
+from shelfscan.frames import DepthFrame
 from shelfscan.geometry import PinholeCamera
-from shelfscan.io.images import DepthFrame, camera_from_info, decode_depth, require_depth
+from shelfscan.io.images import camera_from_info, decode_depth, require_depth
 from shelfscan.tf import TfBuffer
 from shelfscan.tf.buffer import BadTransform
 

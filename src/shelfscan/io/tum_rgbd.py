@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 
 from shelfscan.errors import FrameError, InputError, SkipReason
+from shelfscan.frames import DepthFrame
 from shelfscan.geometry import PinholeCamera
 from shelfscan.io import tum
-from shelfscan.io.images import DepthFrame, require_depth
+from shelfscan.io.images import require_depth
 from shelfscan.io.tum import associate
 
 DEPTH_SCALE = 5000.0  # PNG units per metre

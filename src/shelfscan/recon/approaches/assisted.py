@@ -7,7 +7,7 @@ import numpy as np
 from shelfscan import geometry
 from shelfscan.compartment import Compartment
 from shelfscan.config import AssistedParams, FrontMap, UpdateRule
-from shelfscan.io.images import DepthFrame
+from shelfscan.frames import DepthFrame
 from shelfscan.recon.approaches.base import Tracked
 from shelfscan.recon.grid import VoxelGrid
 from shelfscan.recon.occupancy import integrate_points

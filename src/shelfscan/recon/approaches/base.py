@@ -18,7 +18,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from shelfscan.compartment import Compartment
-from shelfscan.io.images import DepthFrame
+from shelfscan.frames import DepthFrame
 from shelfscan.recon.grid import VoxelGrid
 
 

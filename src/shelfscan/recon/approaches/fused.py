@@ -16,7 +16,7 @@ from shelfscan import geometry
 from shelfscan.compartment import Compartment
 from shelfscan.config import FusedParams
 from shelfscan.errors import FrameSkipped, SkipReason
-from shelfscan.io.images import DepthFrame
+from shelfscan.frames import DepthFrame
 from shelfscan.recon.anchor import TfAnchor, structure_offset
 from shelfscan.recon.approaches.base import Tracked
 from shelfscan.recon.approaches.kinfu import (

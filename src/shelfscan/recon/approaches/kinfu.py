@@ -15,8 +15,8 @@ from shelfscan import geometry
 from shelfscan.compartment import Compartment
 from shelfscan.config import FrontMap, KinfuParams, ProjectionMethod
 from shelfscan.errors import FrameSkipped, SkipReason, TrackingLost
+from shelfscan.frames import DepthFrame
 from shelfscan.geometry import PinholeCamera
-from shelfscan.io.images import DepthFrame
 from shelfscan.recon.approaches.base import Tracked
 from shelfscan.recon.grid import VoxelGrid
 from shelfscan.recon.projection import direct_projection, project_points
