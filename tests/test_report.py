@@ -36,10 +36,11 @@ def test_report_has_every_thesis_table_and_figure(report):
         assert f"Table {number}:" in page
     assert page.count("<table>") == 12  # Tables 4.1-4.9, the drift table, pick success and its ATE classes
     pick = page[page.index("Box detection and pick success") :]
-    assert "pick success, faces [%]" in pick and "ATE &lt; 5 cm class predict" in pick
+    assert "pick success, faces, map alone [%]" in pick and "ATE &lt; 5 cm class predict" in pick
+    assert "pick success, faces, with articles [%]" in pick
     assert "<th>ATE &lt; 5 cm</th>" in pick  # the class row, escaped
     assert all(
-        f"<tr class='pick'><th>{a}</th><td>10 mm</td>" in pick for a in ("assisted (hits)", "kinfu")
+        f"<tr class='pick'><th>{a}, subvoxel</th><td>10 mm</td>" in pick for a in ("assisted (hits)", "kinfu")
     )  # the grid's approaches
     for figure in (
         "fig4_1_mismatch.png",

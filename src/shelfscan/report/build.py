@@ -25,6 +25,8 @@ from shelfscan.compartment import Compartment
 from shelfscan.errors import InputError
 from shelfscan.io.outputs import save_projection_png
 from shelfscan.recon.approaches import APPROACHES
+from shelfscan.report.picking import mean as _mean
+from shelfscan.report.picking import pick_section
 from shelfscan.sweep.runner import REFERENCE_APPROACH
 from shelfscan.sweep.store import Store
 from shelfscan.sweep.thesis_tables import ARRANGEMENT_ROWS, AXIS_VALUES, FIGURES, TABLES
@@ -71,11 +73,6 @@ def run_caption(row: dict) -> str:
     if row["approach"] == "kinfu" and params.get("icp_iterations"):
         parts.append("ICP " + "-".join(map(str, params["icp_iterations"])))
     return ", ".join(parts)
-
-
-def _mean(values):
-    values = [v for v in values if v is not None and np.isfinite(v)]
-    return float(np.mean(values)) if values else None
 
 
 class Report:
@@ -425,55 +422,6 @@ class Report:
         points.append(self._drift_sentence())
         return "<ul>" + "".join(f"<li>{html.escape(p)}</li>" for p in points) + "</ul>"
 
-    def pick_success(self) -> str:
-        """Box detection on each run's map (evaluation/boxes.py): pick success by approach, voxel size
-        and downsampling, and how the thesis's ATE < 5 cm class predicts it."""
-        rows = [r for r in self.rows if r.get("pick_success") is not None]
-        if not rows:
-            return "<p class='note'>This store has no detection scores (made before they existed).</p>"
-        groups: dict[tuple, list[dict]] = {}
-        for r in rows:
-            # Assisted's update rule changes its maps: binary and hits are told apart
-            label = r["approach"] + (f" ({r['params']['update']})" if "update" in r["params"] else "")
-            groups.setdefault((label, r["params"].get("voxel_size_m"), r.get("downsample") or 1), []).append(r)
-        order = {a: n for n, a in enumerate(self.approaches)}
-        body = []
-        for (approach, voxel, downsample), group in sorted(
-            groups.items(), key=lambda kv: (order.get(kv[0][0].split(" ")[0], 99), kv[0][0], kv[0][1] or 0, kv[0][2])
-        ):
-            cells = [
-                f"<td>{_mean([r[k] for r in group]) * 100:.1f}</td>"
-                for k in ("pick_success", "region_pick_success", "box_recall", "box_precision")
-            ]
-            voxel_text = f"{voxel * 1e3:g} mm" if voxel else "–"
-            body.append(
-                f"<tr class='pick'><th>{html.escape(approach)}</th><td>{voxel_text}</td><td>1 in {downsample}</td>"
-                f"<td>{len(group)}</td>{''.join(cells)}</tr>"
-            )
-        table = (
-            "<table><tr><th>approach</th><th>voxel</th><th>downsampling</th><th>runs</th>"
-            "<th>pick success, faces [%]</th><th>pick success, regions [%]</th><th>recall [%]</th>"
-            f"<th>precision [%]</th></tr>{''.join(body)}</table>"
-        )
-        classes = []
-        for label, test in (("ATE < 5 cm", lambda a: a < 0.05), ("ATE ≥ 5 cm", lambda a: a >= 0.05)):
-            members = [r for r in rows if r["ate_true_m"] is not None and test(r["ate_true_m"])]
-            if members:
-                every = np.mean([r["pick_success"] >= 1.0 for r in members]) * 100
-                classes.append(
-                    f"<tr><th>{html.escape(label)}</th><td>{len(members)}</td>"
-                    f"<td>{_mean([r['pick_success'] for r in members]) * 100:.1f}</td><td>{every:.1f}</td></tr>"
-                )
-        return (
-            "<p class='note'>The reference detector (shelfscan detect) on each run's map, scored against the "
-            "scene's visible box faces: a face is pickable when its pick point lies within the tolerance "
-            "(10 mm) in x, z and depth. Faces: every box its own face; regions: touching faces at one depth "
-            "merged (the map alone cannot part them).</p>"
-            f"{table}<h3>Does the thesis's ATE &lt; 5 cm class predict pick success?</h3>"
-            "<table><tr><th>class (true ATE)</th><th>runs</th><th>mean pick success [%]</th>"
-            f"<th>runs picking every box [%]</th></tr>{''.join(classes)}</table>"
-        )
-
     def build(self) -> Path:
         sections = [f"<h2>Summary</h2>{self.summary()}", "<h2>Trajectory error (Tables 4.1–4.6)</h2>"]
         sections += [self.table_html(n) for n in ("4.1", "4.2", "4.3", "4.4", "4.5", "4.6")]
@@ -489,7 +437,7 @@ class Report:
             "<h2>Artificial tf drift (Fig. 4.7)</h2>",
             self.fig_drift(),
             "<h2>Box detection and pick success (not in the thesis)</h2>",
-            self.pick_success(),
+            pick_section(self.rows, self.approaches),
         ]
         counts = ", ".join(f"{sum(r['approach'] == a for r in self.rows)} {a}" for a in self.approaches)
         drifted = sum(r["tf_drift_z_m_per_s"] != 0.0 for r in self.drift_rows)
