@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 
 ROS2_VENV := .venv-ros2
 
-.PHONY: demo test lint fuzz ros2 bench-tum bench-ros2 bench-detect bench-picking bench-pick-grid bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
+.PHONY: demo test lint fuzz ros2 bench-tum bench-ros2 bench-detect bench-articles bench-picking bench-pick-grid bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON_SYS) -m venv --system-site-packages $(VENV)
@@ -72,6 +72,11 @@ bench-ros2: $(STAMP) ros2
 # box detection's ms per compartment map (budget 5 ms at 4 mm)
 bench-detect: $(STAMP)
 	$(PY) bench/detect.py
+
+# the sub-voxel map against the quantised one (map error, projection ms) and pick success with and
+# without articles: Fused and Assisted 4 mm on the 28 thesis scans and the stored-article arrangements
+bench-articles: $(STAMP)
+	$(PY) bench/articles.py
 
 # pick success per approach and voxel size on the thesis set and the detection arrangements
 bench-picking: $(STAMP)

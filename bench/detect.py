@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
+from shelfscan.config import FrontMap
 from shelfscan.detection.boxes import detect_boxes
 from shelfscan.recon.grid import VoxelGrid
 from shelfscan.sim.scene import ARRANGEMENTS, PICKING_ARRANGEMENTS, SceneParams, analytic_projection, build_scene
@@ -42,7 +43,8 @@ def main() -> int:
         "",
         f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
         "command: `make bench-detect` (bench/detect.py). Median of "
-        f"{REPEATS} runs per map; baseline: scipy.ndimage.label of the same map, same run.",
+        f"{REPEATS} runs per map (the analytic sub-voxel map of each arrangement with 1 mm noise and 2 % "
+        "dropped cells, the scene's articles given); baseline: scipy.ndimage.label of the same map, same run.",
         "",
         "| voxel | maps | detect ms (median over maps) | detect ms (max) | label ms (median) | ratio |",
         "|---|---:|---:|---:|---:|---:|",
@@ -51,9 +53,10 @@ def main() -> int:
         detect_ms, label_ms = [], []
         for arrangement in ARRANGEMENTS + PICKING_ARRANGEMENTS:
             scene = build_scene(arrangement, SceneParams(), np.random.default_rng(1))
-            compartment = scene.params.compartment
+            compartment = scene.compartment  # with its articles: the detector parts regions by them
             grid = VoxelGrid.for_compartment(compartment, voxel)
-            D = analytic_projection(scene, voxel) + rng.normal(0, 0.001, grid.projection_shape).astype(np.float32)
+            D = analytic_projection(scene, voxel, FrontMap.SUBVOXEL)
+            D += rng.normal(0, 0.001, grid.projection_shape).astype(np.float32)
             D[rng.random(D.shape) < 0.02] = grid.fall_through_m
             detect_ms.append(_median_ms(lambda D=D, grid=grid, c=compartment: detect_boxes(D, grid, c)))
             label_ms.append(_median_ms(lambda D=D, c=compartment: ndimage.label(D < c.depth_m - 0.03)))

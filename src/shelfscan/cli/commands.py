@@ -159,8 +159,10 @@ def cmd_evaluate(args) -> int:
         "within_voxel_analytic_interior",
         "travel_estimated_m",
         "travel_true_m",
+        "map_error_rms_mm",
         "box_recall",
         "pick_success",
+        "pick_success_articles",
     ]
     if args.reference:
         columns.append("mismatch_reference")

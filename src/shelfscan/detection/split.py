@@ -118,16 +118,21 @@ def match_article(width_m: float, height_m: float, articles: tuple[Article, ...]
     return article, n_x, n_z
 
 
-def _seam(mask: np.ndarray, depths: np.ndarray, at: float, window: int, axis: int, rule: StepRule):
-    """Where to cut near line `at` (the article multiple): the line the map supports best within
-    `window` lines, a depth step between the lines either side (>= rule.step_m), else a notch in the
-    outline (the lines' extent across changes by 2 cells or more), else `at` itself. (line, split)."""
+def _line_stats(mask: np.ndarray, depths: np.ndarray, axis: int):
+    """Per line along axis: its median depth, whether it has cells, and its first and last cell across."""
     lines = mask if axis == 0 else mask.T
-    n = lines.shape[0]
-    medians = line_medians(mask, depths, axis)
     present = lines.any(axis=1)
     first = np.where(present, lines.argmax(axis=1), -1)
     last = np.where(present, lines.shape[1] - 1 - lines[:, ::-1].argmax(axis=1), -1)
+    return line_medians(mask, depths, axis), present, first, last
+
+
+def _seam(stats, at: float, window: int, rule: StepRule):
+    """Where to cut near line `at` (the article multiple): the line the map supports best within
+    `window` lines, a depth step between the lines either side (>= rule.step_m), else a notch in the
+    outline (the lines' extent across changes by 2 cells or more), else `at` itself. (line, split)."""
+    medians, present, first, last = stats
+    n = len(medians)
     centre = int(round(at))
     best = None
     for c in range(max(centre - window, 1), min(centre + window, n - 1) + 1):
@@ -169,8 +174,9 @@ def split_by_article(
         cut_parts = []
         for part, _ in parts:
             rest, pieces, kinds = part, [], []
+            stats = _line_stats(part, depths, axis)  # the lines beyond a cut are the part's own
             for m in range(1, n):
-                at, kind = _seam(rest, depths, lo + m * size_cells, window, axis, rule)
+                at, kind = _seam(stats, lo + m * size_cells, window, rule)
                 piece, rest = _cut(rest, at, axis)
                 pieces.append(piece)
                 kinds.append(kind)
