@@ -6,7 +6,7 @@ process (the test suite's venv has ROS 1, whose module names the ROS 2 wheels sh
     python ros2_client.py hammer FRAME THREADS CALLS OUT.npz   calls from THREADS threads once an image is in
     python ros2_client.py detect FRAME                   the boxes of ~/detect_boxes
     python ros2_client.py reset FRAME
-    python ros2_client.py manage add|remove FRAME [W D H]
+    python ros2_client.py manage add|remove FRAME [W D H [NAME:W,D,H ...]]  (articles after the size)
     python ros2_client.py diagnostics TIMEOUT_S KEY...   the first /diagnostics holding every KEY
     python ros2_client.py latched TOPIC image|cloud TIMEOUT_S   one message of a transient-local topic
 
@@ -123,6 +123,8 @@ def main(argv: list[str]) -> dict:
                 "z_max_m": b.z_max_m,
                 "distance_m": b.distance_m,
                 "confidence": b.confidence,
+                "article": b.article,
+                "split": b.split,
                 "pick_point": [b.pick_point.x, b.pick_point.y, b.pick_point.z],
             }
             for b in reply.boxes
@@ -140,7 +142,17 @@ def main(argv: list[str]) -> dict:
         return {"success": reply.success, "message": reply.message}
     if command == "manage":
         action = {"add": ManageCompartments.Request.ADD, "remove": ManageCompartments.Request.REMOVE}[args[0]]
-        request = ManageCompartments.Request(action=action, frame_id=args[1], size=[float(v) for v in args[2:]])
+        from shelfscan_msgs.msg import Article
+
+        sizes = [v for v in args[2:] if ":" not in v]
+        articles = []
+        for text in (v for v in args[2:] if ":" in v):
+            name, dims = text.split(":")
+            w, d, h = (float(x) for x in dims.split(","))
+            articles.append(Article(name=name, width_m=w, depth_m=d, height_m=h))
+        request = ManageCompartments.Request(
+            action=action, frame_id=args[1], size=[float(v) for v in sizes], articles=articles
+        )
         reply = _call(node, ManageCompartments, f"{NODE}/manage_compartments", request)
         return {"success": reply.success, "message": reply.message, "active": list(reply.active_compartments)}
     if command == "diagnostics":

@@ -202,6 +202,12 @@ def test_reset_and_manage_compartments(node, ros2_env, tmp_path, smoke_dir):
     assert added["success"] and set(added["active"]) == {FRAME, "shelf_1"}
     refused = _client(ros2_env, "manage", "add", "shelf_1", 1.0, 1.0)
     assert not refused["success"] and "size" in refused["message"]
+    # articles: taken with the size, a bad one refused naming its field
+    stored = _client(ros2_env, "manage", "add", "shelf_3", 1.4, 0.5, 0.36, "shoebox:0.18,0.3,0.11")
+    assert stored["success"] and "shelf_3" in stored["active"], stored
+    bad = _client(ros2_env, "manage", "add", "shelf_4", 1.4, 0.5, 0.36, "shoebox:0.18,-0.3,0.11")
+    assert not bad["success"] and "articles[0].size[1]" in bad["message"], bad
+    assert _client(ros2_env, "manage", "remove", "shelf_3")["success"]
     assert _call(ros2_env, tmp_path, "shelf_1")[0]["images_integrated"] == 0
     assert _call(ros2_env, tmp_path)[0]["images_integrated"] > 0
     assert _client(ros2_env, "reset", FRAME)["success"]

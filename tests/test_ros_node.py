@@ -207,15 +207,24 @@ def test_bag_played_twice_resets_and_reports(node, ros_env, smoke_dir):
 def test_reset_and_manage_compartments(node, ros_env, smoke_dir):
     _play(ros_env, smoke_dir / f"{NAME}.bag", "--rate", "4")
     manage = rospy.ServiceProxy("/scene_aggregator/manage_compartments", srv.ManageCompartments)
-    added = manage(srv.ManageCompartmentsRequest.ADD, "shelf_1", [2.0, 0.6, 2.0])
+    added = manage(srv.ManageCompartmentsRequest.ADD, "shelf_1", [2.0, 0.6, 2.0], [])
     assert added.success and set(added.active_compartments) == {"shelf_1_c2", "shelf_1"}
-    assert not manage(srv.ManageCompartmentsRequest.ADD, "shelf_1", [1.0, 1.0]).success
+    assert not manage(srv.ManageCompartmentsRequest.ADD, "shelf_1", [1.0, 1.0], []).success
+    # articles: taken with the size, a bad one refused naming its field
+    from shelfscan_msgs.msg import Article
+
+    shoebox = Article(name="shoebox", width_m=0.18, depth_m=0.3, height_m=0.11)
+    assert manage(srv.ManageCompartmentsRequest.ADD, "shelf_3", [1.4, 0.5, 0.36], [shoebox]).success
+    bad = Article(name="shoebox", width_m=0.18, depth_m=float("nan"), height_m=0.11)
+    refused = manage(srv.ManageCompartmentsRequest.ADD, "shelf_4", [1.4, 0.5, 0.36], [bad])
+    assert not refused.success and "articles[0].size[1]" in refused.message, refused.message
+    assert manage(srv.ManageCompartmentsRequest.REMOVE, "shelf_3", [], []).success
     assert _call("shelf_1").images_integrated == 0
     reset = rospy.ServiceProxy("/scene_aggregator/reset_compartment", srv.ResetCompartment)
     assert _call().images_integrated > 0
     assert reset("shelf_1_c2").success
     assert _call().images_integrated == 0
-    assert manage(srv.ManageCompartmentsRequest.REMOVE, "shelf_1", []).active_compartments == ["shelf_1_c2"]
+    assert manage(srv.ManageCompartmentsRequest.REMOVE, "shelf_1", [], []).active_compartments == ["shelf_1_c2"]
 
 
 def test_rosservice_call_from_the_command_line(node, ros_env, smoke_dir):

@@ -35,6 +35,8 @@ class SkipReason(enum.StrEnum):
     TRACKING_JUMP = "tracking_jump"
     # the live node only
     QUEUE_FULL = "queue_full"
+    BEHIND = "behind"  # thinned to keep the latency bound (LiveParams.max_latency_s)
+    RESET = "reset"  # waiting when time jumped back and the models were cleared
 
 
 # Before anything was integrated these mean the recording itself is wrong (fatal, exit 2);

@@ -2,7 +2,11 @@
 
 Offline replay reads the whole tf first; live, the tf that covers an image's stamp arrives a little
 after the image. So an image waits here until tf has passed its stamp and its camera_info is known,
-or until it has waited long enough, and is then integrated (or skipped and counted). A stamp far
+or until it has waited long enough, and is then integrated (or skipped and counted). When the node
+falls behind (the oldest waiting image, with what integrating it costs, would pass max_latency_s),
+waiting images are skipped, never the newest: the node integrates the newest images it can, and
+as it falls behind by the same share of each image, the skipped ones spread evenly over the stream
+(the thesis's downsampling; counted as `behind`). A stamp far
 behind the newest one of its own stream (tf, camera_info or images: a bag played again) clears
 the tf history and the models. Streams are compared with themselves because a client library may
 deliver a backlog of one topic ahead of another's (ROS 2's executors take a message per topic in
@@ -13,6 +17,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import time
 from collections import Counter
 from dataclasses import dataclass
 from typing import ClassVar
@@ -38,8 +43,14 @@ class LiveParams:
     time_jump_s: float = 1.0  # a stamp this far behind the newest one means time went backwards
     tf_cache_s: float = 30.0
     camera_info_kept: int = 300
+    # receipt -> integrated: beyond this an image that a newer one follows is skipped (0: integrate
+    # every image, however far behind)
+    max_latency_s: float = 0.1
+    settle_s: float = 0.5  # a map request waits at most this for the images received before it
 
     RANGES: ClassVar[dict[str, str]] = {
+        "max_latency_s": "[0, 60]",
+        "settle_s": "[0, 60]",
         "wait_for_tf_s": "[0, 60]",
         "max_wait_wall_s": "[0, 600]",
         "time_jump_s": "(0, 3600]",
@@ -71,6 +82,10 @@ class LiveAggregator:
         self.resets = 0
         self.last_reset = ""
         self.problems: Counter = Counter()  # SkipReason -> count, across all compartments
+        self.handled = 0  # images integrated or skipped (a reset's waiting ones too), since the start
+        self.behind = 0  # of them skipped to keep the latency bound
+        self.cost_s = 0.0  # what integrating an image costs (a moving average of wall time)
+        self.integrated_received: list[float] = []  # the last poll's integrated images: their receipt times
         self._on_problem = on_problem or (lambda reason, message: None)  # a reason's first occurrence
         self._on_reset = on_reset or (lambda why: None)
 
@@ -126,15 +141,25 @@ class LiveAggregator:
                     return False
         return True
 
-    def poll(self, wall_s: float) -> int:
-        """Integrate every pending image that is ready, oldest first; returns how many were handled."""
+    def poll(self, wall_s: float, max_images: int | None = None) -> int:
+        """Integrate the pending images that are ready, oldest first (at most max_images), skipping
+        those the latency bound leaves behind; returns how many were handled."""
         handled = 0
-        while self.pending:
+        self.integrated_received = []
+        while self.pending and (max_images is None or handled < max_images):
             msg, stamp, received = self.pending[0]
             if not self._ready(msg, stamp, wall_s - received):
                 break
             self.pending.popleft()
             handled += 1
+            bound = self.live.max_latency_s
+            if bound > 0 and self.pending and wall_s - received + self.cost_s > bound:
+                message = f"image at {stamp / S:.3f} s skipped: {wall_s - received:.3f} s behind its receipt"
+                self.behind += 1
+                self._problem(SkipReason.BEHIND, message)
+                self.aggregator.skip_frame(SkipReason.BEHIND, message)
+                continue
+            start = time.perf_counter()
             try:
                 frame = frame_from_messages(msg, self.cameras.at(stamp))
             except FrameError as err:
@@ -143,9 +168,16 @@ class LiveAggregator:
                 continue
             for failure in self.aggregator.process(frame):
                 self._problem(failure.reason, str(failure))
+            self.integrated_received.append(received)
+            cost = time.perf_counter() - start
+            self.cost_s = cost if self.cost_s == 0.0 else 0.8 * self.cost_s + 0.2 * cost
+        self.handled += handled
         return handled
 
     def reset_all(self, why: str) -> None:
+        for _, stamp, _ in self.pending:  # counted, never lost silently
+            self.aggregator.skip_frame(SkipReason.RESET, f"image at {stamp / S:.3f} s waiting when {why}")
+        self.handled += len(self.pending)
         self.tf.clear(keep_static=True)
         self.cameras.clear()
         self.pending.clear()

@@ -3,8 +3,11 @@ integration thread over LiveAggregator, the services' logic, the diagnostics' va
 projection's image layout. Each node is a shell that turns these into its own messages.
 
 One worker thread applies every message in arrival order (tf, camera_info, images), all that are
-queued before it integrates; the client library's callbacks only queue. Services take the
-aggregator's lock, so a reply is a consistent snapshot; images arriving meanwhile wait (up to
+queued before it integrates an image, and again before the next; the client library's callbacks
+only queue. So the live layer always knows the newest image when it decides to skip one that the
+latency bound leaves behind (LiveParams.max_latency_s). Services take the aggregator's lock, so a
+reply is a consistent snapshot; a map request first waits (at most settle_s) until every image
+received before it has been integrated or skipped. Images arriving meanwhile wait (up to
 `queue_size` of them; beyond it the oldest are dropped and counted).
 """
 
@@ -97,6 +100,7 @@ class NodeCore:
         self.lost: Counter = Counter()  # messages the transport dropped before the node took them
         self.latency_s: list[float] = []  # image received -> integrated, the newest ones
         self._stop = threading.Event()
+        self.resetting = threading.Event()
         self.worker = threading.Thread(target=self._work, name="integration", daemon=True)
         self.worker.start()
 
@@ -137,22 +141,26 @@ class NodeCore:
 
     def _work(self) -> None:
         """Apply every queued message (cheap: tf into the buffer, images onto the pending list),
-        then integrate what is ready: an image never waits for tf that has arrived but still
-        stands in the queue behind it (when integration falls behind, the tf it needs would)."""
+        then integrate what is ready, one image at a time with what arrived meanwhile applied in
+        between: an image never waits for tf that has arrived but still stands in the queue behind
+        it, and the newest image is known when an older one is skipped."""
         while not self._stop.is_set():
             try:
                 batch = [self.events.get(timeout=0.05)]
             except queue.Empty:
                 self._poll()
                 continue
-            while len(batch) < self.settings.queue_size:
-                try:
-                    batch.append(self.events.get_nowait())
-                except queue.Empty:
-                    break
-            for kind, msg, wall in batch:
-                self._apply(kind, msg, wall)
+            self._apply_all(batch)
             self._poll()
+
+    def _apply_all(self, batch: list) -> None:
+        while len(batch) < self.settings.queue_size:
+            try:
+                batch.append(self.events.get_nowait())
+            except queue.Empty:
+                break
+        for kind, msg, wall in batch:
+            self._apply(kind, msg, wall)
 
     def _apply(self, kind: str, msg, wall: float) -> None:
         live = self.live
@@ -170,11 +178,37 @@ class NodeCore:
             self.log("error", f"{NODE_NAME}: {kind} message not used: {err}")
 
     def _poll(self) -> None:
-        received = [wall for _, _, wall in self.live.pending]
-        handled = self.live.poll(time.monotonic())
-        if handled:
+        while not self._stop.is_set() and self.live.poll(time.monotonic(), max_images=1):
             now = time.monotonic()
-            self.latency_s = (self.latency_s + [now - wall for wall in received[:handled]])[-1000:]
+            self.latency_s = (self.latency_s + [now - wall for wall in self.live.integrated_received])[-1000:]
+            self._apply_all([])  # what arrived while it integrated
+
+    # --- the reply's wait --------------------------------------------------------------------
+    @property
+    def images_accounted(self) -> int:
+        """Images received that are integrated, skipped or dropped (none still waiting)."""
+        return self.live.handled + self.dropped
+
+    def settle(self) -> bool:
+        """Wait (at most settle_s) until every image received so far is integrated or skipped;
+        whether it came to that."""
+        target = self.received["image"]
+        deadline = time.monotonic() + self.settings.live.settle_s
+        while self.images_accounted < target:
+            if time.monotonic() >= deadline or not self.worker.is_alive():
+                return False
+            time.sleep(0.002)
+        return True
+
+    def stream_counts(self, frame_id: str) -> dict[str, int]:
+        """The reply's counts for one compartment since its last reset: images integrated, skipped
+        (every reason) and skipped to keep the latency bound."""
+        state = self.aggregator.states[frame_id]
+        return {
+            "integrated": state.frames_integrated,
+            "skipped": int(sum(state.skipped.values())),
+            "behind": int(state.skipped.get(SkipReason.BEHIND, 0)),
+        }
 
     def shutdown(self) -> None:
         self._stop.set()
@@ -186,11 +220,36 @@ class NodeCore:
 
     def reset(self, frame_id: str) -> tuple[bool, str]:
         """Empty one compartment's model, or every model for an empty frame id."""
+        self.resetting.set()
         try:
             self.aggregator.reset(frame_id.lstrip("/") or None)
         except ShelfscanError as err:
             return False, str(err)
+        finally:
+            self.resetting.clear()
         return True, ""
+
+    def map_request(self, frame_id: str) -> tuple[Snapshot, dict[str, int], str]:
+        """(snapshot, stream counts, message) for a map request: refused at once during a reset or
+        for an unknown compartment (ShelfscanError); else once every image received before the
+        request is integrated or skipped (at most settle_s: the message says when some still wait)."""
+        frame_id = frame_id.lstrip("/")
+        if self.resetting.is_set():
+            raise ShelfscanError("a reset is in progress: ask again once it is done")
+        if frame_id not in self.aggregator.states:
+            raise ShelfscanError(
+                f"compartment '{frame_id}' is not active (active: {', '.join(self.aggregator.states)})"
+            )
+        waiting = (
+            ""
+            if self.settle()
+            else (
+                f"{self.received['image'] - self.images_accounted} image(s) received before the request still "
+                f"waiting after settle_s = {self.settings.live.settle_s} s"
+            )
+        )
+        snapshot = self.aggregator.snapshot(frame_id)
+        return snapshot, self.stream_counts(frame_id), waiting
 
     def manage(self, action: int, frame_id: str, size, articles=()) -> tuple[bool, str, list[str]]:
         """ADD a compartment of size [width, depth, height] m (with the articles it stores:
@@ -210,14 +269,15 @@ class NodeCore:
             return False, str(err), list(agg.states)
         return True, "", list(agg.states)
 
-    def detect(self, frame_id: str) -> tuple[Snapshot, list[BoxFace]]:
-        """The box faces of one compartment's current map (a consistent snapshot)."""
+    def detect(self, frame_id: str) -> tuple[Snapshot, dict[str, int], str, list[BoxFace]]:
+        """The box faces of one compartment's map, as map_request gives it."""
         frame_id = frame_id.lstrip("/")
-        snapshot = self.aggregator.snapshot(frame_id)
+        snapshot, counts, message = self.map_request(frame_id)
         compartment = self.compartment(frame_id)
         grid = VoxelGrid.for_compartment(compartment, self.aggregator.params.voxel_size_m)
         front_map = self.aggregator.params.front_map
-        return snapshot, detect_boxes(snapshot.projection, grid, compartment, self.settings.detect, front_map=front_map)
+        faces = detect_boxes(snapshot.projection, grid, compartment, self.settings.detect, front_map=front_map)
+        return snapshot, counts, message, faces
 
     def pick_point_C(self, frame_id: str, face: BoxFace) -> tuple[float, float, float]:
         """A face's pick point as a point of the compartment frame (y: the face's plane)."""
@@ -233,11 +293,14 @@ class NodeCore:
             ("resets", str(self.live.resets)),
             ("last_reset", self.live.last_reset),
             ("waiting", str(len(self.live.pending))),
+            ("skipped_behind", str(self.live.behind)),
+            ("integration_ms", f"{self.live.cost_s * 1e3:.1f}"),
         ]
         if self.latency_s:
             latency_ms = np.asarray(self.latency_s) * 1e3
             common += [
                 ("latency_ms_median", f"{np.median(latency_ms):.1f}"),
+                ("latency_ms_p95", f"{np.percentile(latency_ms, 95):.1f}"),
                 ("latency_ms_max", f"{latency_ms.max():.1f}"),
             ]
         common += [("lost_" + k, str(v)) for k, v in sorted(self.lost.items())]

@@ -57,10 +57,11 @@ class SceneAggregatorNode:
         response = ReqAggSceneDataResponse()
         frame_id = request.compartment_frame_id.lstrip("/")
         try:
-            snapshot = self.core.aggregator.snapshot(frame_id)
+            snapshot, counts, message = self.core.map_request(frame_id)
         except ShelfscanError as err:
             response.success, response.message = False, str(err)
             return response
+        response.images_skipped, response.images_skipped_behind = counts["skipped"], counts["behind"]
         image = response.projection
         _fill_image(image, projection_image(snapshot.projection))
         image.header.frame_id = frame_id
@@ -73,7 +74,7 @@ class SceneAggregatorNode:
         size.x, size.y, size.z = c.width_m, c.depth_m, c.height_m
         response.images_integrated = snapshot.frames_integrated
         response.resets = self.core.live.resets
-        response.success, response.message = True, ""
+        response.success, response.message = True, message
         self._publish_picture(frame_id, snapshot.projection, snapshot.frames_integrated)
         return response
 
@@ -98,10 +99,16 @@ class SceneAggregatorNode:
 
         frame_id = request.compartment_frame_id.lstrip("/")
         try:
-            snapshot, faces = self.core.detect(frame_id)
+            snapshot, counts, message, faces = self.core.detect(frame_id)
         except ShelfscanError as err:
             return DetectBoxesResponse(success=False, message=str(err))
-        response = DetectBoxesResponse(success=True, message="", images_integrated=snapshot.frames_integrated)
+        response = DetectBoxesResponse(
+            success=True,
+            message=message,
+            images_integrated=snapshot.frames_integrated,
+            images_skipped=counts["skipped"],
+            images_skipped_behind=counts["behind"],
+        )
         if snapshot.last_stamp_ns is not None:
             response.last_image_stamp = self.rospy.Time(nsecs=snapshot.last_stamp_ns)
         for face in faces:

@@ -165,10 +165,11 @@ class SceneAggregatorNode2:
     def _serve_projection(self, request, response):
         frame_id = request.compartment_frame_id.lstrip("/")
         try:
-            snapshot = self.core.aggregator.snapshot(frame_id)
+            snapshot, counts, message = self.core.map_request(frame_id)
         except ShelfscanError as err:
             response.success, response.message = False, str(err)
             return response
+        response.images_skipped, response.images_skipped_behind = counts["skipped"], counts["behind"]
         response.projection = _image_msg(projection_image(snapshot.projection))
         response.projection.header.frame_id = frame_id
         if snapshot.last_stamp_ns is not None:
@@ -180,7 +181,7 @@ class SceneAggregatorNode2:
         size.x, size.y, size.z = c.width_m, c.depth_m, c.height_m
         response.images_integrated = snapshot.frames_integrated
         response.resets = self.core.live.resets
-        response.success, response.message = True, ""
+        response.success, response.message = True, message
         return response
 
     def _serve_reset(self, request, response):
@@ -199,12 +200,13 @@ class SceneAggregatorNode2:
 
         frame_id = request.compartment_frame_id.lstrip("/")
         try:
-            snapshot, faces = self.core.detect(frame_id)
+            snapshot, counts, message, faces = self.core.detect(frame_id)
         except ShelfscanError as err:
             response.success, response.message = False, str(err)
             return response
-        response.success, response.message = True, ""
+        response.success, response.message = True, message
         response.images_integrated = snapshot.frames_integrated
+        response.images_skipped, response.images_skipped_behind = counts["skipped"], counts["behind"]
         if snapshot.last_stamp_ns is not None:
             response.last_image_stamp = time_msg(snapshot.last_stamp_ns)
         for face in faces:
