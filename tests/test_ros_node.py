@@ -260,3 +260,40 @@ def test_a_nan_tf_and_a_malformed_image_are_counted_and_the_node_goes_on(node, r
     assert node.poll() is None  # still running
     reply = _call()
     assert 40 <= reply.images_integrated <= 48  # the broken image, and any the refused tf left uncovered
+
+
+@pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_the_node_waiting_for_its_master_stops_on_a_signal_with_one_line(tmp_path, sig, status):
+    """No master at ROS_MASTER_URI: the node says it waits; a signal ends it with one line, the
+    exit status 128 + the signal, no traceback."""
+    config = tmp_path / "node.yaml"
+    config.write_text("approach: assisted\ncompartments: [{frame_id: c, size: [1.4, 0.5, 0.36]}]\n")
+    env = {
+        **os.environ,
+        "ROS_MASTER_URI": f"http://127.0.0.1:{_free_port()}",  # nothing listens there
+        "ROS_HOSTNAME": "127.0.0.1",
+        "ROS_HOME": str(tmp_path),
+        "PYTHONPATH": str(ROOT / "build" / "ros" / "python"),
+    }
+    proc = subprocess.Popen(
+        [str(Path(sys.executable).with_name("shelfscan")), "node", "--config", str(config)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        said = ""
+        while "waiting for the ROS master" not in said and time.monotonic() < deadline:
+            said += proc.stderr.readline()
+        assert "waiting for the ROS master" in said, said
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == status, err
+    assert "Traceback" not in err and err.strip().splitlines() == [
+        f"scene_aggregator: stopped by {signal.Signals(sig).name} while waiting for the ROS master at "
+        f"{env['ROS_MASTER_URI']}"
+    ], err

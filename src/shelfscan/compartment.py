@@ -20,6 +20,8 @@ from shelfscan.errors import InputError
 from shelfscan.files import load_yaml
 
 COMPARTMENT_KEYS = ("frame_id", "size", "articles")
+MAX_SIDE_M = 100.0  # a compartment (or article) side beyond this is a typo or a hostile request, no shelf
+MAX_NAME_CHARS = 256
 ARTICLE_KEYS = ("name", "size")
 
 
@@ -72,6 +74,8 @@ def _size(value: Any, where: str) -> tuple[float, float, float]:
     if not isinstance(value, (list, tuple)) or len(value) != 3:
         raise InputError(f"{where}: expected [width, depth, height] in metres, got {value!r}")
     width, depth, height = (_positive_float(v, f"{where}[{i}]") for i, v in enumerate(value))
+    if max(width, depth, height) > MAX_SIDE_M:
+        raise InputError(f"{where}: each side at most {MAX_SIDE_M:g} m, got {[width, depth, height]}")
     return width, depth, height
 
 
@@ -94,8 +98,10 @@ def parse_articles(value: Any, where: str) -> tuple[Article, ...]:
             raise InputError(f"{at}: expected a mapping with 'name' and 'size', got {entry!r}")
         _known_keys(entry, ARTICLE_KEYS, at)
         name = entry.get("name")
-        if not isinstance(name, str) or not name.strip() or len(name) > 256:
-            raise InputError(f"{at}.name: expected a non-empty name of at most 256 characters, got {name!r:.80}")
+        if not isinstance(name, str) or not name.strip() or len(name) > MAX_NAME_CHARS:
+            raise InputError(
+                f"{at}.name: expected a non-empty name of at most {MAX_NAME_CHARS} characters, got {name!r:.80}"
+            )
         if any(a.name == name for a in articles):
             raise InputError(f"{at}.name: '{name}' is listed twice")
         articles.append(Article(name, *_size(entry.get("size"), f"{at}.size")))
@@ -117,8 +123,11 @@ def parse_compartments(data: Any, source: str) -> list[Compartment]:
             raise InputError(f"{where}: expected a mapping with 'frame_id' and 'size'")
         _known_keys(entry, COMPARTMENT_KEYS, where)
         frame_id = entry.get("frame_id")
-        if not isinstance(frame_id, str) or not frame_id.strip():
-            raise InputError(f"{where}.frame_id: expected a non-empty frame name, got {frame_id!r}")
+        if not isinstance(frame_id, str) or not frame_id.strip() or len(frame_id) > MAX_NAME_CHARS:
+            raise InputError(
+                f"{where}.frame_id: expected a non-empty frame name of at most {MAX_NAME_CHARS} characters, "
+                f"got {frame_id!r:.80}"
+            )
         frame_id = frame_id.lstrip("/")
         if frame_id in seen:
             raise InputError(f"{where}.frame_id: '{frame_id}' is listed twice")

@@ -4,9 +4,9 @@ Offline replay reads the whole tf first; live, the tf that covers an image's sta
 after the image. So an image waits here until tf has passed its stamp and its camera_info is known,
 or until it has waited long enough, and is then integrated (or skipped and counted). When the node
 falls behind (the oldest waiting image, with what integrating it costs, would pass max_latency_s),
-waiting images are skipped, never the newest: the node integrates the newest images it can, and
-as it falls behind by the same share of each image, the skipped ones spread evenly over the stream
-(the thesis's downsampling; counted as `behind`). A stamp far
+it is skipped where a newer one is ready, so the newest waiting image never is: the node integrates
+the newest images it can, and as it falls behind by the same share of each image, the skipped ones
+spread evenly over the stream (the thesis's downsampling; counted as `behind`). A stamp far
 behind the newest one of its own stream (tf, camera_info or images: a bag played again) clears
 the tf history and the models. Streams are compared with themselves because a client library may
 deliver a backlog of one topic ahead of another's (ROS 2's executors take a message per topic in
@@ -141,6 +141,16 @@ class LiveAggregator:
                     return False
         return True
 
+    def _behind(self, wall_s: float, received: float) -> bool:
+        """Whether the image just taken (received at `received`) is to be skipped: a newer one is
+        ready to take its place, and waiting and integrating it would pass the latency bound. (An
+        image only waiting for its tf is not the node falling behind: nothing newer is ready.)"""
+        bound = self.live.max_latency_s
+        if bound <= 0 or not self.pending or wall_s - received + self.cost_s <= bound:
+            return False
+        msg, stamp, newer_received = self.pending[0]
+        return self._ready(msg, stamp, wall_s - newer_received)
+
     def poll(self, wall_s: float, max_images: int | None = None) -> int:
         """Integrate the pending images that are ready, oldest first (at most max_images), skipping
         those the latency bound leaves behind; returns how many were handled."""
@@ -152,8 +162,7 @@ class LiveAggregator:
                 break
             self.pending.popleft()
             handled += 1
-            bound = self.live.max_latency_s
-            if bound > 0 and self.pending and wall_s - received + self.cost_s > bound:
+            if self._behind(wall_s, received):
                 message = f"image at {stamp / S:.3f} s skipped: {wall_s - received:.3f} s behind its receipt"
                 self.behind += 1
                 self._problem(SkipReason.BEHIND, message)

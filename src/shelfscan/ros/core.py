@@ -265,7 +265,7 @@ class NodeCore:
                 agg.remove_compartment(frame_id.lstrip("/"))
             else:
                 raise ShelfscanError(f"action: {action} is neither ADD ({ADD}) nor REMOVE ({REMOVE})")
-        except ShelfscanError as err:
+        except (ShelfscanError, ValueError, MemoryError) as err:  # an untrusted request never stops the node
             return False, str(err), list(agg.states)
         return True, "", list(agg.states)
 

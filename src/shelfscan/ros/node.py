@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 
@@ -159,6 +160,37 @@ def _fill_image(msg, layout: ImageLayout) -> None:
         setattr(msg, name, value)
 
 
+def _wait_for_master(poll_s: float = 0.5) -> int:
+    """Wait for the ROS master (rospy.init_node would, but a signal then ends it in a traceback);
+    SIGINT or SIGTERM meanwhile: one line, and the exit status 128 + the signal's number (else 0)."""
+    import os
+    import signal
+    import sys
+
+    import rosgraph
+
+    got: list[int] = []
+    previous = {
+        sig: signal.signal(sig, lambda signum, _frame: got.append(signum)) for sig in (signal.SIGINT, signal.SIGTERM)
+    }
+    uri = os.environ.get("ROS_MASTER_URI", "http://localhost:11311")
+    try:
+        said = False
+        while not got and not rosgraph.is_master_online():
+            if not said:
+                print(f"{NODE_NAME}: waiting for the ROS master at {uri}", file=sys.stderr, flush=True)
+                said = True
+            time.sleep(poll_s)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if got:
+        name = signal.Signals(got[0]).name
+        print(f"{NODE_NAME}: stopped by {name} while waiting for the ROS master at {uri}", file=sys.stderr)
+        return 128 + got[0]
+    return 0
+
+
 def run_node(config_path=None) -> int:
     try:
         import rospy
@@ -168,6 +200,9 @@ def run_node(config_path=None) -> int:
         import shelfscan_msgs.srv  # noqa: F401
     except ImportError as err:
         raise ShelfscanError("the shelfscan_msgs service module is not generated; run `make ros`") from err
+    stopped = _wait_for_master()
+    if stopped:
+        return stopped
     rospy.init_node(NODE_NAME)
     settings = load_settings(config_path, rospy.get_param("~", {}))
     if not settings.compartments:

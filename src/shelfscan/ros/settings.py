@@ -40,6 +40,8 @@ KEYS = {
     "sensor_reliability",
 }
 SENSOR_RELIABILITY = ("auto", "reliable", "best_effort")
+# every ROS 2 node has these parameters of ROS 2's own (qos_overrides.TOPIC.*: a publisher's QoS)
+ROS2_OWN_PARAMETERS = ("use_sim_time", "start_type_description_service", "qos_overrides")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -94,13 +96,18 @@ def parse_settings(data: Mapping, source: str) -> NodeSettings:
 
 def from_ros2_parameters(flat: Mapping[str, Any]) -> tuple[str | None, dict]:
     """ROS 2's dotted parameter names (`parameters.voxel_size_m`, `compartments.FRAME.size`) as the
-    settings mapping; returns (the `config` parameter, the mapping). Other names (use_sim_time,
-    qos_overrides...) are ROS 2's own and left out."""
+    settings mapping; returns (the `config` parameter, the mapping). ROS 2's own (use_sim_time,
+    qos_overrides...) are left out; any other name is a typo, refused naming the known ones."""
     nested: dict = {}
     for name, value in flat.items():
         head, *rest = name.split(".")
-        if head not in KEYS:
+        if head in ROS2_OWN_PARAMETERS or head == "config":
             continue
+        if head not in KEYS:
+            known = ", ".join(sorted(KEYS | {"config"}))
+            raise ConfigError(
+                f"ROS parameter {name}: unknown (known: {known}; and ROS 2's own {', '.join(ROS2_OWN_PARAMETERS)})"
+            )
         if not rest:
             if isinstance(nested.get(head), dict):
                 raise ConfigError(f"ROS parameter {name}: also given as {head}.*")
@@ -134,6 +141,9 @@ def load_settings(config_path, ros_params: Mapping | None) -> NodeSettings:
         data = dict(loaded or {})
         source = str(config_path)
     if ros_params:
-        data = merge(data, {k: v for k, v in ros_params.items() if k in KEYS})
+        unknown = sorted(set(ros_params) - KEYS)
+        if unknown:
+            raise ConfigError(f"ROS parameter ~{unknown[0]}: unknown (known: {', '.join(sorted(KEYS))})")
+        data = merge(data, dict(ros_params))
         source += " + ROS parameters"
     return parse_settings(data, source)
