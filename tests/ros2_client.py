@@ -58,6 +58,8 @@ def _fields(reply) -> dict:
         "voxel_size_m": reply.voxel_size_m,
         "size": [reply.compartment_size_m.x, reply.compartment_size_m.y, reply.compartment_size_m.z],
         "last_image_stamp_ns": reply.last_image_stamp.sec * 1_000_000_000 + reply.last_image_stamp.nanosec,
+        "images_skipped": reply.images_skipped,
+        "images_skipped_behind": reply.images_skipped_behind,
         "frame_id": reply.projection.header.frame_id,
     }
 
@@ -75,6 +77,29 @@ def main(argv: list[str]) -> dict:
         )
         np.savez(args[1], projection=_projection(reply) if reply.success else np.zeros((0, 0), np.float32))
         return _fields(reply)
+    if command == "call-after-last":
+        # watch the image topic; 50 ms after the scan's last image (its count given), ask for the map
+        frame, topic, images, after_s = args[0], args[1], int(args[2]), float(args[3])
+        from sensor_msgs.msg import Image
+
+        seen = []
+        qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        node.create_subscription(Image, topic, lambda msg: seen.append(msg.header.stamp), qos)
+        print("subscribed", flush=True)
+        deadline = time.monotonic() + 120.0
+        while len(seen) < images and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.01)
+        time.sleep(after_s)
+        start = time.monotonic()
+        reply = _call(node, ReqAggSceneData, "/req_agg_scene_data", ReqAggSceneData.Request(compartment_frame_id=frame))
+        took = time.monotonic() - start
+        last = seen[-1] if seen else None
+        return {
+            **_fields(reply),
+            "call_s": took,
+            "images_seen": len(seen),
+            "last_seen_stamp_ns": last.sec * 1_000_000_000 + last.nanosec if last else None,
+        }
     if command == "hammer":
         frame, threads, calls, out = args[0], int(args[1]), int(args[2]), args[3]
         replies, errors = [], []

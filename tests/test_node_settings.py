@@ -19,7 +19,7 @@ topics: {image: /cam/depth}
 def test_config_file_then_ros_parameters(tmp_path):
     path = tmp_path / "node.yaml"
     path.write_text(CONFIG)
-    s = load_settings(path, {"parameters": {"min_hits": 4}, "queue_size": 7, "unrelated": 1})
+    s = load_settings(path, {"parameters": {"min_hits": 4}, "queue_size": 7})
     assert s.parameters.voxel_size_m == 0.005 and s.parameters.update is UpdateRule.HITS
     assert s.parameters.min_hits == 4 and s.queue_size == 7
     assert s.topics.image == "/cam/depth" and s.topics.tf == "/tf"
@@ -120,3 +120,33 @@ def test_the_example_settings_load(tmp_path):
     from_ros2 = parse_settings(nested, "node_ros2.yaml")
     assert from_ros2.compartments == settings.compartments and from_ros2.parameters == settings.parameters
     assert load_compartments(ROOT / "examples" / "compartments.yaml")[0].frame_id == "shelf_1_c2"
+
+
+def test_configuration_typos_are_refused_naming_the_key_and_the_known_ones(tmp_path):
+    from shelfscan.ros.settings import from_ros2_parameters
+
+    path = tmp_path / "node.yaml"
+    path.write_text(CONFIG + "queue_sise: 5\n")
+    with pytest.raises(ConfigError, match=r"unknown key 'queue_sise' \(known: approach, compartments,"):
+        load_settings(path, None)
+    with pytest.raises(
+        ConfigError, match=r"ROS parameter queue_sise: unknown \(known: approach, compartments, config,"
+    ):
+        from_ros2_parameters({"queue_sise": 5, "use_sim_time": False})
+    with pytest.raises(ConfigError, match=r"live\.max_latency_sec: unknown field \(known: camera_info_kept,"):
+        load_settings(None, from_ros2_parameters({"live.max_latency_sec": 0.2, "compartments.c.size": [1, 1, 1]})[1])
+    with pytest.raises(ConfigError, match=r"ROS parameter ~queue_sise: unknown"):
+        load_settings(None, {"queue_sise": 5})
+
+
+@pytest.mark.parametrize(
+    "live, match",
+    [
+        ({"max_latency_s": -0.1}, r"max_latency_s: must be in \[0, 60\]"),
+        ({"max_latency_s": "fast"}, r"max_latency_s: expected a number"),
+        ({"settle_s": 1e6}, r"settle_s: must be in \[0, 60\]"),
+    ],
+)
+def test_the_latency_bound_and_the_settle_wait_have_ranges(live, match):
+    with pytest.raises(ConfigError, match=match):
+        load_settings(None, {"compartments": [{"frame_id": "c", "size": [1, 1, 1]}], "live": live})

@@ -78,11 +78,11 @@ def _play(env, bag, *extra, wait=True):
 
 
 class Node:
-    def __init__(self, env, tmp_path, approach="assisted", extra=""):
+    def __init__(self, env, tmp_path, approach="assisted", extra="", voxel=VOXEL):
         params = tmp_path / "node.yaml"
         params.write_text(
             "scene_aggregator:\n  ros__parameters:\n"
-            f"    approach: {approach}\n    parameters: {{voxel_size_m: {VOXEL}}}\n"
+            f"    approach: {approach}\n    parameters: {{voxel_size_m: {voxel}}}\n"
             f"    compartments:\n      {FRAME}: {{size: [1.4, 0.5, 0.36]}}\n{extra}"
         )
         self.log_path = tmp_path / "node.log"
@@ -208,6 +208,20 @@ def test_reset_and_manage_compartments(node, ros2_env, tmp_path, smoke_dir):
     bad = _client(ros2_env, "manage", "add", "shelf_4", 1.4, 0.5, 0.36, "shoebox:0.18,-0.3,0.11")
     assert not bad["success"] and "articles[0].size[1]" in bad["message"], bad
     assert _client(ros2_env, "manage", "remove", "shelf_3")["success"]
+    # untrusted requests: refused with a message, the node goes on
+    for frame, size in [
+        ("shelf_5", ("nan", 0.5, 0.36)),
+        ("shelf_5", (-1.0, 0.5, 0.36)),
+        ("shelf_5", (0.0, 0.5, 0.36)),
+        ("shelf_5", (1e9, 1e9, 1e9)),
+        ("shelf_5", (90.0, 90.0, 90.0)),  # within the side limit, beyond the volume budget
+        ("", (1.4, 0.5, 0.36)),
+        ("x" * 10_000, (1.4, 0.5, 0.36)),
+    ]:
+        refused = _client(ros2_env, "manage", "add", frame, *size)
+        assert not refused["success"] and refused["message"], (frame[:20], size, refused)
+    assert set(_client(ros2_env, "manage", "add", "shelf_6", 1.4, 0.5, 0.36)["active"]) == {FRAME, "shelf_1", "shelf_6"}
+    assert _client(ros2_env, "manage", "remove", "shelf_6")["success"]
     assert _call(ros2_env, tmp_path, "shelf_1")[0]["images_integrated"] == 0
     assert _call(ros2_env, tmp_path)[0]["images_integrated"] > 0
     assert _client(ros2_env, "reset", FRAME)["success"]
@@ -270,3 +284,47 @@ def test_play_refuses_bad_input_in_one_line(ros2_env, tmp_path, smoke_dir):
         proc = subprocess.run([exe, "play", *args], env=ros2_env, capture_output=True, text=True, timeout=60)
         assert proc.returncode == 2 and message in proc.stderr, proc.stderr
         assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_a_map_asked_for_50_ms_after_the_scans_last_image_holds_it(ros2_env, tmp_path, smoke_dir):
+    """Fused at 4 mm and the defaults: the reply waits for the images received before it, so its
+    last image stamp is the scan's last image's, and it comes within 0.6 s."""
+    node = Node(ros2_env, tmp_path, "fused", voxel=0.004)
+    try:
+        watcher = subprocess.Popen(
+            [str(VENV / "bin" / "python"), str(ROOT / "tests" / "ros2_client.py"), "call-after-last", FRAME]
+            + ["/image_rect", "49", "0.05"],
+            env=ros2_env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        assert watcher.stdout.readline().strip() == "subscribed"
+        _play(ros2_env, smoke_dir / f"{NAME}.bag", "--wait-subscribers", "2")
+        out, err = watcher.communicate(timeout=120)
+    finally:
+        node.stop()
+    assert watcher.returncode == 0, err[-3000:]
+    reply = json.loads(out.strip().splitlines()[-1])
+    assert reply["images_seen"] == 49 and reply["success"], reply
+    assert reply["last_image_stamp_ns"] == reply["last_seen_stamp_ns"], reply
+    assert reply["call_s"] <= 0.6, reply
+    assert reply["images_integrated"] + reply["images_skipped"] == 49, reply
+
+
+def test_a_parameter_typo_stops_the_node_at_start_with_one_line(ros2_env, tmp_path):
+    params = tmp_path / "node.yaml"
+    params.write_text(
+        "scene_aggregator:\n  ros__parameters:\n    approach: assisted\n    queue_sise: 5\n"
+        f"    compartments:\n      {FRAME}: {{size: [1.4, 0.5, 0.36]}}\n"
+    )
+    done = subprocess.run(
+        [str(VENV / "bin" / "shelfscan"), "node", "--ros-args", "--params-file", str(params)],
+        env=ros2_env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 2, done.stderr
+    errors = [line for line in done.stderr.splitlines() if "queue_sise" in line]
+    assert len(errors) == 1 and "unknown (known: approach," in errors[0] and "Traceback" not in done.stderr

@@ -1,5 +1,6 @@
 """The scene_aggregator node against a real roscore, fed by a real `rosbag play`."""
 
+import json
 import os
 import shutil
 import signal
@@ -84,9 +85,13 @@ def ros_env(tmp_path_factory):
 
 @pytest.fixture()
 def node(ros_env, tmp_path, smoke_dir):
+    yield from _node(ros_env, tmp_path)
+
+
+def _node(ros_env, tmp_path, approach="assisted", voxel=VOXEL):
     config = tmp_path / "node.yaml"
     config.write_text(
-        f"approach: assisted\nparameters: {{voxel_size_m: {VOXEL}}}\n"
+        f"approach: {approach}\nparameters: {{voxel_size_m: {voxel}}}\n"
         "compartments: [{frame_id: shelf_1_c2, size: [1.4, 0.5, 0.36]}]\n"
     )
     exe = Path(sys.executable).with_name("shelfscan")
@@ -219,6 +224,21 @@ def test_reset_and_manage_compartments(node, ros_env, smoke_dir):
     refused = manage(srv.ManageCompartmentsRequest.ADD, "shelf_4", [1.4, 0.5, 0.36], [bad])
     assert not refused.success and "articles[0].size[1]" in refused.message, refused.message
     assert manage(srv.ManageCompartmentsRequest.REMOVE, "shelf_3", [], []).success
+    # untrusted requests: refused with a message, the node goes on
+    ADD = srv.ManageCompartmentsRequest.ADD
+    for frame, size in [
+        ("shelf_5", [float("nan"), 0.5, 0.36]),
+        ("shelf_5", [-1.0, 0.5, 0.36]),
+        ("shelf_5", [0.0, 0.5, 0.36]),
+        ("shelf_5", [1e9, 1e9, 1e9]),
+        ("shelf_5", [90.0, 90.0, 90.0]),  # within the side limit, beyond the volume budget
+        ("", [1.4, 0.5, 0.36]),
+        ("x" * 10_000, [1.4, 0.5, 0.36]),
+    ]:
+        refused = manage(ADD, frame, size, [])
+        assert not refused.success and refused.message, (frame[:20], size)
+    assert manage(ADD, "shelf_6", [1.4, 0.5, 0.36], []).success
+    assert manage(srv.ManageCompartmentsRequest.REMOVE, "shelf_6", [], []).success
     assert _call("shelf_1").images_integrated == 0
     reset = rospy.ServiceProxy("/scene_aggregator/reset_compartment", srv.ResetCompartment)
     assert _call().images_integrated > 0
@@ -297,3 +317,53 @@ def test_the_node_waiting_for_its_master_stops_on_a_signal_with_one_line(tmp_pat
         f"scene_aggregator: stopped by {signal.Signals(sig).name} while waiting for the ROS master at "
         f"{env['ROS_MASTER_URI']}"
     ], err
+
+
+WATCHER = """
+import json, sys, time
+import rospy
+from sensor_msgs.msg import Image
+from shelfscan_msgs.srv import ReqAggSceneData
+rospy.init_node("watcher", anonymous=True, disable_signals=True)
+seen = []
+rospy.Subscriber("/image_rect", Image, lambda msg: seen.append(msg.header.stamp.to_nsec()), queue_size=100)
+print("subscribed", flush=True)
+deadline = time.monotonic() + 120
+while len(seen) < int(sys.argv[1]) and time.monotonic() < deadline:
+    time.sleep(0.002)
+time.sleep(float(sys.argv[2]))
+call = rospy.ServiceProxy("/req_agg_scene_data", ReqAggSceneData)
+start = time.monotonic()
+reply = call("shelf_1_c2")
+took = time.monotonic() - start
+print(json.dumps({"success": reply.success, "call_s": took, "seen": len(seen), "last_seen": seen[-1] if seen else None,
+                  "last_in_map": reply.last_image_stamp.to_nsec(), "integrated": reply.images_integrated,
+                  "skipped": reply.images_skipped}))
+"""
+
+
+def test_a_map_asked_for_50_ms_after_the_scans_last_image_holds_it(ros_env, tmp_path, smoke_dir):
+    """Fused at 4 mm and the defaults: the reply's last image stamp is the scan's last image's,
+    within 0.6 s of the call."""
+    nodes = _node(ros_env, tmp_path, "fused", 0.004)
+    next(nodes)
+    try:
+        watcher = subprocess.Popen(
+            [sys.executable, "-c", WATCHER, "49", "0.05"],
+            env=ros_env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        assert watcher.stdout.readline().strip() == "subscribed", watcher.stderr.read()
+        time.sleep(1.0)  # the subscription connects
+        _play(ros_env, smoke_dir / f"{NAME}.bag", wait=False)
+        out, err = watcher.communicate(timeout=120)
+    finally:
+        next(nodes, None)
+    assert watcher.returncode == 0, err[-3000:]
+    reply = json.loads(out.strip().splitlines()[-1])
+    assert reply["seen"] == 49 and reply["success"], reply
+    assert reply["last_in_map"] == reply["last_seen"], reply
+    assert reply["call_s"] <= 0.6, reply
+    assert reply["integrated"] + reply["skipped"] == 49, reply
