@@ -174,6 +174,12 @@ def main() -> int:
     return 0
 
 
+def _mean(values) -> float:
+    """The mean over the recordings that have box fronts (an empty compartment has none: NaN)."""
+    values = [v for v in values if np.isfinite(v)]
+    return statistics.fmean(values) if values else float("nan")
+
+
 def tabulate(results: list[dict]) -> str:
     lines = [
         "# Boxes picked one by one: the sub-voxel map and the articles",
@@ -185,7 +191,7 @@ def tabulate(results: list[dict]) -> str:
         "box fronts' cells off the solids' edges within 10 mm of it (the same surface; 'other surface': the "
         "share beyond); "
         "'vs own kind': against the analytic map of the map's own kind (the quantised map against eq. 2.13 on "
-        "the true solids).",
+        "the true solids). Map errors are means over the recordings with box fronts (not the empty ones).",
         "",
         "| set | approach | map | runs | faces | picked, map alone | picked, articles | precision, articles "
         "| fronts >= 2 mm apart, map alone | flush faces parted, map alone | map error RMS mm | p95 mm "
@@ -207,10 +213,10 @@ def tabulate(results: list[dict]) -> str:
             f"| {set_name} | {approach_name} | {front_map} | {len(rows)} | {faces} | {100 * alone / faces:.1f} % "
             f"| {100 * arts / faces:.1f} % | {100 * matched / max(detected, 1):.1f} % "
             f"| {apart[0]}/{apart[1]} ({100 * apart[0] / max(apart[1], 1):.1f} %) | {flush[0]}/{flush[1]} "
-            f"| {statistics.fmean(r['map_error_rms_mm'] for r in rows):.2f} "
-            f"| {statistics.fmean(r['map_error_p95_mm'] for r in rows):.2f} "
-            f"| {100 * statistics.fmean(r['map_error_gross'] for r in rows):.2f} % "
-            f"| {statistics.fmean(r['own_error_rms_mm'] for r in rows):.2f} "
+            f"| {_mean(r['map_error_rms_mm'] for r in rows):.2f} "
+            f"| {_mean(r['map_error_p95_mm'] for r in rows):.2f} "
+            f"| {100 * _mean(r['map_error_gross'] for r in rows):.2f} % "
+            f"| {_mean(r['own_error_rms_mm'] for r in rows):.2f} "
             f"| {statistics.median(r['projection_ms'] for r in rows):.1f} |"
         )
     lines += ["", "Per recording (realistic only, sub-voxel map, picked with articles / faces):", ""]

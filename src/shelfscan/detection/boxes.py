@@ -17,10 +17,12 @@ documented, no learned model:
    flat bands is cut at the step (split "depth"): fronts closer than the depth step. On a sub-voxel
    map a step of `subvoxel_step_m` parts them; on the quantised map, a voxel (split.StepRule). A
    turned box's front slopes along x: no two flat bands, no cut.
-6. Where the compartment names its articles, a face whose extent is a whole multiple of an
+6. Where the compartment names its articles, a region whose extent is a whole multiple of an
    article's width (side by side) or height (a stack) is cut into article-sized faces along the
    seam the map supports best: a sub-voxel depth step, a notch in the outline, else the multiple
-   (split.split_by_article); each face says which article it is and how it was parted.
+   (split.split_by_article), instead of at its depth steps (5: a pose drifting along the scan
+   leaves a step across a flush row); a region that fits no article is cut at its depth steps,
+   then each piece as the articles say. Each face says which article it is and how it was parted.
 7. Each rectangle narrower or lower than `min_face_m`, or covering less than `min_fill` of its
    bounding box, is dropped; the others are faces: their x and z extent in the compartment frame,
    distance from the front side (the median of the cells), the pick point (the face's centre) and a
@@ -39,7 +41,7 @@ from scipy import ndimage
 
 from shelfscan.compartment import Article, Compartment
 from shelfscan.config import DetectParams, FrontMap
-from shelfscan.detection.split import StepRule, split_at_steps, split_by_article
+from shelfscan.detection.split import StepRule, article_fit, split_at_steps, split_by_article
 from shelfscan.errors import InputError
 from shelfscan.recon.grid import VoxelGrid
 
@@ -268,6 +270,15 @@ def detect_boxes(
             split = "none"
         parts = []
         for part in outline:
+            if article_fit(part, articles, v) is not None:
+                # the articles say what the region holds: parted at their multiples, along the
+                # seams the map supports (a depth step there among them), not at every depth step a
+                # drifting pose leaves across a flush row
+                parts += [
+                    (mask, split if how == "none" else how, name)
+                    for mask, how, name in split_by_article(part, depths_window, articles, v, rule)
+                ]
+                continue
             stepped = [
                 column
                 for row in split_at_steps(part, depths_window, min_cells, rule, axis=1)

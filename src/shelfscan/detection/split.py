@@ -150,20 +150,27 @@ def _seam(stats, at: float, window: int, rule: StepRule):
     return best[2], best[0]
 
 
+def article_fit(mask: np.ndarray, articles: tuple[Article, ...], voxel_m: float):
+    """((article, n_x, n_z), (i0, i1, k0, k1)) where the mask's bounding box is a whole multiple of an
+    article's front face (match_article), else None."""
+    i_cells, k_cells = np.nonzero(mask)
+    if not len(i_cells) or not articles:
+        return None
+    i0, i1, k0, k1 = i_cells.min(), i_cells.max(), k_cells.min(), k_cells.max()
+    fit = match_article((i1 - i0 + 1) * voxel_m, (k1 - k0 + 1) * voxel_m, articles, voxel_m)
+    return None if fit is None else (fit, (i0, i1, k0, k1))
+
+
 def split_by_article(
     mask: np.ndarray, depths: np.ndarray, articles: tuple[Article, ...], voxel_m: float, rule: StepRule
 ) -> list[tuple[np.ndarray, str, str]]:
     """Parts (mask, split, article) of a face whose extent is a whole multiple of an article's:
     cut into article-sized faces along the seams the map supports best (_seam), in x for boxes side
     by side, in z for stacks. A single article's extent is named, not cut; no fit: as it is."""
-    i_cells, k_cells = np.nonzero(mask)
-    if not len(i_cells):
-        return [(mask, "none", "")]
-    i0, i1, k0, k1 = i_cells.min(), i_cells.max(), k_cells.min(), k_cells.max()
-    fit = match_article((i1 - i0 + 1) * voxel_m, (k1 - k0 + 1) * voxel_m, articles, voxel_m)
+    fit = article_fit(mask, articles, voxel_m)
     if fit is None:
         return [(mask, "none", "")]
-    article, n_x, n_z = fit
+    (article, n_x, n_z), (i0, i1, k0, k1) = fit
     parts = [(mask, "none")]
     for axis, n, lo, hi in ((0, n_x, i0, i1), (1, n_z, k0, k1)):
         if n < 2:
