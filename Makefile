@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 
 ROS2_VENV := .venv-ros2
 
-.PHONY: demo test lint fuzz ros2 bench-tum bench-ros2 bench-detect bench-articles bench-picking bench-pick-grid bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
+.PHONY: demo test lint fuzz ros2 bench-tum bench-ros2 bench-detect bench-articles bench-soak bench-picking bench-pick-grid bench bench-calibration bench-kinfu bench-peers bench-sweep bench-sweep-full venv ros clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON_SYS) -m venv --system-site-packages $(VENV)
@@ -65,9 +65,14 @@ bench-tum: $(STAMP)
 	$(PY) -m pip install -q -e '.[test,peers]'
 	$(PY) bench/tum.py
 
-# the ROS 2 node fed a 640x480 stream at 30 Hz (Fused, 4 mm): images received vs integrated, latency
+# the ROS 2 node fed a 640x480 stream at 30 Hz (Assisted, Fused, KinectFusion at 4 mm): images
+# received, integrated and skipped behind the latency bound, latency p50/p95/max, the final map
 bench-ros2: $(STAMP) ros2
-	$(PY) bench/ros2_stream.py
+	for approach in assisted fused kinfu; do $(PY) bench/ros2_stream.py --approach $$approach || exit 1; done
+
+# all day: the ROS 2 node under a looping 640x480 30 Hz scan for 20 minutes (bench/results/soak.md)
+bench-soak: $(STAMP) ros2
+	$(PY) bench/soak.py --minutes 20
 
 # box detection's ms per compartment map (budget 5 ms at 4 mm)
 bench-detect: $(STAMP)

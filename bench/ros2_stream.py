@@ -2,10 +2,11 @@
 speed by `shelfscan play` into the ROS 2 node (Fused, 4 mm unless told), player and node in their
 own processes over Fast DDS on loopback, as on a robot.
 
-Prints and writes (bench/results/ros2-stream-APPROACH-VOXEL.md): images played, received, integrated, dropped by
-the queue and lost in transport, latency from receipt to integration (median, max), and the
-baseline measured in the same run: the same bag through offline `reconstruct` (its seconds per
-image against the stream's 33 ms).
+Prints and writes (bench/results/ros2-stream-APPROACH-VOXEL.md): images played, received, integrated
+(share), skipped behind the latency bound, dropped by the queue and lost in transport, latency from
+receipt to integration (median, p95, max), the final map's mismatch against the offline every-image
+map and whether it holds the bag's last image, and the baseline measured in the same run: the same
+bag through offline `reconstruct` (its seconds per image against the stream's 33 ms).
 
     python bench/ros2_stream.py [--approach fused] [--voxel 0.004] [--recording realistic_left_4-boxes]
 """
@@ -63,6 +64,7 @@ def main() -> int:
     offline = run_recording(bag, approach=args.approach, params=params, compartments=[compartment])
     offline_s = time.perf_counter() - start
     images = offline.summaries[compartment.frame_id]["frames"]["in_recording"]
+    last_stamp_ns = int(offline.replay.aggregator.states[compartment.frame_id].stamps_ns[-1])
 
     env = {
         **{k: v for k, v in os.environ.items() if not k.startswith(("ROS_", "RMW_"))},
@@ -109,10 +111,19 @@ def main() -> int:
                 break
             time.sleep(0.5)
         behind_s = time.perf_counter() - ended
+        live_map = OUT / f"bench_live_{args.approach}.npz"
+        reply = _client(env, "call", compartment.frame_id, live_map)
     finally:
         os.killpg(node.pid, signal.SIGINT)
         node.wait(timeout=20)
     lost = sum(int(v) for k, v in status.items() if k.startswith("lost_"))
+    import numpy as np
+
+    from shelfscan.evaluation.metrics import mismatch_ratio
+
+    D_live = np.load(live_map)["projection"]
+    D_offline = offline.projections[compartment.frame_id]
+    integrated = int(status.get("images_integrated", 0))
     rows = [
         ("images in the bag", images),
         ("images received by the node", status.get("received_image")),
@@ -121,8 +132,16 @@ def main() -> int:
         ("lost in transport (all topics)", lost),
         ("skipped", sum(int(v) for k, v in status.items() if k.startswith("skipped_"))),
         *[(f"skipped: {k[len('skipped_') :]}", v) for k, v in sorted(status.items()) if k.startswith("skipped_")],
+        ("share integrated", f"{100 * integrated / images:.1f} %"),
         ("latency receipt -> integrated, median ms", status.get("latency_ms_median")),
+        ("latency receipt -> integrated, p95 ms", status.get("latency_ms_p95")),
         ("latency receipt -> integrated, max ms", status.get("latency_ms_max")),
+        ("integration ms per image (the node's moving average)", status.get("integration_ms")),
+        (
+            "final map's mismatch against the offline every-image map (cells > 10 cm apart)",
+            f"{100 * mismatch_ratio(D_live, D_offline):.2f} %" if D_live.shape == D_offline.shape else "no map",
+        ),
+        ("final map: last image stamp = the bag's last image's", reply.get("last_image_stamp_ns") == last_stamp_ns),
         ("playback wall s (with discovery and linger)", f"{play_s:.1f}"),
         ("node done after the player, s (how far behind it ran)", f"{behind_s:.1f}"),
         ("baseline: offline reconstruct, ms per image", f"{offline_s / images * 1e3:.1f}"),

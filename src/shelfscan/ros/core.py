@@ -293,7 +293,7 @@ class NodeCore:
             ("resets", str(self.live.resets)),
             ("last_reset", self.live.last_reset),
             ("waiting", str(len(self.live.pending))),
-            ("skipped_behind", str(self.live.behind)),
+            ("behind_since_start", str(self.live.behind)),  # skipped_behind: a compartment's, since its reset
             ("integration_ms", f"{self.live.cost_s * 1e3:.1f}"),
         ]
         if self.latency_s:

@@ -10,9 +10,10 @@ queue_size: 1000          # images waiting for integration; beyond it the oldest
 publish_rate_hz: 1.0      # colour-mapped projection images and diagnostics
 sensor_reliability: auto  # ROS 2 only: auto (the publishers'), reliable or best_effort
 
-ROS 2 parameters cannot hold a list of mappings, so there the compartments are keyed by frame:
-`compartments: {shelf_1_c2: {size: [1.4, 0.5, 0.36]}}` (see `from_ros2_parameters`); a `config`
-parameter names a file in the format above.
+ROS 2 parameters cannot hold a list of mappings, so there the compartments are keyed by frame and
+their articles by name: `compartments: {shelf_1_c2: {size: [1.4, 0.5, 0.36], articles: {shoebox_m:
+{size: [0.18, 0.3, 0.12]}}}}` (see `from_ros2_parameters`); a `config` parameter names a file in the
+format above.
 """
 
 from __future__ import annotations
@@ -122,13 +123,26 @@ def from_ros2_parameters(flat: Mapping[str, Any]) -> tuple[str | None, dict]:
     compartments = nested.get("compartments")
     if isinstance(compartments, Mapping):
         nested["compartments"] = [
-            {"frame_id": frame_id, **(entry if isinstance(entry, Mapping) else {"size": entry})}
+            {"frame_id": frame_id, **_ros2_compartment(entry if isinstance(entry, Mapping) else {"size": entry})}
             for frame_id, entry in compartments.items()
         ]
     config = flat.get("config")
     if config is not None and not isinstance(config, str):
         raise ConfigError(f"ROS parameter config: expected a file name, got {config!r}")
     return config or None, nested
+
+
+def _ros2_compartment(entry: Mapping) -> dict:
+    """A compartment's ROS 2 parameters: its articles are keyed by name too
+    (`compartments.FRAME.articles.NAME.size`), as the file's list [{name, size}, ...]."""
+    entry = dict(entry)
+    articles = entry.get("articles")
+    if isinstance(articles, Mapping):
+        entry["articles"] = [
+            {"name": name, **(value if isinstance(value, Mapping) else {"size": value})}
+            for name, value in articles.items()
+        ]
+    return entry
 
 
 def load_settings(config_path, ros_params: Mapping | None) -> NodeSettings:
