@@ -46,6 +46,25 @@ def _client(env, *args) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def ros2_env() -> dict:
+    """The benchmark's own ROS 2 graph: a domain of its own, discovery on localhost, Fast DDS."""
+    return {
+        **{k: v for k, v in os.environ.items() if not k.startswith(("ROS_", "RMW_"))},
+        "ROS_DOMAIN_ID": str(1 + os.getpid() % 100),
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+        "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp",
+    }
+
+
+def node_config(path: Path, approach_name: str, voxel_m: float, compartment) -> Path:
+    """The node's settings file: the approach at a voxel size, one compartment (with its articles)."""
+    import yaml
+
+    settings = {"approach": approach_name, "parameters": {"voxel_size_m": voxel_m}}
+    path.write_text(yaml.safe_dump({**settings, "compartments": [compartment.to_yaml_entry()]}))
+    return path
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--approach", default="fused")
@@ -66,18 +85,8 @@ def main() -> int:
     images = offline.summaries[compartment.frame_id]["frames"]["in_recording"]
     last_stamp_ns = int(offline.replay.aggregator.states[compartment.frame_id].stamps_ns[-1])
 
-    env = {
-        **{k: v for k, v in os.environ.items() if not k.startswith(("ROS_", "RMW_"))},
-        "ROS_DOMAIN_ID": str(1 + os.getpid() % 100),
-        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-        "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp",
-    }
-    config = OUT / "bench_node.yaml"
-    config.write_text(
-        f"approach: {args.approach}\nparameters: {{voxel_size_m: {args.voxel}}}\n"
-        f"compartments: [{{frame_id: {compartment.frame_id}, size: [{compartment.width_m}, "
-        f"{compartment.depth_m}, {compartment.height_m}]}}]\n"
-    )
+    env = ros2_env()
+    config = node_config(OUT / "bench_node.yaml", args.approach, args.voxel, compartment)
     node = subprocess.Popen(
         [str(VENV / "shelfscan"), "node", "--config", str(config)],
         env=env,

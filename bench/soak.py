@@ -21,11 +21,9 @@ import sys
 import time
 from pathlib import Path
 
-import yaml
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from ros2_stream import OUT, ROOT, VENV, _client  # noqa: E402
+from ros2_stream import OUT, ROOT, VENV, _client, node_config, ros2_env  # noqa: E402
 
 from shelfscan.compartment import load_compartments  # noqa: E402
 from shelfscan.sim.datasets import ensure_recordings  # noqa: E402
@@ -49,22 +47,8 @@ def main() -> int:
     ensure_recordings(OUT, "thesis", [args.recording])
     bag = OUT / f"{args.recording}.bag"
     compartment = load_compartments(OUT / f"{args.recording}.yaml")[0]
-    env = {
-        **{k: v for k, v in os.environ.items() if not k.startswith(("ROS_", "RMW_"))},
-        "ROS_DOMAIN_ID": str(1 + os.getpid() % 100),
-        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-        "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp",
-    }
-    config = OUT / "soak_node.yaml"
-    config.write_text(
-        yaml.safe_dump(
-            {
-                "approach": args.approach,
-                "parameters": {"voxel_size_m": 0.004},
-                "compartments": [compartment.to_yaml_entry()],
-            }
-        )
-    )
+    env = ros2_env()
+    config = node_config(OUT / "soak_node.yaml", args.approach, 0.004, compartment)
     log_path = OUT / "soak_node.log"
     log = open(log_path, "w")
     node = subprocess.Popen(

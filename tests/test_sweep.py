@@ -42,6 +42,16 @@ def test_thesis_grid_has_the_thesis_run_counts():
     counts = {a: sum(r.approach == a for r in runs) for a in ("assisted", "kinfu")}
     assert counts == {"assisted": 448, "kinfu": 1792}
     assert len({r.key for r in runs}) == len(runs)
+    # the thesis's maps are quantised to whole voxels, as eq. 2.13 (the comparison with the thesis)
+    assert all(dict(r.params)["front_map"] == "quantised" for r in runs)
+    # the report's grid: the thesis grid as it is, plus Fused on its voxel and downsampling axes
+    both = expand(GRIDS["thesis-fused"], names)
+    assert {r.key for r in runs} <= {r.key for r in both}
+    fused = [r for r in both if r.approach == "fused"]
+    assert len(fused) == 448 and len(both) == len(runs) + 448
+    assert {(dict(r.params)["voxel_size_m"], r.downsample) for r in fused} == {
+        (dict(r.params)["voxel_size_m"], r.downsample) for r in runs if r.approach == "assisted"
+    }
 
 
 def test_cost_model_ranks_the_longest_first():

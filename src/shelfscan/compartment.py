@@ -85,6 +85,14 @@ def _known_keys(entry: Mapping, known: tuple[str, ...], where: str) -> None:
         raise InputError(f"{where}.{unknown[0]}: unknown key (known: {', '.join(known)})")
 
 
+def _name(value: Any, where: str, what: str) -> str:
+    if not isinstance(value, str) or not value.strip() or len(value) > MAX_NAME_CHARS:
+        raise InputError(
+            f"{where}: expected a non-empty {what} of at most {MAX_NAME_CHARS} characters, got {value!r:.80}"
+        )
+    return value
+
+
 def parse_articles(value: Any, where: str) -> tuple[Article, ...]:
     """Validate an `articles:` list: [{name: ..., size: [width, depth, height]}, ...], names unique."""
     if value is None:
@@ -97,11 +105,7 @@ def parse_articles(value: Any, where: str) -> tuple[Article, ...]:
         if not isinstance(entry, Mapping):
             raise InputError(f"{at}: expected a mapping with 'name' and 'size', got {entry!r}")
         _known_keys(entry, ARTICLE_KEYS, at)
-        name = entry.get("name")
-        if not isinstance(name, str) or not name.strip() or len(name) > MAX_NAME_CHARS:
-            raise InputError(
-                f"{at}.name: expected a non-empty name of at most {MAX_NAME_CHARS} characters, got {name!r:.80}"
-            )
+        name = _name(entry.get("name"), f"{at}.name", "name")
         if any(a.name == name for a in articles):
             raise InputError(f"{at}.name: '{name}' is listed twice")
         articles.append(Article(name, *_size(entry.get("size"), f"{at}.size")))
@@ -122,12 +126,7 @@ def parse_compartments(data: Any, source: str) -> list[Compartment]:
         if not isinstance(entry, Mapping):
             raise InputError(f"{where}: expected a mapping with 'frame_id' and 'size'")
         _known_keys(entry, COMPARTMENT_KEYS, where)
-        frame_id = entry.get("frame_id")
-        if not isinstance(frame_id, str) or not frame_id.strip() or len(frame_id) > MAX_NAME_CHARS:
-            raise InputError(
-                f"{where}.frame_id: expected a non-empty frame name of at most {MAX_NAME_CHARS} characters, "
-                f"got {frame_id!r:.80}"
-            )
+        frame_id = _name(entry.get("frame_id"), f"{where}.frame_id", "frame name")
         frame_id = frame_id.lstrip("/")
         if frame_id in seen:
             raise InputError(f"{where}.frame_id: '{frame_id}' is listed twice")

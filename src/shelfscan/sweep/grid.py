@@ -50,6 +50,9 @@ GRIDS: dict[str, dict] = {
             },
         },
     },
+    # the report's whole story: the thesis grid as it is, plus Fused (ours, its sub-voxel map) on the
+    # same voxel and downsampling axes, so every table and figure shows it beside the thesis's two
+    "thesis-fused": {},  # filled below from "thesis"
     # Fig. 4.7: the same recordings with a constant upward drift injected into tf (0 to ~19 cm over a
     # 4.8 s scan at 0.3 m/s), on an empty, a sparse and a full realistic recording, every approach at 4 mm
     "drift": {
@@ -86,6 +89,12 @@ GRIDS: dict[str, dict] = {
             "kinfu": {"voxel_size_m": [0.01], "icp_iterations": [[5, 3, 2], [10, 6, 4]]},
         },
     },
+}
+
+
+GRIDS["thesis-fused"] = {
+    **GRIDS["thesis"],
+    "approaches": {**GRIDS["thesis"]["approaches"], "fused": {"voxel_size_m": VOXELS}},
 }
 
 
