@@ -34,6 +34,7 @@ from shelfscan.io.messages import CameraInfoTrack, add_tf_message, frame_from_me
 from shelfscan.tf import TfBuffer
 
 S = 1_000_000_000
+COSTS_KEPT = 20  # integrations whose cost the latency bound's estimate reads
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -84,7 +85,7 @@ class LiveAggregator:
         self.problems: Counter = Counter()  # SkipReason -> count, across all compartments
         self.handled = 0  # images integrated or skipped (a reset's waiting ones too), since the start
         self.behind = 0  # of them skipped to keep the latency bound
-        self.cost_s = 0.0  # what integrating an image costs (a moving average of wall time)
+        self.costs_s: collections.deque = collections.deque(maxlen=COSTS_KEPT)  # the last integrations' wall s
         self.integrated_received: list[float] = []  # the last poll's integrated images: their receipt times
         self._on_problem = on_problem or (lambda reason, message: None)  # a reason's first occurrence
         self._on_reset = on_reset or (lambda why: None)
@@ -141,6 +142,13 @@ class LiveAggregator:
                     return False
         return True
 
+    @property
+    def cost_s(self) -> float:
+        """What integrating an image costs: the upper quartile of the last integrations' wall time
+        (an image started within max_latency_s less it mostly ends within the bound; one slow
+        integration does not make the node skip for long). 0 before the first."""
+        return float(np.percentile(self.costs_s, 75)) if self.costs_s else 0.0
+
     def _behind(self, wall_s: float, received: float) -> bool:
         """Whether the image just taken (received at `received`) is to be skipped: a newer one is
         ready to take its place, and waiting and integrating it would pass the latency bound. (An
@@ -178,8 +186,7 @@ class LiveAggregator:
             for failure in self.aggregator.process(frame):
                 self._problem(failure.reason, str(failure))
             self.integrated_received.append(received)
-            cost = time.perf_counter() - start
-            self.cost_s = cost if self.cost_s == 0.0 else 0.8 * self.cost_s + 0.2 * cost
+            self.costs_s.append(time.perf_counter() - start)
         self.handled += handled
         return handled
 

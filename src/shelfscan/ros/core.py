@@ -33,6 +33,7 @@ from shelfscan.ros.settings import NodeSettings
 
 NODE_NAME = "scene_aggregator"
 ADD, REMOVE = 0, 1  # ManageCompartments' action constants (both interface definitions)
+STREAM_IDLE_S = 0.5  # no image for this long: the stream has paused (a scan ended)
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,7 @@ class NodeCore:
         self.dropped = 0
         self.lost: Counter = Counter()  # messages the transport dropped before the node took them
         self.latency_s: list[float] = []  # image received -> integrated, the newest ones
+        self.last_image_s = -float("inf")  # when the newest image was received (monotonic)
         self._stop = threading.Event()
         self.resetting = threading.Event()
         self.worker = threading.Thread(target=self._work, name="integration", daemon=True)
@@ -113,6 +115,8 @@ class NodeCore:
         """kind: image, camera_info, tf or tf_static. Called from the client library's callbacks."""
         self.received[kind] += 1
         event = (kind, msg, time.monotonic())
+        if kind == "image":
+            self.last_image_s = event[2]
         if kind == "image":
             try:
                 self.events.put_nowait(event)
@@ -182,6 +186,11 @@ class NodeCore:
             now = time.monotonic()
             self.latency_s = (self.latency_s + [now - wall for wall in self.live.integrated_received])[-1000:]
             self._apply_all([])  # what arrived while it integrated
+
+    def streaming(self, idle_s: float = STREAM_IDLE_S) -> bool:
+        """Whether images are coming in (one within idle_s): the pictures and clouds for people,
+        a projection each, wait until the stream pauses, so as not to stall integration."""
+        return time.monotonic() - self.last_image_s < idle_s
 
     # --- the reply's wait --------------------------------------------------------------------
     @property

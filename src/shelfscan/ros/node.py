@@ -146,7 +146,8 @@ class SceneAggregatorNode:
                     values=[KeyValue(k, v) for k, v in entry.values],
                 )
             )
-            if self._published_counts.get(entry.frame_id) != entry.frames_integrated:
+            # a projection for people each: made when the stream pauses, never stalling integration
+            if self._published_counts.get(entry.frame_id) != entry.frames_integrated and not self.core.streaming():
                 snapshot = self.core.aggregator.snapshot(entry.frame_id)
                 self._publish_picture(entry.frame_id, snapshot.projection, snapshot.frames_integrated)
         self.diagnostics_pub.publish(array)

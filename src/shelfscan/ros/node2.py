@@ -253,7 +253,8 @@ class SceneAggregatorNode2:
                     values=[KeyValue(key=k, value=v) for k, v in entry.values],
                 )
             )
-            if self._published_counts.get(entry.frame_id) != entry.frames_integrated:
+            # a projection for people each: made when the stream pauses, never stalling integration
+            if self._published_counts.get(entry.frame_id) != entry.frames_integrated and not self.core.streaming():
                 try:
                     self._publish_model(entry.frame_id)
                 except ShelfscanError:  # removed meanwhile
