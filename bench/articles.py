@@ -33,7 +33,7 @@ from shelfscan.compartment import load_compartments
 from shelfscan.config import FrontMap, UpdateRule
 from shelfscan.detection.boxes import BoxFace, detect_boxes
 from shelfscan.evaluation import metrics
-from shelfscan.evaluation.boxes import pickable_faces, true_faces
+from shelfscan.evaluation.boxes import pickable_faces, score_detection, true_faces
 from shelfscan.evaluation.evaluate import Truth
 from shelfscan.recon.approaches import approach
 from shelfscan.recon.grid import VoxelGrid
@@ -116,6 +116,9 @@ def score_maps(truth: Truth, maps: dict) -> list[dict]:
             row[f"detected_{suffix}"] = len(found)
             row[f"matched_{suffix}"] = int(sum(1 for f in found if any(f.iou(t) >= 0.5 for t in faces_true)))
             row[f"apart_{suffix}"] = (int(pickable[separation >= 0.002].sum()), int((separation >= 0.002).sum()))
+            if suffix == "alone":  # regions: touching faces at one depth merged, on both sides (the map alone)
+                regions = score_detection(found, scene, VOXEL_M)["regions"]
+                row["regions_pickable"], row["regions"] = regions["pickable"], regions["true"]
         # the flush faces (< 0.5 mm from a touching one): from the map alone, one region or parted
         flush = separation < 0.0005
         row["flush_faces"] = int(flush.sum())
@@ -160,7 +163,8 @@ def main() -> int:
                 )
                 model = run.replay.aggregator.states[truth.frame_id].model
                 for row in score_maps(truth, _projections(model)):
-                    results.append({"set": set_name, "recording": name, "approach": approach_name, **row})
+                    mode = name.split("_")[0]
+                    results.append({"set": f"{set_name}, {mode}", "recording": name, "approach": approach_name, **row})
                     r = results[-1]
                     print(
                         f"{name:34s} {approach_name:8s} {r['front_map']:9s} rms {r['map_error_rms_mm']:.2f} mm "
@@ -193,10 +197,11 @@ def tabulate(results: list[dict]) -> str:
         "'vs own kind': against the analytic map of the map's own kind (the quantised map against eq. 2.13 on "
         "the true solids). Map errors are means over the recordings with box fronts (not the empty ones).",
         "",
-        "| set | approach | map | runs | faces | picked, map alone | picked, articles | precision, articles "
+        "| set | approach | map | runs | faces | picked, map alone | regions picked, map alone | picked, articles "
+        "| precision, articles "
         "| fronts >= 2 mm apart, map alone | flush faces parted, map alone | map error RMS mm | p95 mm "
         "| other surface | RMS vs own kind mm | projection ms |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     groups: dict[tuple, list] = {}
     for r in results:
@@ -211,6 +216,7 @@ def tabulate(results: list[dict]) -> str:
         flush = sum(r["flush_guessed"] for r in rows), sum(r["flush_faces"] for r in rows)
         lines.append(
             f"| {set_name} | {approach_name} | {front_map} | {len(rows)} | {faces} | {100 * alone / faces:.1f} % "
+            f"| {100 * sum(r['regions_pickable'] for r in rows) / max(sum(r['regions'] for r in rows), 1):.1f} % "
             f"| {100 * arts / faces:.1f} % | {100 * matched / max(detected, 1):.1f} % "
             f"| {apart[0]}/{apart[1]} ({100 * apart[0] / max(apart[1], 1):.1f} %) | {flush[0]}/{flush[1]} "
             f"| {_mean(r['map_error_rms_mm'] for r in rows):.2f} "
