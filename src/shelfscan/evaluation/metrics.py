@@ -68,8 +68,9 @@ def map_error_mm(
     keep = np.ones(D.shape, bool) if exclude is None else ~exclude
     error = np.abs(D[keep].astype(np.float64) - D_ref[keep].astype(np.float64))
     same = error[error <= gross_m] * 1e3
-    if not len(same):
-        return {"map_error_rms_mm": float("nan"), "map_error_p95_mm": float("nan"), "map_error_gross": 1.0}
+    if not len(same):  # no cell to score (NaN), or none of them on the right surface
+        gross = 1.0 if len(error) else float("nan")
+        return {"map_error_rms_mm": float("nan"), "map_error_p95_mm": float("nan"), "map_error_gross": gross}
     return {
         "map_error_rms_mm": float(np.sqrt(np.mean(same**2))),
         "map_error_p95_mm": float(np.percentile(same, 95)),
