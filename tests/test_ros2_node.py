@@ -78,7 +78,12 @@ def _play(env, bag, *extra, wait=True):
 
 
 class Node:
-    def __init__(self, env, tmp_path, approach="assisted", extra="", voxel=VOXEL):
+    """The node; every_image: without the latency bound, so that its maps are the offline prefixes
+    image for image on a loaded machine too (the tests of the bound use the defaults)."""
+
+    def __init__(self, env, tmp_path, approach="assisted", extra="", voxel=VOXEL, every_image=True):
+        if every_image:
+            extra = "    live: {max_latency_s: 0.0}\n" + extra
         params = tmp_path / "node.yaml"
         params.write_text(
             "scene_aggregator:\n  ros__parameters:\n"
@@ -289,7 +294,7 @@ def test_play_refuses_bad_input_in_one_line(ros2_env, tmp_path, smoke_dir):
 def test_a_map_asked_for_50_ms_after_the_scans_last_image_holds_it(ros2_env, tmp_path, smoke_dir):
     """Fused at 4 mm and the defaults: the reply waits for the images received before it, so its
     last image stamp is the scan's last image's, and it comes within 0.6 s."""
-    node = Node(ros2_env, tmp_path, "fused", voxel=0.004)
+    node = Node(ros2_env, tmp_path, "fused", voxel=0.004, every_image=False)
     try:
         watcher = subprocess.Popen(
             [str(VENV / "bin" / "python"), str(ROOT / "tests" / "ros2_client.py"), "call-after-last", FRAME]

@@ -88,11 +88,14 @@ def node(ros_env, tmp_path, smoke_dir):
     yield from _node(ros_env, tmp_path)
 
 
-def _node(ros_env, tmp_path, approach="assisted", voxel=VOXEL):
+def _node(ros_env, tmp_path, approach="assisted", voxel=VOXEL, every_image=True):
+    """The node; every_image: without the latency bound, so that its maps are the offline
+    prefixes image for image on a loaded machine too (the tests of the bound use the defaults)."""
     config = tmp_path / "node.yaml"
     config.write_text(
         f"approach: {approach}\nparameters: {{voxel_size_m: {voxel}}}\n"
         "compartments: [{frame_id: shelf_1_c2, size: [1.4, 0.5, 0.36]}]\n"
+        + ("live: {max_latency_s: 0}\n" if every_image else "")
     )
     exe = Path(sys.executable).with_name("shelfscan")
     log = open(tmp_path / "node.log", "w")
@@ -345,7 +348,7 @@ print(json.dumps({"success": reply.success, "call_s": took, "seen": len(seen), "
 def test_a_map_asked_for_50_ms_after_the_scans_last_image_holds_it(ros_env, tmp_path, smoke_dir):
     """Fused at 4 mm and the defaults: the reply's last image stamp is the scan's last image's,
     within 0.6 s of the call."""
-    nodes = _node(ros_env, tmp_path, "fused", 0.004)
+    nodes = _node(ros_env, tmp_path, "fused", 0.004, every_image=False)
     next(nodes)
     try:
         watcher = subprocess.Popen(
