@@ -85,14 +85,23 @@ def main(argv: list[str]) -> dict:
         seen = []
         qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         node.create_subscription(Image, topic, lambda msg: seen.append(msg.header.stamp), qos)
+        client = node.create_client(ReqAggSceneData, "/req_agg_scene_data")  # discovered before the call
+        if not client.wait_for_service(timeout_sec=30.0):
+            raise SystemExit("service /req_agg_scene_data not available")
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
         print("subscribed", flush=True)
         deadline = time.monotonic() + 120.0
         while len(seen) < images and time.monotonic() < deadline:
-            rclpy.spin_once(node, timeout_sec=0.01)
+            executor.spin_once(timeout_sec=0.01)
         time.sleep(after_s)
         start = time.monotonic()
-        reply = _call(node, ReqAggSceneData, "/req_agg_scene_data", ReqAggSceneData.Request(compartment_frame_id=frame))
+        future = client.call_async(ReqAggSceneData.Request(compartment_frame_id=frame))
+        executor.spin_until_future_complete(future, timeout_sec=30.0)
         took = time.monotonic() - start
+        if not future.done():
+            raise SystemExit("service /req_agg_scene_data: no reply in 30 s")
+        reply = future.result()
         last = seen[-1] if seen else None
         return {
             **_fields(reply),

@@ -330,12 +330,13 @@ from shelfscan_msgs.srv import ReqAggSceneData
 rospy.init_node("watcher", anonymous=True, disable_signals=True)
 seen = []
 rospy.Subscriber("/image_rect", Image, lambda msg: seen.append(msg.header.stamp.to_nsec()), queue_size=100)
+rospy.wait_for_service("/req_agg_scene_data", timeout=30)
+call = rospy.ServiceProxy("/req_agg_scene_data", ReqAggSceneData, persistent=True)  # connected before the call
 print("subscribed", flush=True)
 deadline = time.monotonic() + 120
 while len(seen) < int(sys.argv[1]) and time.monotonic() < deadline:
     time.sleep(0.002)
 time.sleep(float(sys.argv[2]))
-call = rospy.ServiceProxy("/req_agg_scene_data", ReqAggSceneData)
 start = time.monotonic()
 reply = call("shelf_1_c2")
 took = time.monotonic() - start
