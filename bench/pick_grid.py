@@ -33,23 +33,31 @@ def tabulate(db: Path) -> str:
     with sqlite3.connect(db) as con:
         rows = con.execute(
             "SELECT approach, params_json, downsample, pick_success, region_pick_success, box_recall, "
-            "box_precision, ate_true_m FROM runs WHERE status = 'ok' AND pick_success IS NOT NULL"
+            "box_precision, ate_true_m, pick_success_articles FROM runs "
+            "WHERE status = 'ok' AND pick_success IS NOT NULL"
         ).fetchall()
     groups: dict[tuple, list] = {}
     for approach, params_json, downsample, *scores in rows:
         params = json.loads(params_json)
-        key = (_approach_label(approach, params), params["voxel_size_m"], downsample)
+        key = (
+            f"{_approach_label(approach, params)}, {params.get('front_map', 'quantised')}",
+            params["voxel_size_m"],
+            downsample,
+        )
         groups.setdefault(key, []).append(scores)
     lines = [
-        "| approach | voxel | downsampling | runs | pick success, faces | pick success, regions | recall | precision |",
-        "|---|---|---|---:|---:|---:|---:|---:|",
+        "| approach, map | voxel | downsampling | runs | pick success, faces | pick success, regions | recall "
+        "| precision | pick success, faces, with articles |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for (label, voxel, downsample), scores in sorted(groups.items()):
         means = [sum(s[n] for s in scores) / len(scores) for n in range(4)]
+        with_articles = [s[5] for s in scores if s[5] is not None]
+        articles = f"{100 * sum(with_articles) / len(with_articles):.1f} %" if with_articles else "–"
         lines.append(
             f"| {label} | {voxel * 1e3:g} mm | 1 in {downsample} | {len(scores)} | "
             + " | ".join(f"{100 * m:.1f} %" for m in means)
-            + " |"
+            + f" | {articles} |"
         )
     lines += ["", "| approach | runs | mean pick success | mean pick success, regions |", "|---|---:|---:|---:|"]
     by_approach: dict[str, list] = {}
@@ -61,7 +69,7 @@ def tabulate(db: Path) -> str:
             f"{100 * sum(s[1] for s in scores) / len(scores):.1f} % |"
         )
     lines += ["", "| true ATE class | runs | mean pick success | runs picking every box |", "|---|---:|---:|---:|"]
-    all_scores = [s for scores in groups.values() for s in scores if s[4] is not None]
+    all_scores = [s for scores in groups.values() for s in scores if s[4] is not None]  # s[4]: true ATE
     for name, test in (("< 5 cm", lambda a: a < 0.05), (">= 5 cm", lambda a: a >= 0.05)):
         members = [s for s in all_scores if test(s[4])]
         if members:
@@ -78,6 +86,7 @@ def rescore(db: Path, data: Path) -> int:
     reconstructions. Returns the runs rescored."""
     import numpy as np
 
+    from shelfscan.config import FrontMap
     from shelfscan.evaluation.evaluate import Truth, box_scores
 
     truths: dict[str, Truth] = {}
@@ -87,15 +96,16 @@ def rescore(db: Path, data: Path) -> int:
         for key, recording, params_json in runs:
             truth = truths.setdefault(recording, Truth.load(data / f"{recording}.yaml"))
             D = np.load(artefacts / key / truth.frame_id / "projection.npy")
-            scores = box_scores(truth, D, json.loads(params_json)["voxel_size_m"])
+            params = json.loads(params_json)
+            front_map = FrontMap(params.get("front_map", FrontMap.QUANTISED.value))
+            scores = box_scores(truth, D, params["voxel_size_m"], front_map=front_map)
+            columns = ("box_precision", "box_recall", "pick_success", "region_recall", "region_pick_success")
+            columns += tuple(
+                f"{c}_articles" for c in ("box_precision", "box_recall", "pick_success", "region_pick_success")
+            )
             con.execute(
-                "UPDATE runs SET box_precision = ?, box_recall = ?, pick_success = ?, region_recall = ?, "
-                "region_pick_success = ? WHERE key = ?",
-                (
-                    *(scores[k] for k in ("box_precision", "box_recall", "pick_success", "region_recall")),
-                    scores["region_pick_success"],
-                    key,
-                ),
+                f"UPDATE runs SET {', '.join(f'{c} = ?' for c in columns)} WHERE key = ?",
+                (*(scores[c] for c in columns), key),
             )
     return len(runs)
 
