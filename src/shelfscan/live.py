@@ -147,7 +147,8 @@ class LiveAggregator:
         """What integrating an image costs: the upper quartile of the last integrations' wall time
         (an image started within max_latency_s less it mostly ends within the bound; one slow
         integration does not make the node skip for long). 0 before the first."""
-        return float(np.percentile(self.costs_s, 75)) if self.costs_s else 0.0
+        costs = list(self.costs_s)  # one copy under the GIL: the diagnostics thread reads it too
+        return float(np.percentile(costs, 75)) if costs else 0.0
 
     def _behind(self, wall_s: float, received: float) -> bool:
         """Whether the image just taken (received at `received`) is to be skipped: a newer one is
