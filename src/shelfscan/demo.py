@@ -87,6 +87,7 @@ def score_table(rows: list[dict]) -> list[dict]:
                 "true_ATE_mm": 1e3 * mean("ate_true_m"),
                 "mismatch_%": 100 * mean("mismatch_analytic"),
                 "pick_success_%": 100 * mean("pick_success"),
+                "with_articles_%": 100 * mean("pick_success_articles"),
                 "box_recall_%": 100 * mean("box_recall"),
             }
         )
@@ -120,7 +121,9 @@ def run_demo(out_dir: Path) -> list[dict]:
         f"mean scores over the {len(DATASETS['smoke'].recordings)} smoke scans at {DEMO_VOXEL_SIZE_M * 1e3:g} mm:"
     )
     print_table(
-        table, ["approach", "runs", "true_ATE_mm", "mismatch_%", "pick_success_%", "box_recall_%"], out=sys.stdout
+        table,
+        ["approach", "runs", "true_ATE_mm", "mismatch_%", "pick_success_%", "with_articles_%", "box_recall_%"],
+        out=sys.stdout,
     )
     print(f"report: {build_report(out_dir / 'results.sqlite', out_dir / 'report')}")
     return table
