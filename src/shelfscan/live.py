@@ -132,7 +132,9 @@ class LiveAggregator:
         camera_known = self.cameras.has(stamp) or (self.cameras.newest_stamp or -1) > stamp
         if not camera_known and not tf_given_up:
             return False
-        for frame_id in list(self.aggregator.states):
+        for frame_id, state in list(self.aggregator.states.items()):
+            if not state.model.requires_pose_hint and not getattr(state.model, "wants_pose_hint", False):
+                continue  # a tracking model past its first frame reads no tf: nothing to wait for
             try:
                 self.tf.lookup(frame_id, msg.header.frame_id, stamp)
             except LookupFailed as err:
