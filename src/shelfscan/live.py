@@ -1,8 +1,9 @@
 """Live input without ROS: messages in arrival order -> SceneAggregator, as the ROS node receives them.
 
 Offline replay reads the whole tf first; live, the tf that covers an image's stamp arrives a little
-after the image. So an image waits here until tf has passed its stamp and its camera_info is known,
-or until it has waited long enough, and is then integrated (or skipped and counted). When the node
+after the image. So an image waits here until tf has passed its stamp (where a model reads tf for
+it) and its camera_info is known, or until it has waited long enough, and is then integrated (or
+skipped and counted). When the node
 falls behind (the oldest waiting image, with what integrating it costs, would pass max_latency_s),
 it is skipped where a newer one is ready, so the newest waiting image never is: the node integrates
 the newest images it can, and as it falls behind by the same share of each image, the skipped ones
