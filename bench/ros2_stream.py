@@ -156,22 +156,23 @@ def main() -> int:
         ("baseline: offline reconstruct, ms per image", f"{offline_s / images * 1e3:.1f}"),
         ("stream budget, ms per image (30 Hz)", "33.3"),
     ]
-    machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
-    lines = [
-        f"# ROS 2 node under a 640x480 30 Hz stream: {args.approach}, {args.voxel * 1e3:g} mm, {args.recording}",
-        "",
-        f"Machine: {machine}. Command: `make bench-ros2` (bench/ros2_stream.py).",
+    write_table(
+        ROOT / "bench" / "results" / f"ros2-stream-{args.approach}-{args.voxel * 1e3:g}mm.md",
+        f"ROS 2 node under a 640x480 30 Hz stream: {args.approach}, {args.voxel * 1e3:g} mm, {args.recording}",
+        "Command: `make bench-ros2` (bench/ros2_stream.py).\n"
         "Player and node in separate processes, Fast DDS on loopback; the baseline ran in the same run.",
-        "",
-        "| quantity | value |",
-        "|---|---:|",
-        *[f"| {name} | {value} |" for name, value in rows],
-        "",
-    ]
-    text = "\n".join(lines)
-    print(text)
-    (ROOT / "bench" / "results" / f"ros2-stream-{args.approach}-{args.voxel * 1e3:g}mm.md").write_text(text)
+        rows,
+    )
     return 0
+
+
+def write_table(path: Path, title: str, how: str, rows: list) -> None:
+    """A results file (printed too): the title, the machine and how it was measured, a quantity | value table."""
+    machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    lines = [f"# {title}", "", f"Machine: {machine}. {how}", "", "| quantity | value |", "|---|---:|"]
+    text = "\n".join([*lines, *[f"| {name} | {value} |" for name, value in rows], ""])
+    print(text)
+    path.write_text(text)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import signal
 import statistics
 import subprocess
@@ -23,7 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from ros2_stream import OUT, ROOT, VENV, _client, node_config, ros2_env  # noqa: E402
+from ros2_stream import OUT, ROOT, VENV, _client, node_config, ros2_env, write_table  # noqa: E402
 
 from shelfscan.compartment import load_compartments  # noqa: E402
 from shelfscan.sim.datasets import ensure_recordings  # noqa: E402
@@ -129,21 +128,13 @@ def main() -> int:
         ("tracebacks in the node's log", tracebacks),
         ("error lines in the node's log", errors),
     ]
-    lines = [
-        f"# Soak: the ROS 2 node ({args.approach}, 4 mm) under a looping 640x480 30 Hz scan",
-        "",
-        f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. Command: "
-        f"`make bench-soak` (bench/soak.py --minutes {args.minutes:g}); recording {args.recording}, played again "
-        "after each scan's map request and reset, 2 compartments added and removed every minute.",
-        "",
-        "| quantity | value |",
-        "|---|---:|",
-        *[f"| {name} | {value} |" for name, value in rows],
-        "",
-    ]
-    text = "\n".join(lines)
-    print(text)
-    (ROOT / "bench" / "results" / "soak.md").write_text(text)
+    write_table(
+        ROOT / "bench" / "results" / "soak.md",
+        f"Soak: the ROS 2 node ({args.approach}, 4 mm) under a looping 640x480 30 Hz scan",
+        f"Command: `make bench-soak` (bench/soak.py --minutes {args.minutes:g}); recording {args.recording}, played "
+        "again after each scan's map request and reset, 2 compartments added and removed every minute.",
+        rows,
+    )
     return 0
 
 

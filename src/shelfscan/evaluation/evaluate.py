@@ -71,7 +71,9 @@ def score(
 ) -> dict:
     """The thesis's scores (§3.4) and ours of one compartment's projection (of the kind front_map
     names, scored against the analytic map of that kind) and trajectory."""
-    D_true = analytic_projection(truth.scene, voxel_size_m, front_map)
+    exact = analytic_projection(truth.scene, voxel_size_m, FrontMap.SUBVOXEL)  # the true distances
+    D_true = exact if front_map is FrontMap.SUBVOXEL else analytic_projection(truth.scene, voxel_size_m, front_map)
+    edges = edge_mask(truth.scene, voxel_size_m)
     if D_true.shape != D.shape:
         raise InputError(f"{where}: shape {D.shape}, the recording's compartment gives {D_true.shape}")
     est = truth.estimates
@@ -92,14 +94,8 @@ def score(
         "front_map": str(front_map),
         "mismatch_analytic": metrics.mismatch_ratio(D, D_true),
         # where the map puts the box fronts against their true distances (either kind of map)
-        **metrics.map_error_mm(
-            D,
-            analytic_projection(truth.scene, voxel_size_m, FrontMap.SUBVOXEL),
-            exclude=edge_mask(truth.scene, voxel_size_m) | ~box_front_cells(truth.scene, voxel_size_m),
-        ),
-        "within_voxel_analytic_interior": metrics.within_ratio(
-            D, D_true, voxel_size_m, exclude=edge_mask(truth.scene, voxel_size_m)
-        ),
+        **metrics.map_error_mm(D, exact, exclude=edges | ~box_front_cells(truth.scene, voxel_size_m)),
+        "within_voxel_analytic_interior": metrics.within_ratio(D, D_true, voxel_size_m, exclude=edges),
         "travel_estimated_m": metrics.travel_length(poses),
         "travel_true_m": metrics.true_travel(stamps_ns, truth.gt_stamps_ns, truth.gt_poses),
     }
