@@ -123,8 +123,10 @@ def from_ros2_parameters(flat: Mapping[str, Any]) -> tuple[str | None, dict]:
     compartments = nested.get("compartments")
     if isinstance(compartments, Mapping):
         nested["compartments"] = [
-            {"frame_id": frame_id, **_ros2_compartment(entry if isinstance(entry, Mapping) else {"size": entry})}
-            for frame_id, entry in compartments.items()
+            {**entry, "articles": _keyed(entry["articles"], "name")}
+            if isinstance(entry.get("articles"), Mapping)
+            else entry
+            for entry in _keyed(compartments, "frame_id")
         ]
     config = flat.get("config")
     if config is not None and not isinstance(config, str):
@@ -132,17 +134,13 @@ def from_ros2_parameters(flat: Mapping[str, Any]) -> tuple[str | None, dict]:
     return config or None, nested
 
 
-def _ros2_compartment(entry: Mapping) -> dict:
-    """A compartment's ROS 2 parameters: its articles are keyed by name too
-    (`compartments.FRAME.articles.NAME.size`), as the file's list [{name, size}, ...]."""
-    entry = dict(entry)
-    articles = entry.get("articles")
-    if isinstance(articles, Mapping):
-        entry["articles"] = [
-            {"name": name, **(value if isinstance(value, Mapping) else {"size": value})}
-            for name, value in articles.items()
-        ]
-    return entry
+def _keyed(entries: Mapping, key: str) -> list[dict]:
+    """ROS 2 parameters hold no list of mappings: compartments keyed by frame, their articles by name
+    (`compartments.FRAME.articles.NAME.size`), as the file's list [{key: ..., size: ...}, ...] (a bare
+    value is the size)."""
+    return [
+        {key: name, **(value if isinstance(value, Mapping) else {"size": value})} for name, value in entries.items()
+    ]
 
 
 def load_settings(config_path, ros_params: Mapping | None) -> NodeSettings:
