@@ -274,25 +274,19 @@ def detect_boxes(
                 # the articles say what the region holds: parted at their multiples, along the
                 # seams the map supports (a depth step there among them), not at every depth step a
                 # drifting pose leaves across a flush row
-                parts += [
-                    (mask, split if how == "none" else how, name)
-                    for mask, how, name in split_by_article(part, depths_window, articles, v, rule)
+                stepped, kind = [part], split
+            else:
+                stepped = [
+                    column
+                    for row in split_at_steps(part, depths_window, min_cells, rule, axis=1)
+                    for column in split_at_steps(row, depths_window, min_cells, rule, axis=0)
                 ]
-                continue
-            stepped = [
-                column
-                for row in split_at_steps(part, depths_window, min_cells, rule, axis=1)
-                for column in split_at_steps(row, depths_window, min_cells, rule, axis=0)
-            ]
-            kind = "depth" if len(stepped) > 1 else split
-            for piece in stepped:
-                if articles:
-                    parts += [
-                        (mask, kind if how == "none" else how, name)
-                        for mask, how, name in split_by_article(piece, depths_window, articles, v, rule)
-                    ]
-                else:
-                    parts.append((piece, kind, ""))
+                kind = "depth" if len(stepped) > 1 else split
+            for piece in stepped:  # each piece as the articles say (as it is where none fits)
+                parts += [
+                    (mask, kind if how == "none" else how, name)
+                    for mask, how, name in split_by_article(piece, depths_window, articles, v, rule)
+                ]
         for mask, how, article in parts:
             if not mask.any():
                 continue
