@@ -14,6 +14,7 @@ class SkipReason(enum.StrEnum):
 
     # the image or its camera_info (io)
     BROKEN_IMAGE = "broken_image"
+    BEFORE_GROUND_TRUTH = "before_ground_truth"  # a TUM folder's images before its first true pose
     UNSUPPORTED_ENCODING = "unsupported_encoding"
     SIZE_MISMATCH = "size_mismatch"
     BAD_CAMERA_INFO = "bad_camera_info"

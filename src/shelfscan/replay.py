@@ -19,15 +19,13 @@ from shelfscan.config import ReplayOptions, params_to_dict
 from shelfscan.errors import FATAL_IF_FIRST, ConfigError, FrameError, FrameSkipped, InputError, TrackingLost
 from shelfscan.io.bag import BagRecording
 from shelfscan.io.messages import CameraInfoTrack
-from shelfscan.io.tum_rgbd import TumSequence
+from shelfscan.io.tum_rgbd import TUM_REGION, TumSequence
 from shelfscan.recon.approaches import APPROACHES
 from shelfscan.recon.approaches import approach as find_approach
 from shelfscan.recon.approaches.kinfu import KinfuModel
 from shelfscan.recon.tsdf.volume import TsdfVolume
 from shelfscan.tf import TfBuffer
 from shelfscan.tf.drift import DriftingTf
-
-TUM_REGION = "world"  # a TUM RGB-D folder's one model: a volume in the ground truth's frame
 
 
 @dataclass
@@ -313,11 +311,12 @@ def replay_tum(
     observe=None,
 ) -> ReplayResult:
     """KinectFusion on a TUM RGB-D folder through a SceneAggregator: one model (TUM_REGION), starting
-    from the first ground-truth pose (identity without ground truth); poses in the ground truth's
-    frame. Its volume is block-sparse (blocks only where depth lands): bounded to a cube of
-    `volume_size_m` in front of the first camera, or (None) unbounded, its block index starting as
-    a cube of UNBOUNDED_START_M there and growing wherever the camera looks; its blocks up to
-    max_grid_bytes."""
+    at the first image read that has a ground-truth pose, from that pose (the images before it are
+    skipped and counted as before_ground_truth; without ground truth: the first image, at the
+    identity); poses in the ground truth's frame. Its volume is block-sparse (blocks only where
+    depth lands): bounded to a cube of `volume_size_m` in front of the first camera, or (None)
+    unbounded, its block index starting as a cube of UNBOUNDED_START_M there and growing wherever
+    the camera looks; its blocks up to max_grid_bytes."""
     if not find_approach(approach).first_pose_only:
         usable = ", ".join(name for name, entry in APPROACHES.items() if entry.first_pose_only)
         raise ConfigError(
@@ -326,7 +325,9 @@ def replay_tum(
         )
     start = time.perf_counter()
     sequence = TumSequence.open(folder, intrinsics)
-    first = sequence.ground_truth_at(sequence.entries[0][0])
+    # the trajectory starts at the first true pose, so that scores without alignment mean something
+    start_index = sequence.first_truth_index(options.downsample) or 0
+    first = sequence.ground_truth_at(sequence.entries[start_index][0])
     T_W_S0 = np.eye(4) if first is None else first
     edge_m = UNBOUNDED_START_M if volume_size_m is None else volume_size_m
     n = int(math.ceil(edge_m / params.voxel_size_m))
@@ -339,11 +340,13 @@ def replay_tum(
         "intrinsics": list(sequence.intrinsics),
         "volume_size_m": volume_size_m,
         "start": "first ground-truth pose" if first is not None else "identity",
+        "start_image": start_index + 1,  # 1-based, as depth.txt lists them
+        "images_before_ground_truth": start_index,
     }
     recording = _ReadRecording(None, None, len(sequence.entries), [], None, None)
     result = _replay(
         recording,
-        sequence.frames(options.downsample),
+        sequence.frames(options.downsample, start_index),
         Path(folder),
         None,
         None,

@@ -114,6 +114,8 @@ def run_recording(
         result.error = nothing_integrated(result)
     run = RunResult(result)
     run.summaries, run.projections = _outputs(result, out_dir, options, output)
+    if checkpoint is None and is_tum_folder(Path(recording)):
+        _score_tum(run, Path(recording), out_dir)
     if truth is not None:
         state = result.aggregator.states.get(truth.frame_id)
         if state is not None:
@@ -135,6 +137,19 @@ def run_recording(
                     plot_trajectory(folder / "trajectory.png", truth, stamps, poses, entry)
                 outputs.write_json(Path(out_dir) / "metrics.json", run.scores)
     return run
+
+
+def _score_tum(run: RunResult, folder: Path, out_dir: Path | str | None) -> None:
+    """A TUM folder's trajectory against its groundtruth.txt, where it has one (metrics.json)."""
+    from shelfscan.evaluation.evaluate import tum_scores
+
+    for region, state in run.replay.aggregator.states.items():
+        entry = tum_scores(folder, *state.trajectory())
+        if entry is None:
+            return
+        run.scores[region] = entry
+        if out_dir is not None:
+            outputs.write_json(Path(out_dir) / "metrics.json", entry)
 
 
 def nothing_integrated(result: ReplayResult) -> InputError:

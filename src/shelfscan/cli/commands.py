@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 import re
 import sys
 from pathlib import Path
@@ -68,15 +69,19 @@ def _replay_options(args) -> ReplayOptions:
     return ReplayOptions(topics=topics, **{name: value for name, value in given.items() if value is not None})
 
 
-def _intrinsics(text: str | None) -> tuple[float, float, float, float] | None:
+def _intrinsics(text: str | None, camera: str | None = None) -> tuple[float, float, float, float] | None:
+    if camera is not None:
+        from shelfscan.io.tum_rgbd import CAMERA_PRESETS
+
+        return CAMERA_PRESETS[camera]
     if not text:
         return None
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
         values = ()
-    if len(values) != 4:
-        raise ConfigError(f"--intrinsics {text!r}: expected fx,fy,cx,cy")
+    if len(values) != 4 or not all(math.isfinite(v) for v in values) or min(values[:2]) <= 0:
+        raise ConfigError(f"--intrinsics {text!r}: expected fx,fy,cx,cy (finite; fx, fy > 0)")
     return values
 
 
@@ -110,7 +115,7 @@ def cmd_reconstruct(args) -> int:
             options=options,
             out_dir=args.out,
             tum_options=TumOptions(
-                intrinsics=_intrinsics(args.intrinsics),
+                intrinsics=_intrinsics(args.intrinsics, args.camera),
                 **({} if args.volume_size is None else {"volume_size_m": args.volume_size}),
             ),
             truth=truth,
@@ -135,6 +140,9 @@ def cmd_reconstruct(args) -> int:
         )
     print_table(rows, ["compartment", "integrated", "read", "skipped", "why", "ms/frame"])
     for frame_id, m in run.scores.items():
+        if "mismatch_analytic" not in m:  # a TUM folder's trajectory against its groundtruth.txt
+            print(_trajectory_line(frame_id, m))
+            continue
         print(
             f"{frame_id}: true ATE {1e3 * m['ate_true_m']:.1f} mm, mismatch {100 * m['mismatch_analytic']:.1f} %, "
             f"pick success {100 * m['pick_success']:.0f} % (metrics.json)"
@@ -145,10 +153,22 @@ def cmd_reconstruct(args) -> int:
     return 0
 
 
+def _trajectory_line(name: str, m: dict) -> str:
+    return (
+        f"{name}: ATE {1e3 * m['ate_true_m']:.1f} mm from the true start, {1e3 * m['ate_aligned_m']:.1f} mm aligned; "
+        f"RPE {1e3 * m['rpe_translation_m_per_s']:.1f} mm/s, {m['rpe_rotation_deg_per_s']:.2f} deg/s; "
+        f"{m['frames_scored']} frames scored (metrics.json)"
+    )
+
+
 def cmd_evaluate(args) -> int:
     from shelfscan.evaluation.evaluate import evaluate_run
 
     results = evaluate_run(args.run_dir, args.recording, args.reference)
+    if all("mismatch_analytic" not in m for m in results.values()):  # a TUM folder's
+        for name, m in results.items():
+            print(_trajectory_line(name, m))
+        return 0
     rows = [{"compartment": k, **v} for k, v in results.items()]
     columns = [
         "compartment",

@@ -21,6 +21,7 @@ from shelfscan.cli.commands import (
     cmd_sweep,
 )
 from shelfscan.config import AssistedParams, ReplayOptions, Topics, UpdateRule
+from shelfscan.io.tum_rgbd import CAMERA_PRESETS
 from shelfscan.recon.approaches import APPROACHES
 from shelfscan.ros.play import PlayOptions
 from shelfscan.run import DEFAULT_APPROACH
@@ -111,7 +112,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="TUM folders: a cube of this edge (m) in front of the first camera, which the scene may leave "
         "(default: no bound; the block-sparse volume adds blocks wherever the camera looks, up to max_grid_bytes)",
     )
-    p.add_argument("--intrinsics", help="TUM folders: fx,fy,cx,cy (default: the benchmark's 525,525,319.5,239.5)")
+    camera = p.add_mutually_exclusive_group()
+    camera.add_argument(
+        "--camera",
+        choices=sorted(CAMERA_PRESETS),
+        help="TUM folders: the camera's intrinsics by name (default: 'default', the benchmark's "
+        f"{','.join(f'{v:g}' for v in CAMERA_PRESETS['default'])}, which it advises for its depth images, "
+        "registered to the colour camera by the sensor's factory calibration; fr1, fr2, fr3: the calibrated "
+        "Freiburg cameras, which hold for undistorted images only, and shelfscan does not undistort)",
+    )
+    camera.add_argument("--intrinsics", help="TUM folders: fx,fy,cx,cy (instead of --camera)")
     p.add_argument(
         "--truth",
         type=Path,
@@ -129,9 +139,15 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(f"--topic-{f.name.replace('_', '-')}", dest=f"topic_{f.name}", help=f"default {f.default}")
     p.set_defaults(func=cmd_reconstruct)
 
-    p = sub.add_parser("evaluate", help="score a run against a simulated recording's truth")
+    p = sub.add_parser("evaluate", help="score a run against a simulated recording's or a TUM folder's truth")
     p.add_argument("run_dir", type=Path, help="a reconstruct --out folder")
-    p.add_argument("--recording", type=Path, required=True, help="the recording's NAME.yaml (written by simulate)")
+    p.add_argument(
+        "--recording",
+        type=Path,
+        required=True,
+        help="the recording's NAME.yaml (written by simulate), or the TUM RGB-D folder (its groundtruth.txt: "
+        "ATE from the true start and aligned, 1-second RPE)",
+    )
     p.add_argument("--reference", type=Path, help="a projection.npy to compare against (e.g. the ideal run's)")
     p.set_defaults(func=cmd_evaluate)
 

@@ -15,6 +15,7 @@ from shelfscan.evaluation import metrics
 from shelfscan.evaluation.boxes import score_detection
 from shelfscan.files import load_yaml
 from shelfscan.io import outputs, tum
+from shelfscan.io.tum_rgbd import TUM_REGION, is_tum_folder
 from shelfscan.recon.grid import VoxelGrid
 from shelfscan.sim.datasets import scene_from_yaml
 from shelfscan.sim.scene import Scene, analytic_projection, box_front_cells, edge_mask
@@ -91,6 +92,7 @@ def score(
         if len(stamps_ns)
         else float("nan"),
         "ate_true_m": metrics.ate_true(stamps_ns, poses, truth.gt_stamps_ns, truth.gt_poses),
+        "ate_aligned_m": metrics.ate_aligned(stamps_ns, poses, truth.gt_stamps_ns, truth.gt_poses),
         "front_map": str(front_map),
         "mismatch_analytic": metrics.mismatch_ratio(D, D_true),
         # where the map puts the box fronts against their true distances (either kind of map)
@@ -190,9 +192,27 @@ def run_folders(run_dir: Path) -> list[Path]:
     return folders
 
 
+def tum_scores(folder: Path, stamps_ns: np.ndarray, poses: np.ndarray) -> dict | None:
+    """A trajectory against a TUM RGB-D folder's groundtruth.txt (metrics.trajectory_scores; None
+    where the folder has none)."""
+    if not (folder / "groundtruth.txt").exists():
+        return None
+    gt_stamps, gt_poses = tum.read_tum(folder / "groundtruth.txt")
+    return metrics.trajectory_scores(stamps_ns, poses, gt_stamps, gt_poses)
+
+
 def evaluate_run(run_dir: Path | str, recording_yaml: Path | str, reference: Path | str | None = None) -> dict:
-    """Score a run's folder; writes metrics.json per compartment and for the run."""
+    """Score a run's folder against a simulated recording's NAME.yaml (or a TUM RGB-D folder's
+    ground truth: its trajectory alone); writes metrics.json per compartment and for the run."""
     run_dir = Path(run_dir)
+    if is_tum_folder(Path(recording_yaml)):
+        folder = Path(recording_yaml)
+        if not (folder / "groundtruth.txt").exists():
+            raise InputError(f"{folder}: no groundtruth.txt to score against")
+        stamps, poses = tum.read_tum(run_dir / "trajectory.tum")
+        entry = tum_scores(folder, stamps, poses)
+        outputs.write_json(run_dir / "metrics.json", entry)
+        return {TUM_REGION: entry}
     truth = Truth.load(recording_yaml)
     ref_D = load_reference(reference)
     results = {}

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from shelfscan.io.tum import associate
 
@@ -20,6 +23,58 @@ def ate_true(est_stamps_ns, est_poses, ref_stamps_ns, ref_poses) -> float:
     """RMSE of position differences against the true trajectory, no alignment (evo_ape's default)."""
     i, j = associate(est_stamps_ns, ref_stamps_ns)
     return rmse(est_poses[i, :3, 3] - ref_poses[j, :3, 3])
+
+
+def ate_aligned(est_stamps_ns, est_poses, ref_stamps_ns, ref_poses) -> float:
+    """RMSE of position differences after the rigid (SE(3)) alignment of the estimate onto the
+    truth that minimises it (Horn 1987; the TUM benchmark's and evo_ape --align's protocol, no
+    scale). Fewer than three matched positions are aligned by translation alone."""
+    i, j = associate(est_stamps_ns, ref_stamps_ns)
+    p, q = np.asarray(est_poses)[i, :3, 3], np.asarray(ref_poses)[j, :3, 3]
+    if len(p) == 0:
+        return float("nan")
+    p_c, q_c = p - p.mean(axis=0), q - q.mean(axis=0)
+    R = np.eye(3)
+    if len(p) >= 3 and np.linalg.matrix_rank(p_c) >= 2:
+        with warnings.catch_warnings():  # a straight path leaves the turn about it free: any is optimal
+            warnings.simplefilter("ignore", UserWarning)
+            R = Rotation.align_vectors(q_c, p_c)[0].as_matrix()
+    return rmse(p_c @ R.T - q_c)
+
+
+def rpe_per_second(est_stamps_ns, est_poses, ref_stamps_ns, ref_poses, delta_s: float = 1.0) -> tuple[float, float]:
+    """The TUM benchmark's relative pose error over `delta_s` (its evaluate_rpe at 1 s): for every
+    matched frame, the motion to the first matched frame at least delta_s later, estimated against
+    true; (RMSE of the translation errors in m, RMSE of the rotation errors in degrees), per
+    delta_s. nan, nan where no pair spans delta_s."""
+    i, j = associate(est_stamps_ns, ref_stamps_ns)
+    stamps = np.asarray(est_stamps_ns, np.int64)[i]
+    P, Q = np.asarray(est_poses)[i], np.asarray(ref_poses)[j]
+    later = np.searchsorted(stamps, stamps + int(round(delta_s * 1e9)))
+    pairs = np.flatnonzero(later < len(stamps))
+    if not len(pairs):
+        return float("nan"), float("nan")
+    translation, rotation = [], []
+    for a in pairs:
+        b = later[a]
+        error = np.linalg.inv(np.linalg.inv(Q[a]) @ Q[b]) @ (np.linalg.inv(P[a]) @ P[b])
+        translation.append(np.linalg.norm(error[:3, 3]))
+        rotation.append(np.degrees(Rotation.from_matrix(error[:3, :3]).magnitude()))
+    return float(np.sqrt(np.mean(np.square(translation)))), float(np.sqrt(np.mean(np.square(rotation))))
+
+
+def trajectory_scores(est_stamps_ns, est_poses, ref_stamps_ns, ref_poses) -> dict:
+    """A trajectory against its truth as the TUM benchmark scores it: ATE from the true start (no
+    alignment) and aligned (SE(3)), and the 1-second RPE."""
+    i, _ = associate(est_stamps_ns, ref_stamps_ns)
+    rpe_t, rpe_r = rpe_per_second(est_stamps_ns, est_poses, ref_stamps_ns, ref_poses)
+    return {
+        "frames_scored": int(len(i)),
+        "ate_true_m": ate_true(est_stamps_ns, est_poses, ref_stamps_ns, ref_poses),
+        "ate_aligned_m": ate_aligned(est_stamps_ns, est_poses, ref_stamps_ns, ref_poses),
+        "rpe_translation_m_per_s": rpe_t,
+        "rpe_rotation_deg_per_s": rpe_r,
+    }
 
 
 def ate_thesis(est_stamps_ns, est_poses, start_stamp_ns: int, start_position, end_stamp_ns: int, end_position) -> float:
