@@ -39,24 +39,31 @@ def test_bilateral_matches_naive(seed):
 
 
 def test_bilateral_strips_equal_one_pass():
-    """The filter splits rows into one strip per numba thread; the seams must not show, whether the
-    strips run on an owner's pool (FrameBuffers, closed with it) or on one made for the call."""
+    """Where OpenCV has one thread and numba more, the filter splits rows into one strip per numba
+    thread; the seams must not show, whether the strips run on an owner's pool (FrameBuffers,
+    closed with it) or on one made for the call, and OpenCV's own threads split it alike."""
+    import cv2
     import numba
 
     depth = _noisy_depth(np.random.default_rng(7), shape=(97, 50))
-    before = numba.get_num_threads()
+    before, cv2_before = numba.get_num_threads(), cv2.getNumThreads()
     buffers = preprocess.FrameBuffers()
     try:
         numba.set_num_threads(1)
+        cv2.setNumThreads(1)
         whole = _bilateral(depth)
         numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
         assert numba.get_num_threads() > 1, "needs two numba threads"
         split = _bilateral(depth)
         pooled = _bilateral(depth, buffers=buffers)
+        cv2.setNumThreads(numba.get_num_threads())
+        opencv_threads = _bilateral(depth)
     finally:
         numba.set_num_threads(before)
+        cv2.setNumThreads(cv2_before)
     np.testing.assert_array_equal(split, whole)
     np.testing.assert_array_equal(pooled, whole)
+    np.testing.assert_array_equal(opencv_threads, whole)
     pool = buffers._pool
     buffers.close()
     assert pool._shutdown
@@ -150,3 +157,16 @@ def test_icp_stops_when_an_update_undoes_the_one_before():
         )
         assert stats["iterations"] == [iterations]
         np.testing.assert_allclose(T[:3, 3], [x_m, 0.0, 0.0], atol=1e-12)
+
+
+def test_truncated_depth_matches_numpy_at_the_limit_and_on_no_return():
+    depth = _noisy_depth(np.random.default_rng(11), shape=(33, 41))
+    limit = float(np.float32(np.nanmedian(depth)))  # some pixels equal to it, kept
+    depth[0, :5] = [np.nan, 0.0, limit, np.inf, -1.0]
+    out = preprocess.truncated_depth(depth_m=depth, limit_m=limit)
+    expected = np.where(depth <= np.float32(limit), depth, np.float32(np.nan))
+    np.testing.assert_array_equal(out, expected)
+    assert out.dtype == np.float32 and out is not depth and np.isfinite(out[0, 2])
+    assert preprocess.truncated_depth(depth_m=np.zeros((0, 4), np.float32), limit_m=1.0).shape == (0, 4)
+    with pytest.raises(TypeError, match="float32"):
+        preprocess.truncated_depth(depth_m=depth.astype(np.float64), limit_m=1.0)

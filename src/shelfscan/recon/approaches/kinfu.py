@@ -21,7 +21,7 @@ from shelfscan.recon.approaches.base import Tracked
 from shelfscan.recon.grid import VoxelGrid
 from shelfscan.recon.projection import direct_projection, project_points
 from shelfscan.recon.tracking.icp import ModelView, recover_kinfu, track_kinfu
-from shelfscan.recon.tracking.preprocess import FrameBuffers, prepare_levels, strided_camera
+from shelfscan.recon.tracking.preprocess import FrameBuffers, prepare_levels, strided_camera, truncated_depth
 from shelfscan.recon.tsdf.volume import TsdfVolume
 
 # a prediction spans at most this many of the last frame intervals (a gap in the stream: the motion
@@ -82,7 +82,7 @@ class FrameToModel:
         """The frame's depth as the model takes it (beyond depth_truncation_m dropped)."""
         limit = self.params.depth_truncation_m
         if limit > 0:
-            return np.where(frame.depth_m <= limit, frame.depth_m, np.nan).astype(np.float32)
+            return truncated_depth(depth_m=frame.depth_m, limit_m=limit)
         return frame.depth_m
 
     def levels(self, depth_m: np.ndarray, frame: DepthFrame):

@@ -15,7 +15,7 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from shelfscan._numba import NJIT_OPTIONS, NJIT_PARALLEL_OPTIONS
+from shelfscan._numba import NJIT_PARALLEL_OPTIONS
 from shelfscan.geometry import PinholeCamera
 from shelfscan.recon import _checks
 
@@ -98,9 +98,11 @@ def bilateral_filter(
     _zero_filled(depth, scratch)
     radius = int(kernel_size) // 2
     h = depth.shape[0]
-    # OpenCV runs this filter on one thread: split the rows into one strip per numba thread, each
-    # read with `radius` rows of its neighbours so its output rows are exactly the whole image's
-    n_strips = max(1, min(numba.get_num_threads(), h // max(1, 4 * radius)))
+    # OpenCV splits the rows among its own threads; where it has fewer than numba (a process that
+    # set cv2.setNumThreads(1)), one strip per numba thread, each read with `radius` rows of its
+    # neighbours so its output rows are exactly the whole image's
+    per_strip = max(1, cv2.getNumThreads())
+    n_strips = max(1, min(numba.get_num_threads() // per_strip, h // max(1, 4 * radius)))
 
     def strip(n):
         start, stop = n * h // n_strips, (n + 1) * h // n_strips
@@ -119,29 +121,46 @@ def bilateral_filter(
     return out
 
 
-@njit(**NJIT_OPTIONS)
+@njit(**NJIT_PARALLEL_OPTIONS)
+def _truncated_depth(depth, limit):
+    """A copy of depth with NaN beyond limit (float32, compared as float32)."""
+    out = np.empty_like(depth)
+    for v in prange(depth.shape[0]):
+        for u in range(depth.shape[1]):
+            d = depth[v, u]
+            out[v, u] = d if d <= limit else np.float32(np.nan)
+    return out
+
+
+def truncated_depth(*, depth_m: np.ndarray, limit_m: float) -> np.ndarray:
+    """A new float32 image: depth_m with no return (NaN) beyond limit_m (a depth equal to it kept)."""
+    _checks.depth_image(depth_m)
+    return _truncated_depth(depth_m, np.float32(limit_m))
+
+
+@njit(**NJIT_PARALLEL_OPTIONS)
 def _zero_filled(depth, out):
-    for v in range(depth.shape[0]):
+    for v in prange(depth.shape[0]):
         for u in range(depth.shape[1]):
             d = depth[v, u]
             out[v, u] = d if d > 0.0 else np.float32(0.0)
 
 
-@njit(**NJIT_OPTIONS)
+@njit(**NJIT_PARALLEL_OPTIONS)
 def _restore_invalid(depth, out):
-    for v in range(depth.shape[0]):
+    for v in prange(depth.shape[0]):
         for u in range(depth.shape[1]):
             if not (depth[v, u] > 0.0):
                 out[v, u] = np.nan
 
 
-@njit(**NJIT_OPTIONS)
+@njit(**NJIT_PARALLEL_OPTIONS)
 def _pyramid_down(depth, max_diff_m, out=None):
     """Half resolution: each 2x2 block -> mean of its valid depths within max_diff of the nearest one."""
     h, w = depth.shape[0] // 2, depth.shape[1] // 2
     if out is None:
         out = np.empty((h, w), depth.dtype)
-    for v in range(h):
+    for v in prange(h):
         for u in range(w):
             nearest = np.inf
             for dv in range(2):

@@ -9,20 +9,21 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from shelfscan._numba import NJIT_FAST_PARALLEL_OPTIONS, NJIT_OPTIONS
+from shelfscan._numba import NJIT_FAST_PARALLEL_OPTIONS, NJIT_OPTIONS, NJIT_PARALLEL_OPTIONS
 from shelfscan.geometry import PinholeCamera
 from shelfscan.recon import _checks
 from shelfscan.recon.tsdf._sampling import BLOCK, TSDF_SCALE, UNSEEN, block_of
 
 
-@njit(**NJIT_OPTIONS)
+@njit(**NJIT_PARALLEL_OPTIONS)
 def _mark_band_blocks(depth, x_over_z, y_over_z, T_V_S, voxel, trunc, trunc_behind, stride, block_mask):
-    """Set block_mask for every block the band [d - trunc, d + trunc_behind] of a sampled pixel crosses."""
+    """Set block_mask for every block the band [d - trunc, d + trunc_behind] of a sampled pixel
+    crosses. Rows in parallel: two threads may set one entry, both to 1."""
     h, w = depth.shape
     block_m = BLOCK * voxel
     n_steps = int(math.ceil((trunc + trunc_behind) / (0.5 * block_m))) + 1
-    marked = 0
-    for v in range(0, h, stride):
+    for row in prange((h + stride - 1) // stride):
+        v = row * stride
         for u in range(0, w, stride):
             d = depth[v, u]
             if not (d > 0.0):
@@ -39,22 +40,21 @@ def _mark_band_blocks(depth, x_over_z, y_over_z, T_V_S, voxel, trunc, trunc_behi
                 inside, bi, bj, bk = block_of(px, py, pz, block_m, block_mask.shape)
                 if inside and block_mask[bi, bj, bk] == 0:
                     block_mask[bi, bj, bk] = 1
-                    marked += 1
-    return marked
 
 
-@njit(**NJIT_OPTIONS)
+@njit(**NJIT_PARALLEL_OPTIONS)
 def _mark_seen_in_front(depth, x_over_z, y_over_z, T_V_S, voxel, trunc, stride, blocks_seen, block_mask):
     """Free-space carving: set block_mask for every already-seen block a sampled pixel's ray crosses
     in front of its band [d - trunc, ...]. Integration then averages +1 into their voxels, so a
     surface that is not there (a flying pixel's, or one integrated at a wrong pose) fades as a dense
-    volume's would; without this such blocks are never revisited. Returns the blocks newly marked."""
+    volume's would; without this such blocks are never revisited. Rows in parallel, as
+    _mark_band_blocks."""
     h, w = depth.shape
     block_m = BLOCK * voxel
     step = 0.5 * block_m
     ox, oy, oz = T_V_S[0, 3], T_V_S[1, 3], T_V_S[2, 3]
-    marked = 0
-    for v in range(0, h, stride):
+    for row in prange((h + stride - 1) // stride):
+        v = row * stride
         for u in range(0, w, stride):
             d = depth[v, u]
             if not (d > 0.0):
@@ -69,8 +69,6 @@ def _mark_seen_in_front(depth, x_over_z, y_over_z, T_V_S, voxel, trunc, stride, 
                 t += step
                 if inside and blocks_seen[bi, bj, bk] and block_mask[bi, bj, bk] == 0:
                     block_mask[bi, bj, bk] = 1
-                    marked += 1
-    return marked
 
 
 @njit(**NJIT_OPTIONS)
@@ -183,7 +181,8 @@ def mark_band_blocks(
     """Mark (block_mask = 1) every block of BLOCK^3 voxels that the band [d - truncation_m,
     d + truncation_behind_m] of every stride-th pixel's depth d crosses; returns the blocks newly marked."""
     x_over_z, y_over_z = _sampled_rays(depth_m, camera, stride)
-    return _mark_band_blocks(
+    before = np.count_nonzero(_block_mask(block_mask))
+    _mark_band_blocks(
         depth_m,
         x_over_z,
         y_over_z,
@@ -192,8 +191,9 @@ def mark_band_blocks(
         _checks.positive(truncation_m, "truncation_m"),
         float(truncation_behind_m),
         int(stride),
-        _block_mask(block_mask),
+        block_mask,
     )
+    return int(np.count_nonzero(block_mask)) - before
 
 
 def mark_seen_in_front(
@@ -211,7 +211,8 @@ def mark_seen_in_front(
     crosses in front of its band; returns the blocks newly marked."""
     x_over_z, y_over_z = _sampled_rays(depth_m, camera, stride)
     _checks.array(blocks_seen, "blocks_seen", np.uint8, 3, block_mask.shape)
-    return _mark_seen_in_front(
+    before = np.count_nonzero(_block_mask(block_mask))
+    _mark_seen_in_front(
         depth_m,
         x_over_z,
         y_over_z,
@@ -220,8 +221,9 @@ def mark_seen_in_front(
         _checks.positive(truncation_m, "truncation_m"),
         int(stride),
         blocks_seen,
-        _block_mask(block_mask),
+        block_mask,
     )
+    return int(np.count_nonzero(block_mask)) - before
 
 
 def marked_blocks(*, block_mask: np.ndarray) -> np.ndarray:
