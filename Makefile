@@ -58,8 +58,9 @@ bench-peers: $(STAMP)
 	$(PY) -m pip install -q -e '.[test,peers]'
 	$(PY) bench/peers.py
 
-# KinectFusion on TUM RGB-D folders (the real fr1/xyz sample, the simulated handheld room) beside
-# Open3D's VoxelBlockGrid and OpenCV (peers extra): frames tracked, recovered, ATE, ms by stage, memory
+# KinectFusion on TUM RGB-D folders (the real sequences in ../shared/data, the simulated handheld room)
+# beside Open3D's VoxelBlockGrid at 3 and 4 m and OpenCV (peers extra): ATE from the true start and
+# aligned, RPE, frames tracked, ms by stage, loop seconds, memory (bench/results/tum.md; ~15 min)
 bench-tum: $(STAMP)
 	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && apt-get install -y -qq libusb-1.0-0 >/dev/null; } || true
 	$(PY) -m pip install -q -e '.[test,peers]'

@@ -150,7 +150,7 @@ def run_opencv(compartment, frames, first, voxel, box=None):
     return poses, timings
 
 
-def run_open3d(compartment, frames, first, voxel, block_count=40000):
+def run_open3d(compartment, frames, first, voxel, block_count=40000, depth_max_m=3.0):
     import open3d as o3d
     import open3d.core as o3c
 
@@ -182,7 +182,7 @@ def run_open3d(compartment, frames, first, voxel, block_count=40000):
                 K,
                 o3c.Tensor(np.eye(4)),
                 1.0,
-                3.0,
+                depth_max_m,
                 criteria,
                 odo.Method.PointToPlane,
             )
@@ -190,10 +190,10 @@ def run_open3d(compartment, frames, first, voxel, block_count=40000):
             track = 1e3 * (time.perf_counter() - start)
         extrinsic = o3c.Tensor(np.linalg.inv(pose))
         t0 = time.perf_counter()
-        blocks = grid.compute_unique_block_coordinates(depth, K, extrinsic, 1.0, 3.0)
-        grid.integrate(blocks, depth, K, extrinsic, 1.0, 3.0)
+        blocks = grid.compute_unique_block_coordinates(depth, K, extrinsic, 1.0, depth_max_m)
+        grid.integrate(blocks, depth, K, extrinsic, 1.0, depth_max_m)
         t1 = time.perf_counter()
-        rendered = grid.ray_cast(blocks, K, extrinsic, cam.width, cam.height, ["depth"], 1.0, 0.1, 3.0, 1.0)
+        rendered = grid.ray_cast(blocks, K, extrinsic, cam.width, cam.height, ["depth"], 1.0, 0.1, depth_max_m, 1.0)
         model_depth = o3d.t.geometry.Image(rendered["depth"])
         t2 = time.perf_counter()
         poses.append(pose.copy())

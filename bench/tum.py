@@ -1,20 +1,22 @@
-"""KinectFusion on TUM RGB-D folders: shelfscan beside Open3D's VoxelBlockGrid pipeline and OpenCV's
-dense TSDF (the `peers` extra), one run, each system in its own process (its peak memory its own).
+"""KinectFusion on TUM RGB-D folders: shelfscan beside Open3D's VoxelBlockGrid pipeline (depth cut at
+3 m and at its 4 m) and OpenCV's dense TSDF (the `peers` extra), one run, each system in its own
+process (its peak memory its own).
 
-    python bench/tum.py [--voxel-size 0.01] [--handheld-s 20]
+    python bench/tum.py [--voxel-size 0.01] [--handheld-s 20] [--only NAME ...] [--no-opencv]
     python bench/tum.py --ablation [--handheld-s 8]   # shelfscan alone, one setting changed at a time
 
-
-Sequences: the real TUM fr1/xyz sample beside the repository (`../shared/data/tum_fr1_xyz_head37`,
-where present) and the simulated handheld room (`shelfscan simulate --dataset handheld`, made in
---work). shelfscan runs the TUM interface's defaults (`reconstruct TUM_DIR --voxel-size V`: a growing
-volume, recovery); Open3D a VoxelBlockGrid (unbounded, hashed blocks) with point-to-plane odometry
-against its raycast depth; OpenCV a dense 3 m cube in front of the first camera (it has no
-unbounded volume), frame-to-model depth odometry. All start from the first ground-truth pose, with
-truncation 7 voxels, max weight 64, ICP 10-5-4 and depth up to 3 m. Prints frames tracked and
-recovered, true ATE (no alignment; metrics.ate_true, which equals evo_ape, tested), median ms per
-frame by stage and peak RSS; writes bench/results/tum.md. --ablation: shelfscan's true ATE with one
-setting changed at a time (ABLATION), on the same sequences; writes bench/results/tum-ablation.md.
+Sequences: the real TUM folders in ../shared/data beside the repository, where present (REAL: the
+fr1/xyz 37-frame sample, the whole fr1/xyz, fr3/teddy's first 200 frames), and the simulated
+handheld room (`shelfscan simulate --dataset handheld`, made in --work). shelfscan runs the TUM
+interface's defaults (`reconstruct TUM_DIR --voxel-size V`: a growing volume, recovery); Open3D a
+VoxelBlockGrid (unbounded, hashed blocks) with point-to-plane odometry against its raycast depth;
+OpenCV a dense 3 m cube in front of the first camera (it has no unbounded volume), frame-to-model
+depth odometry. Every system starts at the first image that has a ground-truth pose, from that
+pose, with truncation 7 voxels (Open3D: its own 8), max weight 64 and ICP 10-5-4. Scores as the
+benchmark's (metrics.trajectory_scores): ATE from the true start (no alignment) and aligned
+(SE(3)), RPE over 1 s; frames tracked, median ms a frame by stage, the loop's seconds and peak RSS;
+writes bench/results/tum.md. --ablation: shelfscan's scores with one setting changed at a time
+(ABLATION) on the real sequences; writes bench/results/tum-ablation.md.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import json
 import platform
 import resource
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -35,10 +38,22 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 import peers  # noqa: E402
 
-SYSTEMS = peers.SYSTEMS
-TUM_SAMPLE = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "tum_fr1_xyz_head37"
+DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
+REAL = {  # folder -> title
+    "tum_fr1_xyz_head37": "TUM fr1/xyz, first 37 frames (real; the quick test)",
+    "tum_fr1_xyz": "TUM fr1/xyz, 798 frames (real)",
+    "tum_fr3_teddy_head200": "TUM fr3/teddy, first 200 frames (real, a 134 deg turn)",
+}
+TUM_SAMPLE = DATA / "tum_fr1_xyz_head37"
 OPENCV_CUBE_M = 3.0
-# what may keep KinectFusion behind an unbounded peer on real data (issue #18), one change at a time
+# (label, system, depth cut m): Open3D at shelfscan's cut and at its pipeline's own default
+SYSTEMS = (
+    ("shelfscan", "shelfscan", None),
+    ("opencv", "opencv", 3.0),
+    ("open3d 3 m", "open3d", 3.0),
+    ("open3d 4 m", "open3d", 4.0),
+)
+# what may keep KinectFusion behind an unbounded peer on real data, one change at a time
 ABLATION = {
     "defaults": {},
     "truncation 5 voxels": {"truncation_voxels": 5.0},
@@ -57,11 +72,13 @@ ABLATION = {
 
 
 def _frames(folder: Path):
+    """The frames from the first one with a ground-truth pose, and that pose (as shelfscan starts)."""
     from shelfscan.frames import DepthFrame
     from shelfscan.io.tum_rgbd import TumSequence
 
     sequence = TumSequence.open(folder)
-    frames = [f for f in sequence.frames() if isinstance(f, DepthFrame)]
+    start = sequence.first_truth_index() or 0
+    frames = [f for f in sequence.frames(start=start) if isinstance(f, DepthFrame)]
     first = sequence.ground_truth_at(frames[0].stamp_ns)
     return frames, np.eye(4) if first is None else first
 
@@ -72,7 +89,7 @@ def run_shelfscan(folder: Path, voxel: float, **overrides) -> tuple[np.ndarray, 
 
     start = time.perf_counter()
     run = run_recording(folder, approach="kinfu", params=KinfuParams(voxel_size_m=voxel, **overrides))
-    wall_ms = 1e3 * (time.perf_counter() - start)
+    loop_s = time.perf_counter() - start
     (state,) = run.replay.aggregator.states.values()
     stamps, poses = state.trajectory()
     timings = [
@@ -85,21 +102,20 @@ def run_shelfscan(folder: Path, voxel: float, **overrides) -> tuple[np.ndarray, 
         for d in state.diagnostics
     ]
     (summary,) = run.summaries.values()
+    skipped = dict(summary["frames"]["skipped"])
+    before = skipped.pop("before_ground_truth", 0)
     extra = {
-        "read": summary["frames"]["read"],
-        "lost": sum(summary["frames"]["skipped"].values()),
+        "read": summary["frames"]["read"] - before,
+        "lost": sum(skipped.values()),
         "recovered": summary["model"].get("recovered", 0),
-        "wall_ms_per_frame": wall_ms / max(summary["frames"]["read"], 1),
+        "loop_s": loop_s,
     }
     return stamps, poses, timings, extra
 
 
-def run_peer(system: str, folder: Path, voxel: float):
-    from shelfscan.config import KinfuParams
-
+def run_peer(system: str, folder: Path, voxel: float, depth_max_m: float):
+    start = time.perf_counter()  # reading included, as shelfscan's loop reads as it goes
     frames, first = _frames(folder)
-    # the same depth range as shelfscan's (Open3D takes it as an argument too; OpenCV has no such setting)
-    depth_max_m = KinfuParams().depth_truncation_m
     frames = [dataclasses.replace(f, depth_m=np.where(f.depth_m <= depth_max_m, f.depth_m, np.nan)) for f in frames]
     if system == "opencv":
         n = int(np.ceil(OPENCV_CUBE_M / voxel))
@@ -108,21 +124,22 @@ def run_peer(system: str, folder: Path, voxel: float):
         )
         poses, timings = peers.run_opencv(None, frames, first, voxel, box=([n, n, n], T_W_V))
     else:
-        poses, timings = peers.run_open3d(None, frames, first, voxel, block_count=200_000)
+        poses, timings = peers.run_open3d(None, frames, first, voxel, block_count=200_000, depth_max_m=depth_max_m)
+    loop_s = time.perf_counter() - start
     stamps = np.array([f.stamp_ns for f in frames])
     lost = sum(bool(t.get("lost")) for t in timings)
-    extra = {"read": len(frames), "lost": lost if system == "opencv" else None, "recovered": None}
+    extra = {"read": len(frames), "lost": lost if system == "opencv" else None, "recovered": None, "loop_s": loop_s}
     return stamps, np.array(poses), timings, extra
 
 
-def worker(system: str, folder: Path, voxel: float, out: Path) -> None:
+def worker(system: str, folder: Path, voxel: float, depth_max_m: float | None, out: Path) -> None:
     from shelfscan.evaluation import metrics
     from shelfscan.io import tum
 
     if system == "shelfscan":
         stamps, poses, timings, extra = run_shelfscan(folder, voxel)
     else:
-        stamps, poses, timings, extra = run_peer(system, folder, voxel)
+        stamps, poses, timings, extra = run_peer(system, folder, voxel, depth_max_m)
     gt_stamps, gt_poses = tum.read_tum(folder / "groundtruth.txt")
     later = timings[1:] or timings  # frame 0 has no tracking and pays one-off costs
     out.write_text(
@@ -133,24 +150,76 @@ def worker(system: str, folder: Path, voxel: float, out: Path) -> None:
                 **extra,
                 "ms": {k: statistics.median(t[k] for t in later) for k in ("track", "integrate", "raycast", "total")},
                 "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                "ate_m": metrics.ate_true(stamps, poses, gt_stamps, gt_poses),
+                **metrics.trajectory_scores(stamps, poses, gt_stamps, gt_poses),
             }
         )
     )
+
+
+def run_systems(work: Path, folder: Path, voxel: float, systems, label: str) -> list[dict]:
+    """Each system in its own process (`--worker SYSTEM ... --result FILE`): its result record with
+    its label, or {"label", "error"} for one that failed."""
+    rows = []
+    for name, system, depth_max_m in systems:
+        result = work / f"{system}.json"
+        result.unlink(missing_ok=True)
+        cmd = [sys.executable, __file__, "--worker", system, "--folder", str(folder), "--voxel-size", str(voxel)]
+        cmd += ["--result", str(result)] + ([] if depth_max_m is None else ["--depth-max", str(depth_max_m)])
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode or not result.exists():
+            last = (proc.stderr.strip().splitlines() or ["?"])[-1]
+            rows.append({"label": name, "error": last})
+            print(f"{label}{name}: failed: {last}", file=sys.stderr)
+            continue
+        rows.append({"label": name, **json.loads(result.read_text())})
+        print(f"{label}{name}: done", file=sys.stderr)
+    return rows
+
+
+def table(rows: list[dict]) -> list[str]:
+    done = [r for r in rows if "ms" in r]
+    open3d = [r for r in done if r["system"] == "open3d"]
+    best = {k: min((r[k] for r in open3d), default=None) for k in ("ate_true_m", "ate_aligned_m")}
+    fastest = min((r["loop_s"] for r in open3d), default=None)
+    lines = [
+        "| system | frames | tracked | ATE from truth m | x best Open3D | ATE aligned m | x best Open3D | "
+        "RPE mm/s | RPE deg/s | track ms | integrate ms | raycast ms | total ms | loop s | speed vs Open3D | "
+        "peak RSS MB |",
+        "|---|" + "---:|" * 15,
+    ]
+    for r in rows:
+        if "ms" not in r:
+            lines.append(f"| {r['label']} | failed: {r['error']} |")
+            continue
+        ms = r["ms"]
+
+        def ratio(key, r=r):
+            return f"{r[key] / best[key]:.2f}x" if best[key] else "-"
+
+        speed = f"{fastest / r['loop_s']:.2f}x" if fastest else "-"
+        tracked = r["tracked"] if r["system"] != "open3d" else "(not reported)"
+        lines.append(
+            f"| {r['label']} | {r['read']} | {tracked} | {r['ate_true_m']:.4f} | {ratio('ate_true_m')} | "
+            f"{r['ate_aligned_m']:.4f} | {ratio('ate_aligned_m')} | {1e3 * r['rpe_translation_m_per_s']:.1f} | "
+            f"{r['rpe_rotation_deg_per_s']:.2f} | {ms['track']:.1f} | {ms['integrate']:.1f} | {ms['raycast']:.1f} | "
+            f"{ms['total']:.1f} | {r['loop_s']:.1f} | {speed} | {r['peak_rss_mb']:.0f} |"
+        )
+    return lines
 
 
 def ablation(sequences, voxel: float) -> list[str]:
     from shelfscan.evaluation import metrics
     from shelfscan.io import tum
 
-    header = "| setting | " + " | ".join(f"{title}: ATE m | lost" for title, _ in sequences) + " |"
+    header = "| setting | " + " | ".join(f"{title}: ATE from truth / aligned m | lost" for title, _ in sequences) + " |"
     lines = [header, "|---|" + "---:|---:|" * len(sequences)]
     for name, overrides in ABLATION.items():
         cells = []
         for _title, folder in sequences:
             stamps, poses, _timings, extra = run_shelfscan(folder, voxel, **overrides)
             gt_stamps, gt_poses = tum.read_tum(folder / "groundtruth.txt")
-            cells.append(f"{metrics.ate_true(stamps, poses, gt_stamps, gt_poses):.4f} | {extra['lost']}")
+            scores = metrics.trajectory_scores(stamps, poses, gt_stamps, gt_poses)
+            cells.append(f"{scores['ate_true_m']:.4f} / {scores['ate_aligned_m']:.4f} | {extra['lost']}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
         print(lines[-1], file=sys.stderr)
     return lines
@@ -168,66 +237,54 @@ def main() -> int:
     parser.add_argument("--voxel-size", type=float, default=0.01)
     parser.add_argument("--handheld-s", type=float, default=20.0, help="length of the simulated sequence")
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "shelfscan-tum")
+    parser.add_argument("--only", nargs="+", metavar="NAME", help="these sequences only (folder names, or 'handheld')")
+    parser.add_argument("--no-opencv", action="store_true", help="leave OpenCV out (its dense cube is the slowest)")
     parser.add_argument("--ablation", action="store_true", help="shelfscan alone, one setting changed at a time")
-    parser.add_argument("--worker", choices=SYSTEMS, help=argparse.SUPPRESS)
+    parser.add_argument("--worker", choices=sorted({system for _, system, _ in SYSTEMS}), help=argparse.SUPPRESS)
     parser.add_argument("--folder", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--depth-max", type=float, help=argparse.SUPPRESS)
     parser.add_argument("--result", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
-        worker(args.worker, args.folder, args.voxel_size, args.result)
+        worker(args.worker, args.folder, args.voxel_size, args.depth_max, args.result)
         return 0
     from shelfscan.sim.handheld import HandheldParams, simulate_handheld
 
-    handheld = args.work / f"handheld_room_{args.handheld_s:g}s"
-    if not (handheld / "depth.txt").exists():
-        simulate_handheld(handheld, params=HandheldParams(duration_s=args.handheld_s))
-    sequences = [("TUM fr1/xyz, first 37 frames (real)", TUM_SAMPLE)] if TUM_SAMPLE.exists() else []
-    sequences.append((f"simulated handheld room, {args.handheld_s:g} s", handheld))
+    args.work.mkdir(parents=True, exist_ok=True)
+    wanted = set(args.only or [*REAL, "handheld"])
+    sequences = [(title, DATA / name) for name, title in REAL.items() if name in wanted and (DATA / name).exists()]
+    if args.ablation:
+        sequences = [s for s in sequences if s[1] != TUM_SAMPLE] or sequences
+    elif "handheld" in wanted:
+        handheld = args.work / f"handheld_room_{args.handheld_s:g}s"
+        if not (handheld / "depth.txt").exists():
+            simulate_handheld(handheld, params=HandheldParams(duration_s=args.handheld_s))
+        sequences.append((f"simulated handheld room, {args.handheld_s:g} s", handheld))
     if args.ablation:
         lines = [
-            f"shelfscan's KinectFusion on TUM RGB-D folders at {args.voxel_size * 1e3:g} mm voxels, the TUM "
-            "interface's defaults but for one setting a row (`python bench/tum.py --ablation`). ATE: true, no "
-            "alignment, m; lost: frames neither tracked nor recovered.",
+            f"shelfscan's KinectFusion on the real TUM RGB-D folders at {args.voxel_size * 1e3:g} mm voxels, the TUM "
+            "interface's defaults but for one setting a row (`python bench/tum.py --ablation`). ATE from the true "
+            "start and aligned (SE(3)), m; lost: frames neither tracked nor recovered.",
             "",
             *ablation(sequences, args.voxel_size),
         ]
         return _write_result("tum-ablation.md", lines)
+    systems = [s for s in SYSTEMS if not (args.no_opencv and s[1] == "opencv")]
     lines = [
         f"KinectFusion on TUM RGB-D folders at {args.voxel_size * 1e3:g} mm voxels, {platform.machine()}, "
-        "2 cores, one run (`make bench-tum`, bench/tum.py). ATE: true, no alignment, m.",
+        "2 cores, one run (`make bench-tum`, bench/tum.py). ATE from the true start (no alignment) and aligned "
+        "(SE(3), the benchmark's protocol), m; RPE over 1 s.",
         "",
     ]
     for title, folder in sequences:
-        worker_args = ["--folder", str(folder), "--voxel-size", str(args.voxel_size)]
-        rows = peers.run_workers(__file__, args.work, worker_args, label=f"{title}: ")
-        done = [r for r in rows if "ms" in r]
-        open3d = next((r for r in done if r["system"] == "open3d"), None)
-        lines += [
-            f"**{title}**",
-            "",
-            "| system | frames | tracked | recovered | ATE m | vs Open3D ATE | track ms | integrate ms | "
-            "raycast ms | total ms | speed vs Open3D | peak RSS MB |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-        ]
-        for r in rows:
-            if "ms" not in r:
-                lines.append(f"| {r['system']} | failed: {r['error']} |")
-                continue
-            ms = r["ms"]
-            ate_ratio = f"{r['ate_m'] / open3d['ate_m']:.2f}x" if open3d else "-"
-            speed = f"{open3d['ms']['total'] / ms['total']:.2f}x" if open3d else "-"
-            recovered = "-" if r["recovered"] is None else r["recovered"]
-            tracked = r["tracked"] if r["system"] != "open3d" else "(not reported)"
-            lines.append(
-                f"| {r['system']} | {r['read']} | {tracked} | {recovered} | {r['ate_m']:.4f} | {ate_ratio} | "
-                f"{ms['track']:.1f} | {ms['integrate']:.1f} | {ms['raycast']:.1f} | {ms['total']:.1f} | {speed} | "
-                f"{r['peak_rss_mb']:.0f} |"
-            )
-        lines.append("")
+        rows = run_systems(args.work, folder, args.voxel_size, systems, label=f"{title}: ")
+        lines += [f"**{title}**", "", *table(rows), ""]
     lines += [
+        "Every system starts at the first image with a ground-truth pose (fr3/teddy: its fifth), from that pose.",
         "shelfscan's track column includes its bilateral filter, pyramid and normals; its lost frames are",
         "neither tracked nor integrated. OpenCV integrates a frame whose odometry fails at the last pose;",
-        "Open3D's odometry reports no failure. Medians over the frames after the first.",
+        "Open3D's odometry reports no failure. Medians over the frames after the first; 'loop s': the whole",
+        "sequence, reading included; 'x best Open3D': against the better of its two depth cuts.",
     ]
     return _write_result("tum.md", lines)
 
