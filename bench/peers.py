@@ -230,22 +230,23 @@ def worker(system: str, recording: Path, voxel: float, limit: int | None, out: P
     )
 
 
-def run_workers(script: str, work: Path, worker_args: list[str], label: str = "") -> list[dict]:
-    """Each of SYSTEMS in its own process (`script --worker SYSTEM ... --result FILE`), so that its
-    peak memory is its own: the result records, or {"system", "error"} for one that failed."""
+def run_workers(script: str, work: Path, worker_args: list[str], label: str = "", systems=None) -> list[dict]:
+    """Each system in its own process (`script --worker SYSTEM ... --result FILE`), so that its
+    peak memory is its own: the result records with their "label", or {"system", "label", "error"}
+    for one that failed. systems: (label, system, extra worker arguments) each; default SYSTEMS."""
     rows = []
-    for system in SYSTEMS:
+    for name, system, extra in systems or [(system, system, []) for system in SYSTEMS]:
         result = work / f"{system}.json"
         result.unlink(missing_ok=True)
-        cmd = [sys.executable, script, "--worker", system, *worker_args, "--result", str(result)]
+        cmd = [sys.executable, script, "--worker", system, *worker_args, *extra, "--result", str(result)]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode or not result.exists():
             last = (proc.stderr.strip().splitlines() or ["?"])[-1]
-            rows.append({"system": system, "error": last})
-            print(f"{label}{system}: failed: {last}", file=sys.stderr)
+            rows.append({"system": system, "label": name, "error": last})
+            print(f"{label}{name}: failed: {last}", file=sys.stderr)
             continue
-        rows.append(json.loads(result.read_text()))
-        print(f"{label}{system}: done", file=sys.stderr)
+        rows.append({"label": name, **json.loads(result.read_text())})
+        print(f"{label}{name}: done", file=sys.stderr)
     return rows
 
 

@@ -27,7 +27,6 @@ import json
 import platform
 import resource
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -156,26 +155,6 @@ def worker(system: str, folder: Path, voxel: float, depth_max_m: float | None, o
     )
 
 
-def run_systems(work: Path, folder: Path, voxel: float, systems, label: str) -> list[dict]:
-    """Each system in its own process (`--worker SYSTEM ... --result FILE`): its result record with
-    its label, or {"label", "error"} for one that failed."""
-    rows = []
-    for name, system, depth_max_m in systems:
-        result = work / f"{system}.json"
-        result.unlink(missing_ok=True)
-        cmd = [sys.executable, __file__, "--worker", system, "--folder", str(folder), "--voxel-size", str(voxel)]
-        cmd += ["--result", str(result)] + ([] if depth_max_m is None else ["--depth-max", str(depth_max_m)])
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode or not result.exists():
-            last = (proc.stderr.strip().splitlines() or ["?"])[-1]
-            rows.append({"label": name, "error": last})
-            print(f"{label}{name}: failed: {last}", file=sys.stderr)
-            continue
-        rows.append({"label": name, **json.loads(result.read_text())})
-        print(f"{label}{name}: done", file=sys.stderr)
-    return rows
-
-
 def table(rows: list[dict]) -> list[str]:
     done = [r for r in rows if "ms" in r]
     open3d = [r for r in done if r["system"] == "open3d"]
@@ -277,7 +256,9 @@ def main() -> int:
         "",
     ]
     for title, folder in sequences:
-        rows = run_systems(args.work, folder, args.voxel_size, systems, label=f"{title}: ")
+        worker_args = ["--folder", str(folder), "--voxel-size", str(args.voxel_size)]
+        runs = [(name, system, [] if cut is None else ["--depth-max", str(cut)]) for name, system, cut in systems]
+        rows = peers.run_workers(__file__, args.work, worker_args, label=f"{title}: ", systems=runs)
         lines += [f"**{title}**", "", *table(rows), ""]
     lines += [
         "Every system starts at the first image with a ground-truth pose (fr3/teddy: its fifth), from that pose.",
