@@ -67,6 +67,7 @@ ABLATION = {
     "ICP iterations 20-10-8": {"icp_iterations": (20, 10, 8)},
     "depth kept to 4 m": {"depth_truncation_m": 4.0},
     "depth kept to 2 m": {"depth_truncation_m": 2.0},
+    "ICP noise weights (Nguyen 2012)": {"icp_noise_weights": True},
 }
 
 

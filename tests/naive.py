@@ -180,10 +180,21 @@ def raycast_depth(T_V_S, camera, tsdf, voxel, max_range, step):
 
 
 def icp_reduce(
-    vertices, normals, T_M_S, model_vertices, model_normals, T_R_M, model_camera, dist, cos_angle, huber_delta=0.0
+    vertices,
+    normals,
+    T_M_S,
+    model_vertices,
+    model_normals,
+    T_R_M,
+    model_camera,
+    dist,
+    cos_angle,
+    huber_delta=0.0,
+    noise_weights=False,
 ):
     ok = np.isfinite(normals[..., 0])
     v, n = vertices[ok].astype(np.float64), normals[ok].astype(np.float64)
+    z = v[:, 2]  # the frame point's depth, for the noise weights
     p = v @ T_M_S[:3, :3].T + T_M_S[:3, 3]
     rn = n @ T_M_S[:3, :3].T
     q = p @ T_R_M[:3, :3].T + T_R_M[:3, 3]
@@ -191,14 +202,17 @@ def icp_reduce(
         mu = np.floor(model_camera.fx * q[:, 0] / q[:, 2] + model_camera.cx + 0.5)
         mv = np.floor(model_camera.fy * q[:, 1] / q[:, 2] + model_camera.cy + 0.5)
     inside = (q[:, 2] > 0) & (mu >= 0) & (mu < model_camera.width) & (mv >= 0) & (mv < model_camera.height)
-    p, rn, mu, mv = p[inside], rn[inside], mu[inside].astype(int), mv[inside].astype(int)
+    p, rn, mu, mv, z = p[inside], rn[inside], mu[inside].astype(int), mv[inside].astype(int), z[inside]
     m, mn = model_vertices[mv, mu].astype(np.float64), model_normals[mv, mu].astype(np.float64)
     diff = m - p
     use = np.isfinite(mn[:, 0]) & (np.sum(diff**2, 1) <= dist**2) & (np.sum(rn * mn, 1) >= cos_angle)
-    p, mn, diff = p[use], mn[use], diff[use]
+    p, mn, diff, z = p[use], mn[use], diff[use], z[use]
     J = np.hstack([np.cross(p, mn), mn])
     r = np.sum(mn * diff, 1)
     w = np.ones_like(r) if huber_delta <= 0 else np.minimum(1.0, huber_delta / np.maximum(np.abs(r), 1e-300))
+    if noise_weights:  # Nguyen et al. 2012: sigma_z = 1.2 mm + 1.9 mm (z - 0.4 m)^2 / m^2, relative to 1 m
+        sigma = 0.0012 + 0.0019 * (z - 0.4) ** 2
+        w = w * ((0.0012 + 0.0019 * 0.36) / sigma) ** 2
     return J.T @ (w[:, None] * J), J.T @ (w * r), len(r), float(r @ r)
 
 

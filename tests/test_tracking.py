@@ -88,8 +88,10 @@ def test_vertex_normal_maps_match_naive(seed):
     assert np.isfinite(n1[..., 0]).sum() > 100
 
 
-@pytest.mark.parametrize("seed, huber", [(0, 0.0), (1, 0.0), (2, 0.002), (3, 0.0005)])
-def test_icp_normal_equations_match_naive(seed, huber):
+@pytest.mark.parametrize(
+    "seed, huber, noise", [(0, 0.0, False), (1, 0.0, False), (2, 0.002, False), (3, 0.0005, False), (4, 0.0, True)]
+)
+def test_icp_normal_equations_match_naive(seed, huber, noise):
     rng = np.random.default_rng(seed)
     volume, (T0, T1), (d0, d1) = scene_volume(frames=2)
     volume.integrate(d0, CAM, T0)
@@ -109,14 +111,20 @@ def test_icp_normal_equations_match_naive(seed, huber):
         cos_angle_threshold=math.cos(math.radians(30)),
         n_chunks=8,
         huber_delta_m=huber,
+        noise_weights=noise,
     )
     slow = naive.icp_reduce(
-        vertices, normals, guess, model_v, model_n, T_R_M, CAM, 0.1, math.cos(math.radians(30)), huber
+        vertices, normals, guess, model_v, model_n, T_R_M, CAM, 0.1, math.cos(math.radians(30)), huber, noise
     )
     assert fast[2] == slow[2] > 200
     np.testing.assert_allclose(fast[0], slow[0], rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(fast[1], slow[1], rtol=1e-6, atol=1e-9)
     assert fast[3] == pytest.approx(slow[3], rel=1e-6)
+    if noise:  # the weights reach the system: it differs from the unweighted one
+        plain = naive.icp_reduce(
+            vertices, normals, guess, model_v, model_n, T_R_M, CAM, 0.1, math.cos(math.radians(30))
+        )
+        assert not np.allclose(fast[0], plain[0], rtol=1e-3)
     # no model (empty view): no correspondences, a zero system
     empty = np.full_like(model_v, np.nan)
     A, b, n, sse = icp_normal_equations(

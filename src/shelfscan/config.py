@@ -112,6 +112,9 @@ class TsdfParams:
     icp_iterations: tuple[int, ...] = (10, 5, 4)  # per pyramid level, fine -> coarse (3 levels)
     icp_distance_threshold_m: float = 0.1
     icp_angle_threshold_deg: float = 30.0
+    # weight each ICP residual by the Kinect's axial noise at its depth, (sigma(1 m) / sigma(z))^2
+    # (Nguyen et al. 2012; tracking.icp.axial_noise_m); off: bench/results/tum-ablation.md
+    icp_noise_weights: bool = False
     bilateral_kernel_size: int = 7
     bilateral_sigma_depth_m: float = 0.04
     bilateral_sigma_spatial_px: float = 4.5

@@ -26,6 +26,16 @@ from shelfscan.recon import _checks
 ICP_CHUNKS = 16  # row chunks of the ICP reduction, each with its own partial sums
 
 
+@njit(**NJIT_FAST_OPTIONS)
+def axial_noise_m(z):
+    """A Kinect's axial depth noise (standard deviation, m) at depth z m, for surfaces turned less
+    than 60 deg from the ray: Nguyen, Izadi, Lovell, 3DIMPVT 2012, eq. 7."""
+    return 0.0012 + 0.0019 * (z - 0.4) ** 2
+
+
+NOISE_AT_1M = 0.0012 + 0.0019 * 0.6**2  # the weights' reference: 1 at 1 m
+
+
 @njit(**NJIT_PARALLEL_OPTIONS)
 def _icp_reduce(
     vertices,
@@ -42,6 +52,7 @@ def _icp_reduce(
     cos_angle_thresh,
     n_chunks,
     huber_delta=0.0,
+    noise_weights=False,
 ):
     """Point-to-plane normal equations of projective frame-to-model ICP (KinectFusion §3.4).
 
@@ -49,7 +60,8 @@ def _icp_reduce(
     model from the previous pose, in the world frame W; T_R_M maps W into that previous camera.
     Returns (A 6x6, b 6, inliers, sum of squared residuals) for the update [omega, tau] applied as
     T_M_S <- exp(xi) T_M_S, with residual n . (q - p). huber_delta > 0 weights each residual by
-    min(1, delta / |r|) (Huber); sse stays unweighted. Rows are split into n_chunks chunks, each
+    min(1, delta / |r|) (Huber); noise_weights also by (sigma(1 m) / sigma(z))^2, the Kinect's axial
+    noise at the frame point's depth z (axial_noise_m); sse stays unweighted. Rows are split into n_chunks chunks, each
     with its own partial sums (no shared accumulators between threads), added up at the end.
 
     Two passes a chunk: the branchy association writes each inlier's Jacobian row, residual and
@@ -77,6 +89,7 @@ def _icp_reduce(
             dist_thresh,
             cos_angle_thresh,
             huber_delta,
+            noise_weights,
             row_start,
             row_stop,
             rows,
@@ -108,6 +121,7 @@ def _icp_associate(
     dist_thresh,
     cos_angle_thresh,
     huber_delta,
+    noise_weights,
     row_start,
     row_stop,
     rows,
@@ -151,6 +165,9 @@ def _icp_associate(
             weight = 1.0
             if huber_delta > 0.0 and abs(r) > huber_delta:
                 weight = huber_delta / abs(r)
+            if noise_weights:
+                ratio = NOISE_AT_1M / axial_noise_m(cz_)
+                weight *= ratio * ratio
             rows[0, n] = py * nz - pz * ny
             rows[1, n] = pz * nx - px * nz
             rows[2, n] = px * ny - py * nx
@@ -251,11 +268,12 @@ def icp_normal_equations(
     cos_angle_threshold: float,
     n_chunks: int = ICP_CHUNKS,
     huber_delta_m: float = 0.0,
+    noise_weights: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, int, float]:
     """(A 6x6, b 6, inliers, sum of squared residuals) of point-to-plane ICP for the update
     xi = [omega, tau] applied as T_M_S <- exp(xi) T_M_S. vertices, normals: the frame's, sensor
     frame; model_*: the raycast model in M, seen by model_camera from the reference pose (T_R_M
-    maps M into it)."""
+    maps M into it). huber_delta_m, noise_weights: each residual's weight (_icp_reduce)."""
     _checks.array(vertices, "vertices", np.float32, 3)
     _checks.array(normals, "normals", np.float32, 3, vertices.shape)
     _checks.array(model_vertices, "model_vertices", np.float32, 3)
@@ -277,6 +295,7 @@ def icp_normal_equations(
         float(cos_angle_threshold),
         int(n_chunks),
         float(huber_delta_m),
+        bool(noise_weights),
     )
 
 
@@ -326,6 +345,7 @@ def track(
                     cos_angle_threshold=cos_angle,
                     n_chunks=ICP_CHUNKS,
                     huber_delta_m=huber_delta_m,
+                    noise_weights=p.icp_noise_weights,
                 )
                 done += 1
                 xi = solve(A, b, inliers, level, T)
