@@ -178,3 +178,24 @@ def test_truncated_depth_matches_numpy_at_the_limit_and_on_no_return():
     assert preprocess.truncated_depth(depth_m=np.zeros((0, 4), np.float32), limit_m=1.0).shape == (0, 4)
     with pytest.raises(TypeError, match="float32"):
         preprocess.truncated_depth(depth_m=depth.astype(np.float64), limit_m=1.0)
+
+
+def test_so3_kernels_equal_scipy_bit_for_bit_small_large_and_not_quite_orthogonal():
+    from scipy.spatial.transform import Rotation
+
+    from shelfscan.recon.tracking import so3
+
+    rng = np.random.default_rng(5)
+    for n in range(400):
+        angle = 10 ** rng.uniform(-9, 0.49) if n % 4 else np.pi - 10 ** rng.uniform(-9, -1)
+        w = rng.normal(size=3)
+        w *= angle / np.linalg.norm(w)
+        R = Rotation.from_rotvec(w).as_matrix()
+        np.testing.assert_array_equal(so3.matrix_from_rotvec(w), R)
+        R = Rotation.random(random_state=rng).as_matrix() @ R  # a product, as the tracker forms them
+        if n % 5 == 0:
+            R = R + rng.normal(0, 1e-9, (3, 3))  # off orthogonal: scipy orthogonalises it first
+        np.testing.assert_array_equal(so3.rotvec_from_matrix(R), Rotation.from_matrix(R).as_rotvec())
+        assert so3.angle_of(R) == Rotation.from_matrix(R).magnitude()
+    np.testing.assert_array_equal(so3.matrix_from_rotvec(np.zeros(3)), np.eye(3))
+    np.testing.assert_array_equal(so3.rotvec_from_matrix(np.eye(3)), np.zeros(3))

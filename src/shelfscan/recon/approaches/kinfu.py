@@ -9,7 +9,6 @@ import math
 import time
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from shelfscan import geometry
 from shelfscan.compartment import Compartment
@@ -20,6 +19,7 @@ from shelfscan.geometry import PinholeCamera
 from shelfscan.recon.approaches.base import Tracked
 from shelfscan.recon.grid import VoxelGrid
 from shelfscan.recon.projection import direct_projection, project_points
+from shelfscan.recon.tracking import so3
 from shelfscan.recon.tracking.icp import ModelView, recover_kinfu, track_kinfu
 from shelfscan.recon.tracking.preprocess import FrameBuffers, prepare_levels, strided_camera, truncated_depth
 from shelfscan.recon.tsdf.volume import TsdfVolume
@@ -69,7 +69,7 @@ class FrameToModel:
             return self.T_M_S
         ratio = min(since_ns / interval_ns, MAX_PREDICTION_RATIO)
         step = geometry.inverse(T_before) @ self.T_M_S  # T_before @ step = the last pose
-        rotation = Rotation.from_rotvec(ratio * Rotation.from_matrix(step[:3, :3]).as_rotvec()).as_matrix()
+        rotation = so3.matrix_from_rotvec(ratio * so3.rotvec_from_matrix(step[:3, :3]))
         return self.T_M_S @ geometry.transform(rotation, np.zeros(3))
 
     def fork(self, params) -> FrameToModel:

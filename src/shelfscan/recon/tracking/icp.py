@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit, prange
-from scipy.spatial.transform import Rotation
 
 from shelfscan import geometry
 from shelfscan._numba import NJIT_FAST_OPTIONS, NJIT_PARALLEL_OPTIONS, NJIT_REDUCTION_OPTIONS
@@ -22,6 +21,7 @@ from shelfscan.config import range_max
 from shelfscan.errors import SkipReason, TrackingLost
 from shelfscan.geometry import PinholeCamera
 from shelfscan.recon import _checks
+from shelfscan.recon.tracking import so3
 
 ICP_CHUNKS = 16  # row chunks of the ICP reduction, each with its own partial sums
 
@@ -310,7 +310,7 @@ class ModelView:
 
 def exp_se3(xi: np.ndarray) -> np.ndarray:
     """exp of a twist [omega, tau]: the rotation by omega and the translation tau."""
-    return geometry.transform(Rotation.from_rotvec(xi[:3]).as_matrix(), xi[3:])
+    return geometry.transform(so3.matrix_from_rotvec(xi[:3]), xi[3:])
 
 
 def track(
@@ -392,7 +392,7 @@ def check_step(
             )
     step = geometry.inverse(T_from) @ T
     moved = float(np.linalg.norm(step[:3, 3]))
-    turned = float(np.degrees(Rotation.from_matrix(step[:3, :3]).magnitude()))
+    turned = float(np.degrees(so3.angle_of(step[:3, :3])))
     if moved > p.max_jump_m or turned > p.max_jump_deg:
         raise TrackingLost(
             f"{what} {moved:.3f} m / {turned:.1f} deg in one frame", reason=SkipReason.TRACKING_JUMP, stats=stats
@@ -453,7 +453,7 @@ def recover_kinfu(levels, model: ModelView, T_hint: np.ndarray | None, frames_lo
     T_settled, settled = track(levels, model, T.copy(), solver, params)
     step = geometry.inverse(T) @ T_settled
     moved = float(np.linalg.norm(step[:3, 3]))
-    turned = float(np.degrees(Rotation.from_matrix(step[:3, :3]).magnitude()))
+    turned = float(np.degrees(so3.angle_of(step[:3, :3])))
     if moved > params.max_jump_m / 10 or turned > params.max_jump_deg / 10:
         raise TrackingLost(
             f"recovery did not settle: ordinary tracking moved {moved:.3f} m / {turned:.1f} deg from its pose",

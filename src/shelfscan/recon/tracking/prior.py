@@ -12,9 +12,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from shelfscan import geometry
+from shelfscan.recon.tracking import so3
 from shelfscan.recon.tracking.icp import ModelView, check_step, track
 
 FACING_COS = 0.85  # a surface faces along an axis when its normal is within ~32 deg of it
@@ -46,11 +46,11 @@ def with_plane_motion(T_prior: np.ndarray, info_prior: np.ndarray, dt_s: float, 
     info_plane = np.diag([sigma_r**-2] * 3 + [0.0, sigma_y**-2, 0.0])
     T_prev = T_M_S_before
     plane_offset = np.concatenate(
-        [Rotation.from_matrix(T_prev[:3, :3] @ T_prior[:3, :3].T).as_rotvec(), [0.0, T_prev[1, 3] - T_prior[1, 3], 0.0]]
+        [so3.rotvec_from_matrix(T_prev[:3, :3] @ T_prior[:3, :3].T), [0.0, T_prev[1, 3] - T_prior[1, 3], 0.0]]
     )
     info = info_prior + info_plane
     mean = np.linalg.solve(info, info_plane @ plane_offset)  # the tf prior's offset is 0
-    T = geometry.transform(Rotation.from_rotvec(mean[:3]).as_matrix() @ T_prior[:3, :3], T_prior[:3, 3] + mean[3:])
+    T = geometry.transform(so3.matrix_from_rotvec(mean[:3]) @ T_prior[:3, :3], T_prior[:3, 3] + mean[3:])
     return T, info
 
 
@@ -83,7 +83,7 @@ class PriorSolver:
         A_u = M_inv.T @ A @ M_inv * scale
         b_u = M_inv.T @ b * scale
         # where the estimate stands relative to the prior, in u
-        offset = np.concatenate([Rotation.from_matrix(T[:3, :3] @ T_prior[:3, :3].T).as_rotvec(), c - T_prior[:3, 3]])
+        offset = np.concatenate([so3.rotvec_from_matrix(T[:3, :3] @ T_prior[:3, :3].T), c - T_prior[:3, 3]])
         to_prior = -offset
         H, g = A_u, b_u
         if p.use_prior:
