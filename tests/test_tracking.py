@@ -199,3 +199,18 @@ def test_so3_kernels_equal_scipy_bit_for_bit_small_large_and_not_quite_orthogona
         assert so3.angle_of(R) == Rotation.from_matrix(R).magnitude()
     np.testing.assert_array_equal(so3.matrix_from_rotvec(np.zeros(3)), np.eye(3))
     np.testing.assert_array_equal(so3.rotvec_from_matrix(np.eye(3)), np.zeros(3))
+
+
+def test_facing_shares_match_numpy_with_no_normal_and_with_none_in_view():
+    from shelfscan.recon.tracking.prior import FACING_COS, facing_shares
+
+    rng = np.random.default_rng(8)
+    normals = rng.normal(size=(30, 40, 3)).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=2, keepdims=True)
+    normals[rng.random((30, 40)) < 0.3] = np.nan
+    normals[0, 0] = [np.float32(FACING_COS), 0.0, -1.0]  # at the limit: not facing x
+    valid = ~np.isnan(normals[..., 0])
+    expected = np.count_nonzero(np.abs(normals[valid]) > FACING_COS, axis=0) / np.count_nonzero(valid)
+    np.testing.assert_array_equal(facing_shares(ModelView([(CAM, None, normals)], np.eye(4))), expected)
+    empty = np.full((4, 5, 3), np.nan, np.float32)
+    np.testing.assert_array_equal(facing_shares(ModelView([(CAM, None, empty)], np.eye(4))), np.zeros(3))

@@ -12,8 +12,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from shelfscan import geometry
+from shelfscan._numba import NJIT_OPTIONS
 from shelfscan.recon.tracking import so3
 from shelfscan.recon.tracking.icp import ModelView, check_step, track
 
@@ -54,15 +56,29 @@ def with_plane_motion(T_prior: np.ndarray, info_prior: np.ndarray, dt_s: float, 
     return T, info
 
 
+@njit(**NJIT_OPTIONS)
+def _facing_counts(normals, cos_limit):
+    """(pixels with a normal, per axis those whose normal's |component| > cos_limit)."""
+    seen = 0
+    counts = np.zeros(3, np.int64)
+    for v in range(normals.shape[0]):
+        for u in range(normals.shape[1]):
+            if math.isnan(normals[v, u, 0]):
+                continue
+            seen += 1
+            for a in range(3):
+                if abs(normals[v, u, a]) > cos_limit:
+                    counts[a] += 1
+    return seen, counts
+
+
 def facing_shares(model: ModelView) -> np.ndarray:
     """Per model axis: the share of the model's surface in view (its finest level) whose normal lies
     within acos(FACING_COS) of that axis; 0 where nothing is in view."""
-    normals = model.levels[0][2]
-    valid = ~np.isnan(normals[..., 0])
-    seen = int(np.count_nonzero(valid))
+    seen, counts = _facing_counts(model.levels[0][2], np.float32(FACING_COS))
     if not seen:
         return np.zeros(3)
-    return np.count_nonzero(np.abs(normals[valid]) > FACING_COS, axis=0) / seen
+    return counts / seen
 
 
 class PriorSolver:
