@@ -184,3 +184,26 @@ def test_without_a_bound_a_slow_node_integrates_every_image(smoke_dir, monkeypat
     _run_slow(live, list(_events(smoke_dir / f"{NAME}.bag")), node, latencies)
     assert live.aggregator.states["shelf_1_c2"].frames_integrated == 49 and live.behind == 0
     assert max(latencies) > 1.0  # it fell seconds behind
+
+
+def test_fused_images_waiting_for_tf_are_prepared_meanwhile_and_give_the_offline_result(smoke_dir):
+    """Fused reads tf for every image: an image that arrives before its tf is decoded and its
+    pyramid made while it waits (LiveAggregator._prepare_head), and the map and poses are still
+    those of offline replay."""
+    from shelfscan.config import FusedParams
+
+    params = FusedParams(voxel_size_m=0.01)
+    compartments = load_compartments(smoke_dir / f"{NAME}.yaml")
+    offline = replay(smoke_dir / f"{NAME}.bag", compartments, "fused", params).aggregator.states["shelf_1_c2"]
+    live = LiveAggregator(compartments, "fused", params, EVERY)
+    prepared = []
+    prepare = live.aggregator.prepare
+    live.aggregator.prepare = lambda frame: (prepared.append(frame.stamp_ns), prepare(frame))
+    events = list(_events(smoke_dir / f"{NAME}.bag"))
+    early = [(topic, t - (100_000_000 if topic != "/tf" else 0), msg) for topic, t, msg in events]
+    _feed(live, sorted(early, key=lambda e: e[1]))
+    state = live.aggregator.states["shelf_1_c2"]
+    assert state.frames_integrated == offline.frames_integrated == 49
+    assert len(prepared) == len(set(prepared)) >= 40  # once each, while they waited
+    np.testing.assert_array_equal(state.model.projection(), offline.model.projection())
+    np.testing.assert_array_equal(state.trajectory()[1], offline.trajectory()[1])

@@ -113,6 +113,14 @@ class SceneAggregator:
                     state.model.reset()
                     self.states[fid] = CompartmentState(state.compartment, state.model)
 
+    def prepare(self, frame: DepthFrame) -> None:
+        """Let each model derive what the frame alone gives (into frame.derived: a model's optional
+        prepare) before its pose is known; no model changes."""
+        for state in list(self.states.values()):
+            prepare = getattr(state.model, "prepare", None)
+            if prepare is not None:
+                prepare(frame)
+
     def process(self, frame: DepthFrame) -> list[FrameSkipped]:
         """Integrate one frame into every compartment that can take it; returns why the others did not."""
         return self.commit(frame, self.track(frame))

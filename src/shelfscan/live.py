@@ -88,6 +88,8 @@ class LiveAggregator:
         self.behind = 0  # of them skipped to keep the latency bound
         self.costs_s: collections.deque = collections.deque(maxlen=COSTS_KEPT)  # the last integrations' wall s
         self.integrated_received: list[float] = []  # the last poll's integrated images: their receipt times
+        # the oldest waiting image, decoded and prepared (each model's tf-free part of it) while it waits for tf
+        self._prepared: tuple[object, DepthFrame] | None = None
         self._on_problem = on_problem or (lambda reason, message: None)  # a reason's first occurrence
         self._on_reset = on_reset or (lambda why: None)
 
@@ -163,14 +165,41 @@ class LiveAggregator:
         msg, stamp, newer_received = self.pending[0]
         return self._ready(msg, stamp, wall_s - newer_received)
 
+    def _prepare_head(self) -> None:
+        """While the oldest image waits for tf, decode it and let the models derive what the image
+        alone gives (KinectFusion's and Fused's filtered pyramid, DepthFrame.derived): its tracking
+        then starts when its tf arrives. Once per image; a problem is left for its turn to report."""
+        msg, stamp, _ = self.pending[0]
+        if self._prepared is not None and self._prepared[0] is msg:
+            return
+        if not (self.cameras.has(stamp) or (self.cameras.newest_stamp or -1) > stamp):
+            return
+        try:
+            frame = dataclasses.replace(frame_from_messages(msg, self.cameras.at(stamp)), derived={})
+        except FrameError:
+            return
+        self.aggregator.prepare(frame)
+        self._prepared = (msg, frame)
+
+    def _frame(self, msg, stamp: int) -> DepthFrame:
+        """The image's frame: the one prepared while it waited, where its camera is still the one
+        it has now."""
+        camera = self.cameras.at(stamp)
+        prepared, self._prepared = self._prepared, None
+        if prepared is not None and prepared[0] is msg and prepared[1].camera == camera:
+            return prepared[1]
+        return frame_from_messages(msg, camera)
+
     def poll(self, wall_s: float, max_images: int | None = None) -> int:
         """Integrate the pending images that are ready, oldest first (at most max_images), skipping
-        those the latency bound leaves behind; returns how many were handled."""
+        those the latency bound leaves behind; returns how many were handled. The oldest image,
+        not yet ready, is prepared meanwhile (_prepare_head)."""
         handled = 0
         self.integrated_received = []
         while self.pending and (max_images is None or handled < max_images):
             msg, stamp, received = self.pending[0]
             if not self._ready(msg, stamp, wall_s - received):
+                self._prepare_head()
                 break
             self.pending.popleft()
             handled += 1
@@ -182,7 +211,7 @@ class LiveAggregator:
                 continue
             start = time.perf_counter()
             try:
-                frame = frame_from_messages(msg, self.cameras.at(stamp))
+                frame = self._frame(msg, stamp)
             except FrameError as err:
                 self._problem(err.reason, str(err))
                 self.aggregator.skip_frame(err.reason, str(err))
@@ -195,6 +224,7 @@ class LiveAggregator:
         return handled
 
     def reset_all(self, why: str) -> None:
+        self._prepared = None
         for _, stamp, _ in self.pending:  # counted, never lost silently
             self.aggregator.skip_frame(SkipReason.RESET, f"image at {stamp / S:.3f} s waiting when {why}")
         self.handled += len(self.pending)

@@ -49,6 +49,9 @@ class Model(Protocol):
 
     def track(self, frame: DepthFrame, T_C_S_hint: np.ndarray | None) -> Tracked: ...
 
+    # optional: prepare(frame) derives what the frame alone gives into frame.derived before its pose
+    # is known (the live node, while the image waits for its tf); no model changes
+
     def commit(self, frame: DepthFrame, tracked: Tracked) -> dict:
         """Integrate the frame at tracked's pose; returns the frame's diagnostics."""
 

@@ -80,6 +80,9 @@ class FusedModel:
         timings["track_ms"] = _ms_since(start)
         return Tracked(T, stats, timings, depth, private=(T_C_S_hint, degenerate_xyz))
 
+    def prepare(self, frame: DepthFrame) -> None:
+        self.core.prepare(frame)
+
     def commit(self, frame: DepthFrame, tracked: Tracked) -> dict:
         diagnostics = self.core.commit(frame, tracked)
         T_C_S_hint, degenerate_xyz = tracked.private

@@ -88,6 +88,12 @@ class FrameToModel:
     def levels(self, depth_m: np.ndarray, frame: DepthFrame):
         return prepare_levels(depth_m, frame.camera, self.params, self.buffers, frame.derived)
 
+    def prepare(self, frame: DepthFrame) -> None:
+        """The frame's filtered pyramid, kept in frame.derived for its tracking (a frame without
+        that memo is left alone)."""
+        if frame.derived is not None:
+            self.levels(self.depth(frame), frame)
+
     def first(self, frame: DepthFrame, T_M_S: np.ndarray | None) -> Tracked:
         """The first frame: its pose is given (tf), not tracked."""
         if T_M_S is None:
@@ -216,6 +222,9 @@ class KinfuModel:
             T, stats = track_kinfu(levels, core.model, self.params, start_pose)
         timings["track_ms"] = _ms_since(start)
         return Tracked(T, stats, timings, depth)
+
+    def prepare(self, frame: DepthFrame) -> None:
+        self.core.prepare(frame)
 
     def commit(self, frame: DepthFrame, tracked: Tracked) -> dict:
         if self.frames_lost:
