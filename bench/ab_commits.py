@@ -61,9 +61,8 @@ def main() -> int:
             runs[side].append(measure(src, bench_args))
             print(f"round {n + 1} {side}: {runs[side][-1]['total']:.1f} ms a frame", file=sys.stderr)
     names = list(runs["head"][0])
-    print(
-        f"{args.approach}, {args.voxel_size * 1e3:g} mm, {args.rounds} alternating rounds; median over rounds, ms a frame"
-    )
+    what = f"{args.approach}, {args.voxel_size * 1e3:g} mm, {args.rounds} alternating rounds"
+    print(f"{what}; median over rounds, ms a frame")
     print(f"| stage | {args.base} | {args.head or 'working tree'} | ratio |")
     print("|---|---:|---:|---:|")
     for name in ["total", *[n for n in names if n != "total"]]:
