@@ -16,7 +16,7 @@ from shelfscan.compartment import Compartment, compartment_from_entry
 from shelfscan.config import DetectParams, ReplayOptions, check_ranges, params_to_dict
 from shelfscan.detection.boxes import BoxFace, detect_boxes
 from shelfscan.errors import ConfigError, InputError
-from shelfscan.evaluation.evaluate import Truth, plot_trajectory, score
+from shelfscan.evaluation.evaluate import Truth, plot_trajectory, score, tum_scores
 from shelfscan.files import writable_folder
 from shelfscan.io import outputs, tum
 from shelfscan.io.tum_rgbd import is_tum_folder
@@ -141,8 +141,6 @@ def run_recording(
 
 def _score_tum(run: RunResult, folder: Path, out_dir: Path | str | None) -> None:
     """A TUM folder's trajectory against its groundtruth.txt, where it has one (metrics.json)."""
-    from shelfscan.evaluation.evaluate import tum_scores
-
     for region, state in run.replay.aggregator.states.items():
         entry = tum_scores(folder, *state.trajectory())
         if entry is None:
