@@ -115,6 +115,7 @@ class TsdfParams:
     # weight each ICP residual by the Kinect's axial noise at its depth, (sigma(1 m) / sigma(z))^2
     # (Nguyen et al. 2012; tracking.icp.axial_noise_m); off: bench/results/tum-ablation.md
     icp_noise_weights: bool = False
+    huber_delta_m: float = 0.0  # robust (Huber) weights on the ICP residuals beyond this; 0 = off
     bilateral_kernel_size: int = 7
     bilateral_sigma_depth_m: float = 0.04
     bilateral_sigma_spatial_px: float = 4.5
@@ -157,6 +158,7 @@ class TsdfParams:
         "icp_iterations": "[0, 1000]",
         "icp_distance_threshold_m": "(0, 10]",
         "icp_angle_threshold_deg": "(0, 180]",
+        "huber_delta_m": "[0, 10]",
         "bilateral_kernel_size": "[1, 31]",
         "bilateral_sigma_depth_m": "(0, 10]",
         "bilateral_sigma_spatial_px": "(0, 100]",
@@ -322,7 +324,6 @@ class FusedParams(TsdfParams):
         "facing_min_fraction": "[0, 1]",
         "plane_sigma_deg_per_s": "(0, 360]",
         "plane_sigma_m_per_s": "(0, 10]",
-        "huber_delta_m": "[0, 10]",
         "reanchor_max_trend_m": "[0, 100]",
         "structure_window_m": "(0, 1]",
         "structure_min_points": "[1, 1000000000]",

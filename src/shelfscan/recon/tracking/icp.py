@@ -313,9 +313,7 @@ def exp_se3(xi: np.ndarray) -> np.ndarray:
     return geometry.transform(so3.matrix_from_rotvec(xi[:3]), xi[3:])
 
 
-def track(
-    levels, model: ModelView, T_init: np.ndarray, solve, params, huber_delta_m: float = 0.0
-) -> tuple[np.ndarray, dict]:
+def track(levels, model: ModelView, T_init: np.ndarray, solve, params) -> tuple[np.ndarray, dict]:
     """Projective ICP of the frame's levels against the model, coarse to fine, from T_init (M <- S).
     solve(A, b, inliers, level, T) returns the update xi, or None to leave the level; iterations
     also stop once an update is negligible or undoes the one before (params.icp_stop_on_cycle).
@@ -344,7 +342,7 @@ def track(
                     distance_threshold_m=p.icp_distance_threshold_m,
                     cos_angle_threshold=cos_angle,
                     n_chunks=ICP_CHUNKS,
-                    huber_delta_m=huber_delta_m,
+                    huber_delta_m=p.huber_delta_m,
                     noise_weights=p.icp_noise_weights,
                 )
                 done += 1

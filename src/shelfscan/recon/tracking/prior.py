@@ -135,7 +135,7 @@ def track_with_prior(
     facing = facing_shares(model)
     unseen_axes = [np.eye(6)[:, 3 + a] for a in range(3) if facing[a] < p.facing_min_fraction]
     solver = PriorSolver(T_prior, info_prior, unseen_axes, p)
-    T, stats = track(levels, model, T_prior.copy(), solver, p, p.huber_delta_m)
+    T, stats = track(levels, model, T_prior.copy(), solver, p)
     eig, constrained = solver.last["eig"], solver.last["constrained"]
     degenerate_xyz = np.diag(solver.last["remapped"])[3:] if p.degeneracy_handling else np.zeros(3)
     # with a prior, a blinded sensor is no failure: the odometry carries the frame
