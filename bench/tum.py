@@ -8,10 +8,10 @@ process (its peak memory its own).
 Sequences: the real TUM folders in ../shared/data beside the repository, where present (REAL: the
 fr1/xyz 37-frame sample, the whole fr1/xyz, fr3/teddy's first 200 frames), and the simulated
 handheld room (`shelfscan simulate --dataset handheld`, made in --work). shelfscan runs the TUM
-interface's defaults (`reconstruct TUM_DIR --voxel-size V`: a growing volume, recovery); Open3D a
-VoxelBlockGrid (unbounded, hashed blocks) with point-to-plane odometry against its raycast depth;
-OpenCV a dense 3 m cube in front of the first camera (it has no unbounded volume), frame-to-model
-depth odometry. Every system starts at the first image that has a ground-truth pose, from that
+interface's defaults (`reconstruct TUM_DIR --voxel-size V`: a growing volume, recovery, ICP noise
+weights); Open3D a VoxelBlockGrid (unbounded, hashed blocks) with point-to-plane odometry against its
+raycast depth; OpenCV a dense 3 m cube in front of the first camera (it has no unbounded volume),
+frame-to-model depth odometry. Every system starts at the first image that has a ground-truth pose, from that
 pose, with truncation 7 voxels (Open3D: its own 8), max weight 64 and ICP 10-5-4. Scores as the
 benchmark's (metrics.trajectory_scores): ATE from the true start (no alignment) and aligned
 (SE(3)), RPE over 1 s; frames tracked, median ms a frame by stage, the loop's seconds and peak RSS;
@@ -67,7 +67,7 @@ ABLATION = {
     "ICP iterations 20-10-8": {"icp_iterations": (20, 10, 8)},
     "depth kept to 4 m": {"depth_truncation_m": 4.0},
     "depth kept to 2 m": {"depth_truncation_m": 2.0},
-    "ICP noise weights (Nguyen 2012)": {"icp_noise_weights": True},
+    "ICP unweighted (no noise model: the shelf scans' default)": {"icp_noise_weights": False},
 }
 
 
@@ -85,10 +85,11 @@ def _frames(folder: Path):
 
 def run_shelfscan(folder: Path, voxel: float, **overrides) -> tuple[np.ndarray, np.ndarray, list[dict], dict]:
     from shelfscan.config import KinfuParams
-    from shelfscan.run import run_recording
+    from shelfscan.run import TUM_PARAM_DEFAULTS, run_recording
 
     start = time.perf_counter()
-    run = run_recording(folder, approach="kinfu", params=KinfuParams(voxel_size_m=voxel, **overrides))
+    params = KinfuParams(voxel_size_m=voxel, **{**TUM_PARAM_DEFAULTS, **overrides})  # as `reconstruct TUM_DIR`
+    run = run_recording(folder, approach="kinfu", params=params)
     loop_s = time.perf_counter() - start
     (state,) = run.replay.aggregator.states.values()
     stamps, poses = state.trajectory()

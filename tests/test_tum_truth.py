@@ -149,3 +149,13 @@ def test_a_truth_that_covers_no_image_is_refused_with_one_line(late_truth, tmp_p
     result = run_cli("reconstruct", str(folder), "--voxel-size", "0.02", "--out", str(tmp_path / "run"))
     assert result.returncode == 2 and "groundtruth.txt: no pose within" in result.stderr
     assert len(message_lines(result.stderr)) == 1
+
+
+def test_a_tum_folder_weights_icp_by_the_kinects_noise_unless_told_otherwise(late_truth, tmp_path):
+    for extra, expected in (((), True), (("--set", "icp_noise_weights=false"), False)):
+        out = tmp_path / f"run_{expected}"
+        args = ("reconstruct", str(late_truth), "--voxel-size", "0.02", "--out", str(out), *extra)
+        result = run_cli(*args)
+        assert result.returncode == 0, result.stderr
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["parameters"]["icp_noise_weights"] is expected

@@ -113,7 +113,8 @@ class TsdfParams:
     icp_distance_threshold_m: float = 0.1
     icp_angle_threshold_deg: float = 30.0
     # weight each ICP residual by the Kinect's axial noise at its depth, (sigma(1 m) / sigma(z))^2
-    # (Nguyen et al. 2012; tracking.icp.axial_noise_m); off: bench/results/tum-ablation.md
+    # (Nguyen et al. 2012; tracking.icp.axial_noise_m): on for TUM folders (run.TUM_PARAM_DEFAULTS),
+    # off for shelf scans, whose near boards it weights 2.4x (bench/results/tum-ablation.md)
     icp_noise_weights: bool = False
     huber_delta_m: float = 0.0  # robust (Huber) weights on the ICP residuals beyond this; 0 = off
     bilateral_kernel_size: int = 7

@@ -17,7 +17,7 @@ from shelfscan.progress import FrameProgress
 from shelfscan.recon.approaches import approach
 from shelfscan.report.table import print_table
 from shelfscan.ros.play import PlayOptions
-from shelfscan.run import DEFAULT_APPROACH, TumOptions
+from shelfscan.run import DEFAULT_APPROACH, TUM_PARAM_DEFAULTS, TumOptions
 
 EXIT_INPUT = 2
 
@@ -37,12 +37,14 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def _approach_params(args):
-    """The approach's parameter record: --params FILE, then --set NAME=VALUE, then the named options."""
+def _approach_params(args, defaults: dict | None = None):
+    """The approach's parameter record: defaults (those of its fields), then --params FILE, then
+    --set NAME=VALUE, then the named options."""
     import yaml
 
     params_type = approach(args.approach).params_type
-    values = {}
+    fields = {f.name for f in dataclasses.fields(params_type)}
+    values = {name: value for name, value in (defaults or {}).items() if name in fields}
     if args.params:
         loaded = load_yaml(args.params)
         if not isinstance(loaded, dict):
@@ -92,7 +94,7 @@ def cmd_reconstruct(args) -> int:
 
     tum = is_tum_folder(args.bag)
     args.approach = args.approach or DEFAULT_APPROACH["tum" if tum else "bag"]
-    params = _approach_params(args)
+    params = _approach_params(args, TUM_PARAM_DEFAULTS if tum else None)
     options = _replay_options(args)
     compartments = None
     if not tum:
