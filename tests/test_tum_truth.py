@@ -159,3 +159,4 @@ def test_a_tum_folder_weights_icp_by_the_kinects_noise_unless_told_otherwise(lat
         assert result.returncode == 0, result.stderr
         summary = json.loads((out / "summary.json").read_text())
         assert summary["parameters"]["icp_noise_weights"] is expected
+        assert summary["parameters"]["max_weight"] == 255

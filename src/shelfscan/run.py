@@ -27,9 +27,10 @@ from shelfscan.replay import Checkpoint, RecordingCache, ReplayResult, replay, r
 # prior: bench/results/fused-thesis.md), KinectFusion for TUM folders (they have no tf to follow)
 DEFAULT_APPROACH = {"bag": "fused", "tum": "kinfu"}
 # a TUM folder's parameters where the user sets none: its Kinect's depth noise grows with z^2 over
-# scenes 0.5-4 m deep, and weighting ICP by it lowers both ATEs on every real sequence
-# (bench/results/tum-ablation.md); a shelf scan at 0.45-1 m lost accuracy with it (same file)
-TUM_PARAM_DEFAULTS = {"icp_noise_weights": True}
+# scenes 0.5-4 m deep, and weighting ICP by it lowers both ATEs on every real sequence, as does
+# averaging each voxel over up to 255 views (a handheld camera returns to what it saw)
+# (bench/results/tum-ablation.md); a shelf scan at 0.45-1 m lost accuracy with the weights (same file)
+TUM_PARAM_DEFAULTS = {"icp_noise_weights": True, "max_weight": 255}
 
 
 @dataclass(frozen=True, kw_only=True)
