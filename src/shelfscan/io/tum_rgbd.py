@@ -19,7 +19,7 @@ DEPTH_SCALE = 5000.0  # PNG units per metre
 # fx, fy, cx, cy by camera (the benchmark's "File Formats" page). Its depth images are registered to
 # the colour camera by the OpenNI driver's factory calibration, and the benchmark advises its default
 # intrinsics for them; the calibrated values of a Freiburg camera hold for undistorted images only
-# (shelfscan does not undistort). bench/results/tum.md measures both on the real sequences.
+# (shelfscan does not undistort). bench/results/tum-ablation.md measures both on the real sequences.
 CAMERA_PRESETS: dict[str, tuple[float, float, float, float]] = {
     "default": (525.0, 525.0, 319.5, 239.5),
     "fr1": (517.3, 516.5, 318.6, 255.3),
