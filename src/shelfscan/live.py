@@ -127,13 +127,16 @@ class LiveAggregator:
         if self.problems[reason] == 1:
             self._on_problem(reason, message)
 
+    def _camera_known(self, stamp: int) -> bool:
+        """Whether the camera_info for an image at stamp is settled: one at its stamp, or a later one."""
+        return self.cameras.has(stamp) or (self.cameras.newest_stamp or -1) > stamp
+
     def _ready(self, msg, stamp: int, waited_s: float) -> bool:
         if waited_s > self.live.max_wait_wall_s:
             return True
         newest_tf = self.newest_tf_stamp_ns
         tf_given_up = newest_tf is not None and newest_tf - stamp > int(self.live.wait_for_tf_s * S)
-        camera_known = self.cameras.has(stamp) or (self.cameras.newest_stamp or -1) > stamp
-        if not camera_known and not tf_given_up:
+        if not self._camera_known(stamp) and not tf_given_up:
             return False
         for frame_id, state in list(self.aggregator.states.items()):
             if not state.model.requires_pose_hint and not getattr(state.model, "wants_pose_hint", False):
@@ -172,7 +175,7 @@ class LiveAggregator:
         msg, stamp, _ = self.pending[0]
         if self._prepared is not None and self._prepared[0] is msg:
             return
-        if not (self.cameras.has(stamp) or (self.cameras.newest_stamp or -1) > stamp):
+        if not self._camera_known(stamp):
             return
         try:
             frame = dataclasses.replace(frame_from_messages(msg, self.cameras.at(stamp)), derived={})

@@ -19,7 +19,7 @@ from shelfscan.errors import ConfigError, InputError
 from shelfscan.evaluation.evaluate import Truth, plot_trajectory, score, tum_scores
 from shelfscan.files import writable_folder
 from shelfscan.io import outputs, tum
-from shelfscan.io.tum_rgbd import is_tum_folder
+from shelfscan.io.tum_rgbd import TUM_REGION, is_tum_folder
 from shelfscan.recon.grid import VoxelGrid
 from shelfscan.replay import Checkpoint, RecordingCache, ReplayResult, replay, replay_tum, resume
 
@@ -146,13 +146,12 @@ def run_recording(
 
 def _score_tum(run: RunResult, folder: Path, out_dir: Path | str | None) -> None:
     """A TUM folder's trajectory against its groundtruth.txt, where it has one (metrics.json)."""
-    for region, state in run.replay.aggregator.states.items():
-        entry = tum_scores(folder, *state.trajectory())
-        if entry is None:
-            return
-        run.scores[region] = entry
-        if out_dir is not None:
-            outputs.write_json(Path(out_dir) / "metrics.json", entry)
+    entry = tum_scores(folder, *run.replay.aggregator.states[TUM_REGION].trajectory())
+    if entry is None:
+        return
+    run.scores[TUM_REGION] = entry
+    if out_dir is not None:
+        outputs.write_json(Path(out_dir) / "metrics.json", entry)
 
 
 def nothing_integrated(result: ReplayResult) -> InputError:

@@ -142,7 +142,7 @@ def cmd_reconstruct(args) -> int:
         )
     print_table(rows, ["compartment", "integrated", "read", "skipped", "why", "ms/frame"])
     for frame_id, m in run.scores.items():
-        if "mismatch_analytic" not in m:  # a TUM folder's trajectory against its groundtruth.txt
+        if tum:  # the trajectory against the folder's groundtruth.txt
             print(_trajectory_line(frame_id, m))
             continue
         print(
@@ -165,9 +165,10 @@ def _trajectory_line(name: str, m: dict) -> str:
 
 def cmd_evaluate(args) -> int:
     from shelfscan.evaluation.evaluate import evaluate_run
+    from shelfscan.io.tum_rgbd import is_tum_folder
 
     results = evaluate_run(args.run_dir, args.recording, args.reference)
-    if all("mismatch_analytic" not in m for m in results.values()):  # a TUM folder's
+    if is_tum_folder(args.recording):  # its trajectory against its groundtruth.txt
         for name, m in results.items():
             print(_trajectory_line(name, m))
         return 0

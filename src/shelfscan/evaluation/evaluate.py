@@ -207,10 +207,9 @@ def evaluate_run(run_dir: Path | str, recording_yaml: Path | str, reference: Pat
     run_dir = Path(run_dir)
     if is_tum_folder(Path(recording_yaml)):
         folder = Path(recording_yaml)
-        if not (folder / "groundtruth.txt").exists():
+        entry = tum_scores(folder, *tum.read_tum(run_dir / "trajectory.tum"))
+        if entry is None:
             raise InputError(f"{folder}: no groundtruth.txt to score against")
-        stamps, poses = tum.read_tum(run_dir / "trajectory.tum")
-        entry = tum_scores(folder, stamps, poses)
         outputs.write_json(run_dir / "metrics.json", entry)
         return {TUM_REGION: entry}
     truth = Truth.load(recording_yaml)

@@ -101,8 +101,8 @@ def bilateral_filter(
     # OpenCV splits the rows among its own threads; where it has fewer than numba (a process that
     # set cv2.setNumThreads(1)), one strip per numba thread, each read with `radius` rows of its
     # neighbours so its output rows are exactly the whole image's
-    per_strip = max(1, cv2.getNumThreads())
-    n_strips = max(1, min(numba.get_num_threads() // per_strip, h // max(1, 4 * radius)))
+    opencv_threads = max(1, cv2.getNumThreads())
+    n_strips = max(1, min(numba.get_num_threads() // opencv_threads, h // max(1, 4 * radius)))
 
     def strip(n):
         start, stop = n * h // n_strips, (n + 1) * h // n_strips
